@@ -1,0 +1,140 @@
+"""The DQN agent as pure functions: ``make_agent(cfg, network, optimizer) -> Agent``.
+
+Variants are chosen by Python ``if`` when the functions are built (double or not, Huber or L2);
+dueling lives in the network's head and n-step in the batch (``r_t``/``discount_t`` arrive
+folded by the replay), so one update serves every combination. Parameters are stored flat
+(``[P]``): per-step calls then pass one parameter array, and the optimiser state stays a few
+leaves. The flax structure is rebuilt at trace time from the observation's feature shape.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+
+from jaxdqn import policy, targets
+from jaxdqn.config import AgentConfig, OptimizerConfig
+from jaxdqn.types import AgentState, Batch
+
+
+class Agent(NamedTuple):
+    """Pure functions of one seed's agent (batch over seeds with ``jax.vmap``).
+
+    - ``init(key, example_obs [*obs_shape]) -> AgentState``
+    - ``act(state, obs [N, *obs_shape], epsilon []) -> (state, actions [N])``
+    - ``update(state, batch, weights [B]) -> (state, td_error [B], metrics)``
+    - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
+    - ``params_tree(params [P], example_obs) -> flax params pytree``
+    """
+
+    init: Callable
+    act: Callable
+    update: Callable
+    q_values: Callable
+    params_tree: Callable
+
+
+def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
+    """Adam, or centred RMSProp with epsilon inside the sqrt (Nature DQN), optionally after
+    global-norm clipping."""
+    if cfg.name == "adam":
+        opt = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
+    else:
+        opt = optax.rmsprop(
+            cfg.learning_rate, decay=cfg.rmsprop_decay, eps=cfg.rmsprop_eps, centered=True, eps_in_sqrt=True
+        )
+    if cfg.max_grad_norm is not None:
+        opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), opt)
+    return opt
+
+
+def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTransformation) -> Agent:
+    """Bind the learning rule in ``cfg`` to a Q-network ``[B, *obs] -> [B, A]`` and an optimiser.
+
+    The update minimises ``mean_b weights[b] * loss(td[b])`` with ``td`` from
+    ``targets.q_learning`` (or ``double_q_learning`` when ``cfg.double``), then every
+    ``cfg.target_update_period`` updates sets ``target <- tau * online + (1 - tau) * target``
+    (``optax.incremental_update``; ``tau = 1`` is the hard copy).
+    """
+
+    @functools.lru_cache(maxsize=None)
+    def unravel_for(feature_shape: tuple, dtype) -> Callable:
+        shapes = jax.eval_shape(network.init, jax.random.key(0), jax.ShapeDtypeStruct((1, *feature_shape), dtype))
+        _, unravel = ravel_pytree(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes))
+        return unravel
+
+    def params_tree(params, obs):
+        """Flat ``[P]`` parameters -> flax pytree; ``obs`` is any ``[N, *obs_shape]`` batch."""
+        return unravel_for(tuple(obs.shape[1:]), jnp.dtype(obs.dtype))(params)
+
+    def q_values(params, obs):
+        return network.apply(params_tree(params, obs), obs)
+
+    def init(key, example_obs) -> AgentState:
+        example_obs = jnp.asarray(example_obs)[None]
+        net_key, key = jax.random.split(key)
+        params, _ = ravel_pytree(network.init(net_key, example_obs))
+        return AgentState(
+            params=params,
+            target_params=params,
+            opt_state=optimizer.init(params),
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+        )
+
+    def act(state: AgentState, obs, epsilon):
+        key, noise_key = jax.random.split(state.key)
+        u = jax.random.uniform(noise_key, (2, obs.shape[0]))
+        actions = policy.epsilon_greedy(q_values(state.params, obs), epsilon, u[0], u[1])
+        return state._replace(key=key), actions
+
+    td_kernel = jax.vmap(targets.double_q_learning if cfg.double else targets.q_learning)
+    if cfg.loss == "huber":
+        loss_fn = functools.partial(targets.huber_loss, delta=cfg.huber_delta)
+    else:
+        loss_fn = targets.l2_loss
+
+    def td_errors(params, target_params, batch: Batch):
+        """TD errors ``[B]`` and the online Q of ``obs_tm1`` ``[B, A]``."""
+        q_t_value = q_values(target_params, batch.obs_t)
+        if cfg.double:
+            # One online pass over both observation batches; the selector gets no gradient.
+            both = q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t]))
+            q_tm1, q_t_selector = jnp.split(both, 2)
+            td = td_kernel(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value,
+                           jax.lax.stop_gradient(q_t_selector))
+        else:
+            q_tm1 = q_values(params, batch.obs_tm1)
+            td = td_kernel(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
+        return td, q_tm1
+
+    def update(state: AgentState, batch: Batch, weights):
+        def loss_of(params):
+            td, q_tm1 = td_errors(params, state.target_params, batch)
+            return jnp.mean(weights * loss_fn(td)), (td, q_tm1)
+
+        (loss, (td, q_tm1)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        step = state.step + 1
+        synced = optax.incremental_update(params, state.target_params, cfg.tau)
+        target_params = jnp.where(step % cfg.target_update_period == 0, synced, state.target_params)
+        metrics = {
+            "loss": loss,
+            "q_mean": jnp.mean(q_tm1),
+            "q_max": jnp.max(q_tm1),
+            "td_abs_mean": jnp.mean(jnp.abs(td)),
+            "grad_norm": optax.global_norm(grads),
+        }
+        new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
+        return new_state, td, metrics
+
+    return Agent(init=init, act=act, update=update, q_values=q_values, params_tree=params_tree)

@@ -1,0 +1,153 @@
+"""Frozen, keyword-only configuration dataclasses for the pure core.
+
+Every field is validated in ``__post_init__``: a bad value raises ``ValueError`` (or ``TypeError``
+for a wrong type) naming the field, the value and what is allowed, before anything is built or
+traced. Periods and schedules are counted in the unit named in each field's comment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+ACTIVATIONS = ("relu", "tanh", "gelu", "silu", "elu")
+
+
+def require(condition: bool, field: str, value, allowed: str) -> None:
+    """Raise ``ValueError`` for ``field`` unless ``condition`` holds."""
+    if not condition:
+        raise ValueError(f"{field}={value!r} is invalid: {allowed}.")
+
+
+def require_int(field: str, value, minimum: int) -> None:
+    """Check ``value`` is an int (not a bool) and ``>= minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{field}={value!r} must be an int (got {type(value).__name__}).")
+    require(value >= minimum, field, value, f"must be an integer >= {minimum}")
+
+
+def require_finite(field: str, value, lo: float, hi: float, *, lo_open=False, hi_open=False) -> None:
+    """Check ``value`` is a real number in the interval ``lo .. hi`` (closed unless *_open)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{field}={value!r} must be a number (got {type(value).__name__}).")
+    ok = math.isfinite(value)
+    ok = ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+    require(ok, field, value, f"must be a finite number in {left}{lo}, {hi}{right}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NetworkConfig:
+    """The Q-network: an MLP torso and a Q head."""
+
+    hidden_sizes: tuple[int, ...] = (120, 84)
+    """Widths of the torso's hidden layers (CleanRL's CartPole network is 120-84)."""
+    activation: Literal["relu", "tanh", "gelu", "silu", "elu"] = "relu"
+    """Nonlinearity after every hidden layer."""
+    dueling: bool = False
+    """Dueling head (Wang et al. 2016): Q = V + (A - mean_a A)."""
+
+    def __post_init__(self):
+        if not isinstance(self.hidden_sizes, (tuple, list)):
+            raise TypeError(f"hidden_sizes={self.hidden_sizes!r} must be a tuple of ints.")
+        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        for width in self.hidden_sizes:
+            require_int("hidden_sizes", width, 1)
+        require(self.activation in ACTIVATIONS, "activation", self.activation, f"choose one of {ACTIVATIONS}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OptimizerConfig:
+    """The optimiser. Adam by default; RMSProp defaults are the Nature-DQN ones."""
+
+    name: Literal["adam", "rmsprop"] = "adam"
+    """``adam`` or ``rmsprop`` (centred, epsilon inside the square root, as in Nature DQN)."""
+    learning_rate: float = 2.5e-4
+    """Step size."""
+    adam_eps: float = 1e-8
+    """Adam's epsilon."""
+    rmsprop_decay: float = 0.95
+    """RMSProp's (squared-)gradient momentum; Nature DQN: 0.95."""
+    rmsprop_eps: float = 0.01 / 32**2
+    """Added to the centred second moment inside the sqrt. Nature's "min squared gradient" 0.01 was
+    for a loss summed over a batch of 32; with the mean loss used here it becomes 0.01 / 32**2."""
+    max_grad_norm: float | None = None
+    """Clip gradients to this global norm before the optimiser (None: no clipping)."""
+
+    def __post_init__(self):
+        require(self.name in ("adam", "rmsprop"), "optimizer", self.name, "choose 'adam' or 'rmsprop'")
+        require_finite("learning_rate", self.learning_rate, 0.0, math.inf, lo_open=True, hi_open=True)
+        require_finite("adam_eps", self.adam_eps, 0.0, math.inf, hi_open=True)
+        require_finite("rmsprop_decay", self.rmsprop_decay, 0.0, 1.0, hi_open=True)
+        require_finite("rmsprop_eps", self.rmsprop_eps, 0.0, math.inf, hi_open=True)
+        if self.max_grad_norm is not None:
+            require_finite("max_grad_norm", self.max_grad_norm, 0.0, math.inf, lo_open=True, hi_open=True)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AgentConfig:
+    """The learning rule. Counted in gradient updates (the agent never sees env steps)."""
+
+    double: bool = False
+    """Double DQN (van Hasselt et al. 2016): the online net selects, the target net evaluates."""
+    loss: Literal["huber", "l2"] = "l2"
+    """TD loss: ``l2`` = 0.5 * td**2, ``huber`` = rlax's Huber with ``huber_delta``."""
+    huber_delta: float = 1.0
+    """Huber loss threshold."""
+    target_update_period: int = 50
+    """Gradient updates between target syncs."""
+    tau: float = 1.0
+    """At each sync: target <- tau * online + (1 - tau) * target (1.0 is a hard copy)."""
+
+    def __post_init__(self):
+        require(self.loss in ("huber", "l2"), "loss", self.loss, "choose 'huber' or 'l2'")
+        require_finite("huber_delta", self.huber_delta, 0.0, math.inf, lo_open=True, hi_open=True)
+        require_int("target_update_period", self.target_update_period, 1)
+        require_finite("tau", self.tau, 0.0, 1.0, lo_open=True)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReplayConfig:
+    """The replay buffer and the return it builds at sample time."""
+
+    capacity: int = 10_000
+    """Rows kept per env (the buffer of one seed holds ``capacity * num_envs`` rows)."""
+    batch_size: int = 128
+    """Transitions sampled per gradient update."""
+    n_step: int = 1
+    """Steps in the bootstrapped return assembled at sample time."""
+    gamma: float = 0.99
+    """Discount factor."""
+
+    def __post_init__(self):
+        require_int("capacity", self.capacity, 2)
+        require_int("batch_size", self.batch_size, 1)
+        require_int("n_step", self.n_step, 1)
+        require_finite("gamma", self.gamma, 0.0, 1.0)
+        require(self.n_step < self.capacity, "n_step", self.n_step,
+                f"must be smaller than capacity={self.capacity}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ExplorationConfig:
+    """Epsilon-greedy exploration with an optax schedule over env steps."""
+
+    start_e: float = 1.0
+    """Epsilon at step 0."""
+    end_e: float = 0.05
+    """Epsilon after the decay."""
+    exploration_fraction: float = 0.5
+    """Fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``."""
+    schedule: Literal["linear", "exponential"] = "linear"
+    """Shape of the decay; ``exponential`` needs ``end_e > 0``."""
+
+    def __post_init__(self):
+        require_finite("start_e", self.start_e, 0.0, 1.0)
+        require_finite("end_e", self.end_e, 0.0, 1.0)
+        require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
+        require(self.schedule in ("linear", "exponential"), "schedule", self.schedule,
+                "choose 'linear' or 'exponential'")
+        if self.schedule == "exponential":
+            require(self.end_e > 0 and self.start_e > 0, "end_e", self.end_e,
+                    "an exponential schedule needs start_e > 0 and end_e > 0")

@@ -1,0 +1,141 @@
+"""The only module that jits: per-seed pure functions vmapped over a leading seed axis ``S``.
+
+Step cycle (one host<->device round trip per env step, the actions): ``act_step`` writes the
+pending row of step t-1 (now that its reward and flags are known), acts on the observation of
+step t and returns the actions; every ``train_freq`` steps the host dispatches ``train_step``
+and steps the envs while XLA computes. Exploration noise comes from a block of uniforms that
+``refill_noise`` redraws every ``noise_block`` steps, because a per-step program that contains
+device RNG costs several times more than one that only reads an array.
+
+Entry points take only the leaves they need and donate what they replace (replay and actor into
+``act_step``, the agent into ``train_step``), so no buffer is copied; shapes and dtypes are fixed
+at ``init``, so each entry point compiles once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxdqn import policy
+from jaxdqn.agent import Agent
+from jaxdqn.replay import Replay
+from jaxdqn.types import ActorState, TrainState
+
+
+def seed_keys(seed: int, num_seeds: int, first: int = 0) -> jax.Array:
+    """``[num_seeds]`` typed keys; key ``s`` is ``fold_in(key(seed), first + s)``, so seed ``s``
+    gets the same stream whether it runs alone or inside any batch."""
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(
+        jax.random.key(seed), jnp.arange(first, first + num_seeds)
+    )
+
+
+class Core(NamedTuple):
+    """Jitted, seed-batched entry points. Host arrays are ``[S, E, ...]``.
+
+    - ``init(keys [S], example_obs [*obs_shape]) -> TrainState``
+    - ``act_step(state, obs [S,E,...], reward [S,E], terminated [S,E], truncated [S,E])
+      -> (state, actions [S,E] int32)``; reward and flags are those of the previous step
+      (zeros/False at the first call). Call ``refill_noise`` first whenever the env step
+      ``t > 0`` is a multiple of ``noise_block``.
+    - ``refill_noise(state) -> state``
+    - ``train_step(state) -> (state, metrics {name: [S]})``
+    - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
+    """
+
+    init: Callable
+    act_step: Callable
+    refill_noise: Callable
+    train_step: Callable
+    greedy_actions: Callable
+    noise_block: int
+
+
+def make_core(
+    *,
+    agent: Agent,
+    replay: Replay,
+    num_envs: int,
+    batch_size: int,
+    epsilon_fn: Callable,
+    gradient_steps: int = 1,
+    noise_block: int = 256,
+) -> Core:
+    """Wire agent, replay and exploration schedule ``epsilon_fn(env_step)`` into S-seed calls."""
+
+    def draw_noise(key):
+        return jax.random.uniform(key, (noise_block, num_envs, 2))
+
+    def init_one(key, example_obs) -> TrainState:
+        agent_key, actor_key, noise_key = jax.random.split(key, 3)
+        actor = ActorState(
+            obs=jnp.zeros((num_envs, *example_obs.shape), example_obs.dtype),
+            action=jnp.zeros((num_envs,), jnp.int32),
+            reset=jnp.ones((num_envs,), bool),  # the first pending row is a placeholder
+            noise=draw_noise(noise_key),
+            step=jnp.zeros((), jnp.int32),
+            key=actor_key,
+        )
+        return TrainState(agent=agent.init(agent_key, example_obs), replay=replay.init(example_obs), actor=actor)
+
+    def act_one(params, actor: ActorState, replay_state, obs, reward, terminated, truncated):
+        replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
+        u = actor.noise[actor.step % noise_block]
+        actions = policy.epsilon_greedy(agent.q_values(params, obs), epsilon_fn(actor.step), u[:, 0], u[:, 1])
+        actor = actor._replace(obs=obs, action=actions, reset=terminated | truncated, step=actor.step + 1)
+        return actor, replay_state, actions
+
+    def refill_one(actor: ActorState) -> ActorState:
+        key, noise_key = jax.random.split(actor.key)
+        return actor._replace(noise=draw_noise(noise_key), key=key)
+
+    def train_one(agent_state, replay_state):
+        key, sample_key = jax.random.split(agent_state.key)
+        weights = jnp.ones((batch_size,), jnp.float32)
+
+        def gradient_step(state, step_key):
+            batch = replay.sample(replay_state, step_key, batch_size)
+            state, _, metrics = agent.update(state, batch, weights)
+            return state, metrics
+
+        agent_state, metrics = jax.lax.scan(
+            gradient_step, agent_state._replace(key=key), jax.random.split(sample_key, gradient_steps)
+        )
+        return agent_state, jax.tree.map(jnp.mean, metrics)
+
+    init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None)))
+    act_jit = jax.jit(jax.vmap(act_one), donate_argnums=(1, 2))
+    refill_jit = jax.jit(jax.vmap(refill_one), donate_argnums=0)
+    train_jit = jax.jit(jax.vmap(train_one), donate_argnums=0)
+    greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
+
+    def init(keys, example_obs) -> TrainState:
+        return init_jit(keys, jnp.asarray(example_obs))
+
+    def act_step(state: TrainState, obs, reward, terminated, truncated):
+        actor, replay_state, actions = act_jit(
+            state.agent.params, state.actor, state.replay, obs, reward, terminated, truncated
+        )
+        return state._replace(actor=actor, replay=replay_state), actions
+
+    def refill_noise(state: TrainState) -> TrainState:
+        return state._replace(actor=refill_jit(state.actor))
+
+    def train_step(state: TrainState):
+        agent_state, metrics = train_jit(state.agent, state.replay)
+        return state._replace(agent=agent_state), metrics
+
+    return Core(
+        init=init,
+        act_step=act_step,
+        refill_noise=refill_noise,
+        train_step=train_step,
+        greedy_actions=greedy_jit,
+        noise_block=noise_block,
+    )
+
+

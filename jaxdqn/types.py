@@ -1,0 +1,72 @@
+"""State and batch containers of the pure core.
+
+All are NamedTuples of arrays, so ``jit``, ``vmap``, donation and orbax see plain pytrees. Shapes
+are written for one seed; ``jaxdqn.core`` adds a leading seed axis ``S`` to every leaf.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+
+
+class AgentState(NamedTuple):
+    """Learner state of one seed.
+
+    Parameters are kept flat (``jax.flatten_util.ravel_pytree`` order) so that a per-step call
+    passes one array instead of one per layer; ``Agent.params_tree`` restores the flax pytree.
+    """
+
+    params: jax.Array  # [P] float32, online network
+    target_params: jax.Array  # [P] float32, target network
+    opt_state: Any  # optax state over the flat [P] parameters
+    step: jax.Array  # [] int32, gradient updates done
+    key: jax.Array  # [] typed PRNG key of the learner (replay sampling)
+
+
+class Batch(NamedTuple):
+    """B transitions with n-step returns already folded in (rlax naming).
+
+    The TD target of row b is ``r_t[b] + discount_t[b] * v(obs_t[b])``.
+    """
+
+    obs_tm1: jax.Array  # [B, *obs_shape] observation the action was taken in
+    a_tm1: jax.Array  # [B] int32 action
+    r_t: jax.Array  # [B] float32 discounted n-step reward sum
+    discount_t: jax.Array  # [B] float32 gamma**k, or 0 after a termination
+    obs_t: jax.Array  # [B, *obs_shape] observation bootstrapped from
+    index: jax.Array  # [B] int32 flat replay row (slot * num_envs + env)
+
+
+class ReplayState(NamedTuple):
+    """Ring buffer of one seed: one row per env per step, stored ``[C, E, ...]``."""
+
+    obs: jax.Array  # [C, E, *obs_shape] obs dtype
+    action: jax.Array  # [C, E] int32
+    reward: jax.Array  # [C, E] float32
+    flags: jax.Array  # [C, E] uint8 bit field: TERMINATED | TRUNCATED | RESET
+    count: jax.Array  # [] int32, rows written per env since init (the cursor is count % C)
+
+
+class ActorState(NamedTuple):
+    """Acting state of one seed: the pending row and a block of exploration noise.
+
+    The row of step t is complete only when step t+1 reports its reward and flags, so it waits
+    here and the call of step t+1 writes it.
+    """
+
+    obs: jax.Array  # [E, *obs_shape] observation of the pending row
+    action: jax.Array  # [E] int32 action of the pending row
+    reset: jax.Array  # [E] bool, pending row is a reset step (not a transition)
+    noise: jax.Array  # [K, E, 2] float32 uniforms for the next K steps
+    step: jax.Array  # [] int32, env steps acted
+    key: jax.Array  # [] typed PRNG key for the noise blocks
+
+
+class TrainState(NamedTuple):
+    """Everything one seed's training needs on device."""
+
+    agent: AgentState
+    replay: ReplayState
+    actor: ActorState

@@ -1,0 +1,50 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdqn.config import NetworkConfig
+from jaxdqn.networks import make_network
+
+
+def test_mlp_sizes_and_activation():
+    net = make_network(NetworkConfig(hidden_sizes=(7, 5), activation="tanh"), num_actions=3)
+    params = net.init(jax.random.key(0), jnp.zeros((1, 4)))
+    shapes = sorted(tuple(x.shape) for x in jax.tree.leaves(params))
+    assert shapes == sorted([(4, 7), (7,), (7, 5), (5,), (5, 3), (3,)])
+    q = net.apply(params, jnp.ones((10, 4)))
+    assert q.shape == (10, 3)
+    # tanh features are bounded, so |Q| <= sum |W_out| + |b_out|.
+    features = net.apply(params, jnp.full((1, 4), 1e6), method=lambda m, x: m.torso(x))
+    assert float(jnp.max(jnp.abs(features))) <= 1.0
+
+
+def test_dueling_advantages_have_zero_mean_per_state():
+    net = make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), num_actions=4)
+    obs = jax.random.normal(jax.random.key(1), (32, 6))
+    params = net.init(jax.random.key(0), obs)
+    q, state = net.apply(params, obs, capture_intermediates=True)
+    value = state["intermediates"]["head"]["value"]["__call__"][0]  # [B, 1]
+    advantage = q - value
+    np.testing.assert_allclose(advantage.mean(axis=-1), 0.0, atol=1e-6)
+    raw = state["intermediates"]["head"]["advantage"]["__call__"][0]
+    assert float(jnp.abs(raw.mean(axis=-1)).max()) > 1e-3  # the raw stream is not centred
+
+
+def test_uint8_observations_are_cast():
+    net = make_network(NetworkConfig(hidden_sizes=(8,)), num_actions=2)
+    obs = jnp.full((2, 3, 3), 255, jnp.uint8)
+    params = net.init(jax.random.key(0), obs)
+    assert net.apply(params, obs).dtype == jnp.float32
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(hidden_sizes=(0,)), "hidden_sizes=0"),
+        (dict(activation="sigmoidish"), "activation='sigmoidish'.*relu"),
+    ],
+)
+def test_network_config_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        NetworkConfig(**kwargs)
