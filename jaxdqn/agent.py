@@ -132,7 +132,7 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
             "q_mean": jnp.mean(q_tm1),
             "q_max": jnp.max(q_tm1),
             "td_abs_mean": jnp.mean(jnp.abs(td)),
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
         }
         new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
         return new_state, td, metrics

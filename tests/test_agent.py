@@ -1,0 +1,142 @@
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.networks import make_network
+from jaxdqn.replay import make_replay
+from jaxdqn.types import Batch
+
+from chain import GAMMA, NUM_STATES, one_hot, q_star, random_walk_rows
+
+
+def build(agent_cfg=AgentConfig(), net_cfg=NetworkConfig(hidden_sizes=(32, 32)), opt_cfg=OptimizerConfig(learning_rate=1e-3), num_actions=2):
+    return make_agent(agent_cfg, make_network(net_cfg, num_actions), make_optimizer(opt_cfg))
+
+
+def random_batch(key, batch_size=16, obs_dim=4, num_actions=2):
+    k1, k2, k3 = jax.random.split(key, 3)
+    return Batch(
+        obs_tm1=jax.random.normal(k1, (batch_size, obs_dim)),
+        a_tm1=jax.random.randint(k2, (batch_size,), 0, num_actions),
+        r_t=jax.random.normal(k3, (batch_size,)),
+        discount_t=jnp.full((batch_size,), 0.99),
+        obs_t=jax.random.normal(k1, (batch_size, obs_dim)) + 1.0,
+        index=jnp.zeros((batch_size,), jnp.int32),
+    )
+
+
+def test_init_state():
+    agent = build()
+    state = agent.init(jax.random.key(0), jnp.zeros(4))
+    np.testing.assert_array_equal(state.params, state.target_params)
+    assert state.step.dtype == jnp.int32 and int(state.step) == 0
+    assert state.params.ndim == 1
+    tree = agent.params_tree(state.params, jnp.zeros((1, 4)))
+    assert sum(x.size for x in jax.tree.leaves(tree)) == state.params.size
+
+
+def test_update_returns_td_and_metrics_and_syncs_target_on_period():
+    agent = build(AgentConfig(target_update_period=3))
+    state = agent.init(jax.random.key(0), jnp.zeros(4))
+    initial = state.params
+    update = jax.jit(agent.update)
+    for i in range(1, 7):
+        state, td, metrics = update(state, random_batch(jax.random.key(i)), jnp.ones(16))
+        assert td.shape == (16,)
+        assert set(metrics) == {"loss", "q_mean", "q_max", "td_abs_mean", "grad_norm"}
+        assert all(np.isfinite(float(v)) for v in metrics.values())
+        if i in (1, 2):
+            np.testing.assert_array_equal(state.target_params, initial)
+        if i in (3, 6):
+            np.testing.assert_array_equal(state.target_params, state.params)
+        if i in (4, 5):
+            assert not np.array_equal(state.target_params, state.params)
+    assert int(state.step) == 6
+
+
+def test_polyak_target_update():
+    agent = build(AgentConfig(target_update_period=1, tau=0.25))
+    state = agent.init(jax.random.key(0), jnp.zeros(4))
+    old_target = state.target_params
+    state, _, _ = agent.update(state, random_batch(jax.random.key(1)), jnp.ones(16))
+    np.testing.assert_allclose(state.target_params, 0.25 * state.params + 0.75 * old_target, rtol=1e-6, atol=1e-7)
+
+
+def test_importance_weights_scale_the_loss():
+    agent = build()
+    state = agent.init(jax.random.key(0), jnp.zeros(4))
+    batch = random_batch(jax.random.key(1))
+    _, td, m1 = agent.update(state, batch, jnp.ones(16))
+    weights = jnp.linspace(0.0, 1.0, 16)
+    _, _, m2 = agent.update(state, batch, weights)
+    assert float(m2["loss"]) == pytest.approx(float(jnp.mean(weights * 0.5 * td**2)), rel=1e-5)
+    assert float(m1["loss"]) == pytest.approx(float(jnp.mean(0.5 * td**2)), rel=1e-5)
+
+
+def test_act_greedy_and_random():
+    agent = build(num_actions=3)
+    state = agent.init(jax.random.key(0), jnp.zeros(4))
+    obs = jax.random.normal(jax.random.key(1), (2000, 4))
+    greedy = jnp.argmax(agent.q_values(state.params, obs), axis=-1)
+    state, actions = agent.act(state, obs, 0.0)
+    np.testing.assert_array_equal(actions, greedy)
+    _, actions = agent.act(state, obs, 1.0)
+    np.testing.assert_allclose(np.bincount(np.asarray(actions), minlength=3) / 2000, 1 / 3, atol=0.04)
+
+
+@pytest.mark.parametrize(
+    "agent_cfg, dueling",
+    [(AgentConfig(target_update_period=20), False),
+     (AgentConfig(double=True, target_update_period=20), False),
+     (AgentConfig(double=True, loss="huber", target_update_period=20), True)],
+    ids=["dqn", "double", "double-dueling-huber"],
+)
+def test_chain_mdp_reaches_q_star(agent_cfg, dueling):
+    agent = build(agent_cfg, NetworkConfig(hidden_sizes=(64,), dueling=dueling))
+    replay = make_replay(capacity=8192, num_envs=1, n_step=1, gamma=GAMMA)
+    state = replay.init(np.zeros(NUM_STATES, np.float32))
+    add = jax.jit(replay.add)
+    for obs, a, r, term, trunc, reset in random_walk_rows(6000, seed=0):
+        state = add(state, obs[None], np.array([a]), np.array([r], np.float32),
+                    np.array([term]), np.array([trunc]), np.array([reset]))
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def train(agent_state, key, num_updates):
+        def step(s, k):
+            s, _, _ = agent.update(s, replay.sample(state, k, 64), jnp.ones(64))
+            return s, None
+        return jax.lax.scan(step, agent_state, jax.random.split(key, num_updates))[0]
+
+    agent_state = train(agent.init(jax.random.key(0), jnp.zeros(NUM_STATES)), jax.random.key(1), 4000)
+    q = np.asarray(agent.q_values(agent_state.params, jnp.asarray(one_hot(np.arange(4)))))
+    np.testing.assert_allclose(q, q_star(), rtol=0.05)
+
+
+@pytest.mark.parametrize(
+    "cfg, kwargs, match",
+    [
+        (AgentConfig, dict(loss="mse"), "loss='mse'.*huber"),
+        (AgentConfig, dict(tau=0.0), r"tau=0.0.*\(0.0, 1.0\]"),
+        (AgentConfig, dict(target_update_period=0), "target_update_period=0.*>= 1"),
+        (OptimizerConfig, dict(name="sgd"), "optimizer='sgd'"),
+        (OptimizerConfig, dict(learning_rate=-1.0), "learning_rate=-1.0"),
+        (OptimizerConfig, dict(max_grad_norm=0.0), "max_grad_norm=0.0"),
+    ],
+)
+def test_config_errors(cfg, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cfg(**kwargs)
+
+
+def test_rmsprop_and_clipping_build():
+    opt = make_optimizer(OptimizerConfig(name="rmsprop", max_grad_norm=10.0))
+    params = jnp.ones(3)
+    updates, _ = opt.update(jnp.full(3, 1e6), opt.init(params), params)
+    assert np.all(np.isfinite(updates))
+    assert isinstance(opt, optax.GradientTransformation)

@@ -1,0 +1,126 @@
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdqn import core as core_lib
+from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.networks import make_network
+from jaxdqn.policy import epsilon_schedule
+from jaxdqn.replay import RESET, make_replay
+
+NUM_ENVS, OBS_DIM, BATCH = 2, 3, 8
+
+
+def build(gradient_steps=1, noise_block=16, double=True, n_step=2):
+    agent = make_agent(AgentConfig(double=double, target_update_period=4),
+                       make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), 3),
+                       make_optimizer(OptimizerConfig(learning_rate=1e-2)))
+    replay = make_replay(capacity=32, num_envs=NUM_ENVS, n_step=n_step, gamma=0.9)
+    schedule = epsilon_schedule(ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=0.5), 60)
+    return core_lib.make_core(agent=agent, replay=replay, num_envs=NUM_ENVS, batch_size=BATCH,
+                              epsilon_fn=schedule, gradient_steps=gradient_steps, noise_block=noise_block)
+
+
+def host_stream(seeds, steps):
+    """Deterministic fake env output per step for the given seed indices: obs [S,E,D],
+    reward [S,E], terminated, truncated; seed s's stream does not depend on its batch."""
+    rngs = [np.random.default_rng(s) for s in seeds]
+    for t in range(steps):
+        draws = [(r.normal(size=(NUM_ENVS, OBS_DIM)), r.normal(size=NUM_ENVS), r.uniform(size=(2, NUM_ENVS)) < 0.1)
+                 for r in rngs]
+        obs = np.stack([d[0] for d in draws]).astype(np.float32)
+        obs[..., 0] = t  # identifies the step
+        end = np.stack([d[2] for d in draws], axis=1)
+        yield t, obs, np.stack([d[1] for d in draws]).astype(np.float32), end[0], end[1] & ~end[0]
+
+
+def run(core, keys, steps=60, train_from=20, seeds=None):
+    """The host step cycle; returns final state, actions [T,S,E] and the metrics of each update."""
+    num_seeds = keys.shape[0]
+    state = core.init(keys, np.zeros(OBS_DIM, np.float32))
+    reward = np.zeros((num_seeds, NUM_ENVS), np.float32)
+    term = trunc = np.zeros((num_seeds, NUM_ENVS), bool)
+    actions, metrics = [], []
+    for t, obs, next_reward, next_term, next_trunc in host_stream(seeds or range(num_seeds), steps):
+        if t > 0 and t % core.noise_block == 0:
+            state = core.refill_noise(state)
+        state, a = core.act_step(state, obs, reward, term, trunc)
+        actions.append(np.asarray(a))
+        if t >= train_from and t % 2 == 0:
+            state, m = core.train_step(state)
+            metrics.append(jax.tree.map(np.asarray, m))
+        # the "env" answers the actions with the stream's next reward and flags
+        reward, term, trunc = next_reward, next_term, next_trunc
+    return state, np.stack(actions), metrics
+
+
+def test_rows_written_by_act_step_follow_the_env():
+    core = build()
+    keys = core_lib.seed_keys(0, 1)
+    state, actions, _ = run(core, keys, steps=20, train_from=100)
+    stream = list(host_stream([0], 20))
+    replay = state.replay
+    assert int(replay.count[0]) == 20  # a placeholder row + rows of steps 0..18 (19 is pending)
+    assert np.all(np.asarray(replay.flags[0, 0]) & RESET)  # the placeholder is never a transition
+    for t in range(19):
+        slot = t + 1
+        _, obs, _, _, _ = stream[t]
+        np.testing.assert_array_equal(replay.obs[0, slot], obs[0])
+        np.testing.assert_array_equal(replay.action[0, slot], actions[t, 0])
+        np.testing.assert_array_equal(replay.reward[0, slot], stream[t][2][0])  # answer to action t
+        ended_before = stream[t - 1][3][0] | stream[t - 1][4][0] if t > 0 else np.zeros(NUM_ENVS, bool)
+        np.testing.assert_array_equal((np.asarray(replay.flags[0, slot]) & RESET) > 0, ended_before)
+
+
+def test_vmapped_seed_equals_seed_run_alone_and_seeds_differ():
+    core = build()
+    batched, actions, _ = run(core, core_lib.seed_keys(7, 3))
+    alone, actions_alone, _ = run(core, core_lib.seed_keys(7, 1, first=2), seeds=[2])
+    np.testing.assert_array_equal(actions[:, 2], actions_alone[:, 0])
+    np.testing.assert_allclose(batched.agent.params[2], alone.agent.params[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(jax.random.key_data(batched.actor.key[2]), jax.random.key_data(alone.actor.key[0]))
+    assert not np.allclose(batched.agent.params[0], batched.agent.params[1])
+    assert not np.array_equal(actions[:, 0], actions[:, 1])
+
+
+def test_entry_points_compile_once(caplog):
+    core = build(gradient_steps=2)
+    keys = core_lib.seed_keys(0, 2)
+    run(core, keys, steps=40)  # warm-up: every entry point has run at least once
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        caplog.clear()
+        run(core, keys, steps=40)
+    compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    recompiled = [m for m in compiles if any(n in m for n in ("act_one", "train_one", "refill_one", "init_one"))]
+    assert recompiled == [], recompiled
+
+
+def test_log_compiles_sees_a_real_recompile(caplog):
+    # Guard for the test above: a new shape does show up as a compile of the entry point.
+    core = build()
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        core.init(core_lib.seed_keys(0, 1), np.zeros(OBS_DIM, np.float32))
+        core.init(core_lib.seed_keys(0, 3), np.zeros(OBS_DIM, np.float32))
+    assert sum("init_one" in r.getMessage() for r in caplog.records) >= 2
+
+
+def test_train_step_learns_and_reports_per_seed_metrics():
+    core = build(gradient_steps=3)
+    state, _, metrics = run(core, core_lib.seed_keys(1, 2))
+    assert metrics and all(v.shape == (2,) for v in metrics[-1].values())
+    assert np.all(state.agent.step == 3 * len(metrics))
+    assert np.all(np.isfinite(metrics[-1]["loss"]))
+
+
+def test_refill_noise_draws_new_block():
+    core = build()
+    state = core.init(core_lib.seed_keys(0, 2), np.zeros(OBS_DIM, np.float32))
+    before = np.asarray(state.actor.noise)
+    state = core.refill_noise(state)
+    after = np.asarray(state.actor.noise)
+    assert after.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(before, after)
+    assert 0.0 <= after.min() and after.max() < 1.0
