@@ -1,0 +1,24 @@
+"""jaxdqn: value-based deep RL in JAX. Pure functions over explicit state pytrees; many seeds
+vmapped in one process; gymnasium stepped on the host."""
+
+from jaxdqn.agent import Agent, make_agent, make_optimizer
+from jaxdqn.config import (
+    AgentConfig,
+    ExplorationConfig,
+    LoopConfig,
+    NetworkConfig,
+    OptimizerConfig,
+    ReplayConfig,
+    TrainConfig,
+)
+from jaxdqn.core import Core, make_core, seed_keys
+from jaxdqn.networks import make_network
+from jaxdqn.presets import PRESETS, get_preset
+from jaxdqn.replay import Replay, make_replay
+from jaxdqn.training import TrainResult, train
+
+__all__ = [
+    "Agent", "AgentConfig", "Core", "ExplorationConfig", "LoopConfig", "NetworkConfig", "OptimizerConfig",
+    "PRESETS", "Replay", "ReplayConfig", "TrainConfig", "TrainResult", "get_preset", "make_agent", "make_core",
+    "make_network", "make_optimizer", "make_replay", "seed_keys", "train",
+]

@@ -151,3 +151,72 @@ class ExplorationConfig:
         if self.schedule == "exponential":
             require(self.end_e > 0 and self.start_e > 0, "end_e", self.end_e,
                     "an exponential schedule needs start_e > 0 and end_e > 0")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LoopConfig:
+    """The host training loop. Periods count env steps per seed (one vector step of ``num_envs``
+    envs is ``num_envs`` steps); a period fires each time the step counter crosses a multiple."""
+
+    learning_starts: int = 10_000
+    """Env steps of pure collection before the first update."""
+    train_freq: int = 10
+    """Env steps between updates."""
+    gradient_steps: int = 1
+    """Gradient steps per update (each on a fresh batch)."""
+    log_every: int = 10_000
+    """Env steps between fetching training metrics from the device."""
+    eval_every: int = 50_000
+    """Env steps between evaluations (0: evaluate only at the end)."""
+    eval_episodes: int = 10
+    """Evaluation episodes per seed (run in parallel envs)."""
+    eval_epsilon: float = 0.0
+    """Epsilon of the evaluation policy (0: greedy)."""
+
+    def __post_init__(self):
+        require_int("learning_starts", self.learning_starts, 0)
+        require_int("train_freq", self.train_freq, 1)
+        require_int("gradient_steps", self.gradient_steps, 1)
+        require_int("log_every", self.log_every, 1)
+        require_int("eval_every", self.eval_every, 0)
+        require_int("eval_episodes", self.eval_episodes, 1)
+        require_finite("eval_epsilon", self.eval_epsilon, 0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """A whole multi-seed training run."""
+
+    env_id: str = "CartPole-v1"
+    """Gymnasium environment id (Discrete actions, Box observations)."""
+    num_seeds: int = 8
+    """Independent seeds trained side by side in one process (vmapped)."""
+    num_envs: int = 1
+    """Environments per seed."""
+    total_steps: int = 500_000
+    """Env steps per seed."""
+    seed: int = 1
+    """Run seed: seed s of the run uses key fold_in(key(seed), s) and env seeds derived from it."""
+    out: str | None = None
+    """Output folder for config.json, metrics.jsonl and summary.json (None: write nothing)."""
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    optim: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
+    explore: ExplorationConfig = dataclasses.field(default_factory=ExplorationConfig)
+    loop: LoopConfig = dataclasses.field(default_factory=LoopConfig)
+
+    def __post_init__(self):
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise TypeError(f"env_id={self.env_id!r} must be a non-empty gymnasium id such as 'CartPole-v1'.")
+        require_int("num_seeds", self.num_seeds, 1)
+        require_int("num_envs", self.num_envs, 1)
+        require_int("total_steps", self.total_steps, 1)
+        require_int("seed", self.seed, 0)
+        rows = self.replay.capacity * self.num_envs
+        require(self.replay.batch_size <= rows, "batch_size", self.replay.batch_size,
+                f"must be <= the replay's rows per seed, capacity * num_envs = {rows}")
+        require(self.loop.learning_starts >= self.replay.batch_size, "learning_starts", self.loop.learning_starts,
+                f"must be >= batch_size={self.replay.batch_size} so the first batch has data")
+        require(self.total_steps >= self.num_envs, "total_steps", self.total_steps,
+                f"must be >= num_envs={self.num_envs} (one vector step)")

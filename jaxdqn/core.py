@@ -45,6 +45,7 @@ class Core(NamedTuple):
     - ``refill_noise(state) -> state``
     - ``train_step(state) -> (state, metrics {name: [S]})``
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
+    - ``epsilon(env_step []) -> []`` the exploration schedule
     """
 
     init: Callable
@@ -52,6 +53,7 @@ class Core(NamedTuple):
     refill_noise: Callable
     train_step: Callable
     greedy_actions: Callable
+    epsilon: Callable
     noise_block: int
 
 
@@ -135,6 +137,7 @@ def make_core(
         refill_noise=refill_noise,
         train_step=train_step,
         greedy_actions=greedy_jit,
+        epsilon=jax.jit(epsilon_fn),
         noise_block=noise_block,
     )
 

@@ -1,0 +1,86 @@
+"""Host side: S seeds x E envs of one gymnasium id, stepped outside ``jit``.
+
+All ``S * E`` envs live in ONE gymnasium vector env (its numpy-vectorised form where the id has
+one, e.g. CartPole, whose cost per call is nearly flat in the number of envs; ``SyncVectorEnv``
+otherwise), and arrays are reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP:
+the step after an episode end is a reset step whose action is ignored, and the core marks that row
+RESET so it is never stored as a transition (see ``jaxdqn.replay``).
+"""
+
+from __future__ import annotations
+
+import difflib
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise ``ValueError`` for an unregistered id, listing close registered ids."""
+    if env_id in gym.registry:
+        return
+    close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.5)
+    hint = f" Close matches: {', '.join(close)}." if close else ""
+    raise ValueError(f"env_id={env_id!r} is not a registered gymnasium environment.{hint}")
+
+
+def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Space) -> None:
+    """DQN needs ``Discrete`` actions and a ``Box`` observation."""
+    if isinstance(action_space, gym.spaces.Box):
+        raise ValueError(
+            f"env_id={env_id!r} has a continuous action space {action_space}; jaxdqn's value-based methods "
+            "need a Discrete action space. Use an actor-critic method (SAC, TD3, PPO) for continuous control, "
+            "or wrap the env with a discretising ActionWrapper."
+        )
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(f"env_id={env_id!r} has action space {action_space}; jaxdqn needs gymnasium.spaces.Discrete.")
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise ValueError(
+            f"env_id={env_id!r} has observation space {observation_space}; jaxdqn needs gymnasium.spaces.Box "
+            "(wrap Discrete/Dict observations, e.g. with gymnasium.wrappers.FlattenObservation)."
+        )
+
+
+class HostEnvs:
+    """``num_seeds * num_envs`` envs as one NEXT_STEP vector env with ``[S, E, ...]`` arrays.
+
+    Observations are cast to float32 unless they are uint8 (frames stay uint8); rewards are
+    float32, flags bool.
+    """
+
+    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int):
+        check_env_id(env_id)
+        self.shape = (num_seeds, num_envs)
+        self.seed = seed
+        total = num_seeds * num_envs
+        if gym.spec(env_id).vector_entry_point is not None:
+            self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
+        else:
+            self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="sync",
+                                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP})
+        if self.vec.metadata.get("autoreset_mode") != AutoresetMode.NEXT_STEP:
+            self.vec.close()
+            raise ValueError(f"env_id={env_id!r}: its vector env does not use NEXT_STEP autoreset, which jaxdqn needs.")
+        space = self.vec.single_observation_space
+        check_spaces(env_id, space, self.vec.single_action_space)
+        self.num_actions = int(self.vec.single_action_space.n)
+        self.obs_dtype = np.uint8 if space.dtype == np.uint8 else np.float32
+        self.obs_shape = tuple(space.shape)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Reset every env; ``seed`` (default: the constructor's) seeds them deterministically."""
+        obs, _ = self.vec.reset(seed=self.seed if seed is None else seed)
+        return self._split(obs)
+
+    def step(self, actions: np.ndarray):
+        """``actions [S, E]`` -> obs ``[S, E, ...]``, reward, terminated, truncated ``[S, E]``."""
+        obs, reward, terminated, truncated, _ = self.vec.step(np.asarray(actions).reshape(-1))
+        s = self.shape
+        return self._split(obs), reward.astype(np.float32).reshape(s), terminated.reshape(s), truncated.reshape(s)
+
+    def _split(self, obs) -> np.ndarray:
+        return np.asarray(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
+
+    def close(self) -> None:
+        self.vec.close()

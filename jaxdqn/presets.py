@@ -1,0 +1,61 @@
+"""Named training configurations (``jaxdqn train --preset NAME``).
+
+``cartpole``, ``acrobot`` and ``mountaincar`` are the hyperparameters of CleanRL's published
+``dqn_jax.py`` runs (MLP 120-84 ReLU, Adam 2.5e-4, buffer 10k, batch 128, gamma 0.99, one update
+every 10 steps, hard target copy every 500 steps = 50 updates, learning starts 10k, epsilon
+1 -> 0.05 over half of 500k steps, MSE loss), so results compare with theirs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+
+from jaxdqn.config import (
+    AgentConfig,
+    ExplorationConfig,
+    LoopConfig,
+    NetworkConfig,
+    OptimizerConfig,
+    ReplayConfig,
+    TrainConfig,
+)
+
+CLEANRL = TrainConfig()  # the defaults are CleanRL's dqn_jax.py settings on CartPole-v1
+
+PRESETS: dict[str, TrainConfig] = {
+    "cartpole": CLEANRL,
+    "acrobot": dataclasses.replace(CLEANRL, env_id="Acrobot-v1"),
+    "mountaincar": dataclasses.replace(CLEANRL, env_id="MountainCar-v0"),
+    "cartpole-fast": TrainConfig(
+        env_id="CartPole-v1",
+        num_seeds=2,
+        total_steps=50_000,
+        network=NetworkConfig(hidden_sizes=(128, 128), dueling=True),
+        optim=OptimizerConfig(learning_rate=1e-3, max_grad_norm=10.0),
+        agent=AgentConfig(double=True, loss="huber", target_update_period=1, tau=0.01),
+        replay=ReplayConfig(capacity=50_000, batch_size=128, n_step=3, gamma=0.99),
+        explore=ExplorationConfig(start_e=1.0, end_e=0.01, exploration_fraction=0.2),
+        loop=LoopConfig(learning_starts=1_000, train_freq=8, gradient_steps=2, log_every=5_000,
+                        eval_every=10_000, eval_episodes=10),
+    ),
+    "lunarlander": TrainConfig(
+        env_id="LunarLander-v3",
+        total_steps=500_000,
+        network=NetworkConfig(hidden_sizes=(256, 256), dueling=True),
+        optim=OptimizerConfig(learning_rate=5e-4, max_grad_norm=10.0),
+        agent=AgentConfig(double=True, loss="huber", target_update_period=1, tau=0.005),
+        replay=ReplayConfig(capacity=100_000, batch_size=128, n_step=3, gamma=0.99),
+        explore=ExplorationConfig(start_e=1.0, end_e=0.02, exploration_fraction=0.15),
+        loop=LoopConfig(learning_starts=10_000, train_freq=4, log_every=10_000, eval_every=50_000),
+    ),
+}
+
+
+def get_preset(name: str) -> TrainConfig:
+    """The preset called ``name``; an unknown name lists the close matches and all presets."""
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, PRESETS, n=3, cutoff=0.4)
+        hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
+        raise ValueError(f"preset={name!r} is unknown.{hint} Available presets: {', '.join(PRESETS)}.")
+    return PRESETS[name]

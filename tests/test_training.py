@@ -1,0 +1,144 @@
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from jaxdqn import cli
+from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, TrainConfig
+from jaxdqn.loop import NonFiniteError
+from jaxdqn.presets import get_preset
+from jaxdqn.replay import RESET, TERMINATED, TRUNCATED
+from jaxdqn.training import train
+
+import envs_for_tests
+
+envs_for_tests.register()
+
+
+def small(**kwargs):
+    base = dict(
+        env_id="jaxdqn-test/Counting-v0", num_seeds=2, num_envs=2, total_steps=300,
+        replay=ReplayConfig(capacity=1000, batch_size=16),
+        explore=ExplorationConfig(start_e=1.0, end_e=1.0),
+        loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=0, eval_episodes=2),
+    )
+    base.update(kwargs)
+    return TrainConfig(**base)
+
+
+@pytest.mark.parametrize("capacity", [1000, 37], ids=["no-wrap", "wrapped"])
+def test_reset_steps_are_never_stored_as_transitions(capacity):
+    cfg = small(replay=ReplayConfig(capacity=capacity, batch_size=16))
+    replay = train(cfg, progress=False).state.replay
+    count = int(replay.count[0])
+    order = [(count - capacity + i) % capacity for i in range(capacity)] if count > capacity else list(range(count))
+    checked = 0
+    for s in range(cfg.num_seeds):
+        for e in range(cfg.num_envs):
+            obs = np.asarray(replay.obs[s, order, e, 0])
+            action = np.asarray(replay.action[s, order, e])
+            reward = np.asarray(replay.reward[s, order, e])
+            flags = np.asarray(replay.flags[s, order, e])
+            for i in range(len(order) - 1):  # the newest row has no successor yet
+                k, a = obs[i], action[i]
+                if flags[i] & RESET:
+                    # a reset row holds the final observation; the next row starts an episode
+                    assert obs[i + 1] == 0.0
+                    continue
+                assert obs[i + 1] == k + 1, "a transition's successor is the next row"
+                assert reward[i] == 10 * (k + 1) + a
+                assert bool(flags[i] & TERMINATED) == (a == 1 and k + 1 >= 2)
+                assert bool(flags[i] & TRUNCATED) == (k + 1 == 4)  # TimeLimit flags it even on termination
+                checked += 1
+    assert checked > 100
+    # the first row (placeholder) is flagged RESET when nothing has overwritten it
+    if count <= capacity:
+        assert np.all(np.asarray(replay.flags[:, 0]) & RESET)
+
+
+def test_cli_smoke_writes_the_output_contract(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = cli.main(["train", "--env-id", "CartPole-v1", "--num-seeds", "2", "--total-steps", "1200",
+                     "--seed", "3", "--out", str(out), "--replay.batch-size", "32", "--replay.n-step", "2",
+                     "--agent.double", "--network.dueling", "--loop.learning-starts", "200",
+                     "--loop.log-every", "400", "--loop.eval-every", "600", "--loop.eval-episodes", "2"])
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["env_id"] == "CartPole-v1" and config["replay"]["n_step"] == 2 and config["agent"]["double"]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all("step" in r and "seed" in r for r in rows)
+    keys = set().union(*rows)
+    assert {"episodic_return", "loss", "q_mean", "epsilon", "eval_return"} <= keys
+    assert {r["seed"] for r in rows} == {0, 1}
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("env_id", "num_seeds", "total_steps", "wall_s", "sps", "final_eval_return", "eval_episodes"):
+        assert key in summary
+    assert summary["num_seeds"] == 2 and summary["total_steps"] == 1200 and len(summary["final_eval_return"]) == 2
+    assert summary["sps"] > 0
+    assert "final eval return over 2 seeds" in capsys.readouterr().out
+
+
+def test_cli_preset_and_override():
+    cfg = cli.parse_train_config(["--preset", "cartpole", "--num-seeds", "3", "--replay.gamma", "0.9"])
+    assert cfg.num_seeds == 3 and cfg.replay.gamma == 0.9
+    assert cfg.network.hidden_sizes == (120, 84) and cfg.loop.train_freq == 10
+
+
+def test_cartpole_preset_is_cleanrl():
+    cfg = get_preset("cartpole")
+    assert (cfg.env_id, cfg.total_steps, cfg.network.hidden_sizes, cfg.network.activation) == ("CartPole-v1", 500_000, (120, 84), "relu")
+    assert (cfg.optim.name, cfg.optim.learning_rate) == ("adam", 2.5e-4)
+    assert (cfg.replay.capacity, cfg.replay.batch_size, cfg.replay.gamma, cfg.replay.n_step) == (10_000, 128, 0.99, 1)
+    assert (cfg.loop.train_freq, cfg.loop.learning_starts) == (10, 10_000)
+    assert cfg.agent.target_update_period * cfg.loop.train_freq == 500 and cfg.agent.tau == 1.0
+    assert (cfg.explore.start_e, cfg.explore.end_e, cfg.explore.exploration_fraction) == (1.0, 0.05, 0.5)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: small(env_id="Pendulum-v1"), r"continuous action space Box.*actor-critic.*discretising"),
+        (lambda: small(env_id="FrozenLake-v1"), r"observation space Discrete\(16\).*Box"),
+        (lambda: small(env_id="CartPole-v9"), r"env_id='CartPole-v9' is not a registered.*CartPole-v1"),
+        (lambda: get_preset("cartpol"), r"preset='cartpol' is unknown. Did you mean 'cartpole'"),
+        (lambda: ReplayConfig(gamma=1.5), r"gamma=1.5 is invalid.*\[0.0, 1.0\]"),
+        (lambda: ReplayConfig(n_step=0), r"n_step=0 is invalid.*>= 1"),
+        (lambda: small(replay=ReplayConfig(capacity=10, batch_size=64)), r"batch_size=64.*capacity \* num_envs = 20"),
+        (lambda: small(loop=LoopConfig(learning_starts=8)), r"learning_starts=8.*>= batch_size=16"),
+        (lambda: ExplorationConfig(start_e=-0.1), r"start_e=-0.1 is invalid"),
+        (lambda: ExplorationConfig(end_e=1.5), r"end_e=1.5 is invalid"),
+        (lambda: LoopConfig(train_freq=0), r"train_freq=0 is invalid"),
+        (lambda: small(num_seeds=0), r"num_seeds=0 is invalid"),
+    ],
+)
+def test_bad_input_is_rejected_before_compute(make, match):
+    with pytest.raises(ValueError, match=match):
+        cfg = make()
+        train(cfg, progress=False)
+
+
+def test_wrong_types_are_type_errors():
+    with pytest.raises(TypeError, match=r"num_seeds=2.5 must be an int"):
+        small(num_seeds=2.5)
+
+
+def test_cli_reports_errors_cleanly(capsys):
+    assert cli.main(["train", "--replay.gamma", "1.5"]) == 2
+    assert "gamma=1.5 is invalid" in capsys.readouterr().err
+    assert cli.main(["train", "--preset", "lunar"]) == 2
+    assert "Did you mean 'lunarlander'" in capsys.readouterr().err
+    assert cli.main(["fly"]) == 2
+
+
+@pytest.mark.parametrize("env_id, what", [("jaxdqn-test/NanObs-v0", "observation"), ("jaxdqn-test/NanReward-v0", "reward")])
+def test_non_finite_env_output_stops_the_run(env_id, what):
+    with pytest.raises(NonFiniteError, match=rf"non-finite {what} at env step 5 in seed 0"):
+        train(small(env_id=env_id, num_envs=1), progress=False)
+
+
+def test_cartpole_fast_learns_within_50k_steps():
+    cfg = dataclasses.replace(get_preset("cartpole-fast"), num_seeds=2, seed=1)
+    assert cfg.total_steps <= 50_000
+    summary = train(cfg, progress=False).summary
+    assert all(r >= 195 for r in summary["final_eval_return"]), summary["final_eval_return"]
