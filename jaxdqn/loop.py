@@ -36,7 +36,7 @@ def crossings(before: int, after: int, period: int) -> int:
     return after // period - before // period
 
 
-def require_finite(name: str, values: np.ndarray, step: int) -> None:
+def check_finite(name: str, values: np.ndarray, step: int) -> None:
     """Raise ``NonFiniteError`` naming the first seed whose ``values [S, ...]`` hold NaN/Inf."""
     finite = np.isfinite(values).reshape(values.shape[0], -1).all(axis=1)
     if not finite.all():
@@ -65,9 +65,10 @@ def evaluate(core: Core, params, envs: HostEnvs, epsilon: float, seed: int) -> n
     return returns
 
 
-def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnvs, eval_envs: HostEnvs,
-                  first_step: int = 0) -> Iterator[Progress]:
-    """Run ``cfg.total_steps`` env steps per seed from ``first_step``; yield ``Progress``."""
+def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnvs,
+                  eval_envs: HostEnvs) -> Iterator[Progress]:
+    """Run ``cfg.total_steps`` env steps per seed; yield ``Progress`` at each log and evaluation
+    (the last one after the final evaluation)."""
     loop, num_seeds, num_envs = cfg.loop, cfg.num_seeds, cfg.num_envs
     obs = envs.reset()
     reward = np.zeros((num_seeds, num_envs), np.float32)
@@ -87,7 +88,7 @@ def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnv
                 for s, r in enumerate(returns)]
 
     for it in range(cfg.total_steps // num_envs):
-        before, step = first_step + it * num_envs, first_step + (it + 1) * num_envs
+        before, step = it * num_envs, (it + 1) * num_envs
         if it > 0 and it % core.noise_block == 0:
             state = core.refill_noise(state)
         state, actions = core.act_step(state, obs, reward, terminated, truncated)
@@ -97,8 +98,8 @@ def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnv
                 state, metrics = core.train_step(state)  # dispatched; the envs step meanwhile
         obs, reward, terminated, truncated = envs.step(actions)
         if obs.dtype != np.uint8:
-            require_finite("observation", obs, step)
-        require_finite("reward", reward, step)
+            check_finite("observation", obs, step)
+        check_finite("reward", reward, step)
 
         live = ~resetting
         episode_return += np.where(live, reward, 0.0)
@@ -115,7 +116,7 @@ def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnv
         if log_now and metrics is not None:
             fetched = jax.tree.map(np.asarray, metrics)
             for name in ("loss", "q_mean"):
-                require_finite(f"training {name}", fetched[name], step)
+                check_finite(f"training {name}", fetched[name], step)
             epsilon = float(np.asarray(core.epsilon(state.actor.step[0])))
             rows += [{"step": step, "seed": s, "epsilon": epsilon, **{k: float(v[s]) for k, v in fetched.items()}}
                      for s in range(num_seeds)]
@@ -124,6 +125,6 @@ def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnv
         if log_now or eval_now:
             yield Progress(step, rows, state)
             rows = []
-    final = first_step + (cfg.total_steps // num_envs) * num_envs
+    final = (cfg.total_steps // num_envs) * num_envs
     if not (loop.eval_every > 0 and final % loop.eval_every == 0):  # the run ends with an evaluation
         yield Progress(final, rows + eval_rows(final), state)

@@ -45,8 +45,8 @@ def summarize(values) -> dict:
 class ProgressLine:
     """One live status line on stderr: steps, SPS (all seeds), ETA and recent returns."""
 
-    def __init__(self, total_steps: int, num_seeds: int, first_step: int = 0, stream=sys.stderr):
-        self.total, self.num_seeds, self.first = total_steps, num_seeds, first_step
+    def __init__(self, total_steps: int, num_seeds: int, stream=sys.stderr):
+        self.total, self.num_seeds = total_steps, num_seeds
         self.stream, self.start = stream, time.perf_counter()
         self.recent: list[float] = []
         self.tty = stream.isatty()
@@ -55,7 +55,7 @@ class ProgressLine:
         self.recent = (self.recent + [r["episodic_return"] for r in rows if "episodic_return" in r])[-10 * self.num_seeds:]
         evals = [r["eval_return"] for r in rows if "eval_return" in r]
         elapsed = time.perf_counter() - self.start
-        sps = (step - self.first) * self.num_seeds / max(elapsed, 1e-9)
+        sps = step * self.num_seeds / max(elapsed, 1e-9)
         eta = (self.total - step) * self.num_seeds / max(sps, 1e-9)
         recent = f"{np.mean(self.recent):.1f}" if self.recent else "-"
         line = f"step {step}/{self.total} | {sps:,.0f} SPS | ETA {eta:,.0f}s | return {recent}"

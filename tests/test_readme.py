@@ -1,0 +1,21 @@
+import re
+from pathlib import Path
+
+import numpy as np
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_first_screen_commands():
+    text = README.read_text()
+    first_block = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
+    assert 'python -m pip install -e ".[test]" && jaxdqn train --preset cartpole-fast' in first_block
+    assert "python -m pytest -q" in first_block
+
+
+def test_readme_library_snippet_runs():
+    snippet = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[1]
+    scope: dict = {}
+    exec(snippet, scope)
+    assert scope["td_error"].shape == (32,)
+    assert all(np.isfinite(float(v)) for v in scope["metrics"].values())
