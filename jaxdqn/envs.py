@@ -54,11 +54,15 @@ class HostEnvs:
         self.shape = (num_seeds, num_envs)
         self.seed = seed
         total = num_seeds * num_envs
-        if gym.spec(env_id).vector_entry_point is not None:
-            self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
-        else:
-            self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="sync",
-                                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP})
+        try:
+            if gym.spec(env_id).vector_entry_point is not None:
+                self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
+            else:
+                self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="sync",
+                                        vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP})
+        except gym.error.DependencyNotInstalled as error:
+            raise ValueError(f"env_id={env_id!r} needs a package that is not installed ({error}); "
+                             "install jaxdqn's extra for it, e.g. pip install -e '.[box2d]' for LunarLander.") from error
         if self.vec.metadata.get("autoreset_mode") != AutoresetMode.NEXT_STEP:
             self.vec.close()
             raise ValueError(f"env_id={env_id!r}: its vector env does not use NEXT_STEP autoreset, which jaxdqn needs.")

@@ -43,8 +43,16 @@ class BrokenEnv(gym.Env):
         return obs, float("nan") if bad and self.broken == "reward" else 0.0, False, False, {}
 
 
+class MissingDependencyEnv(gym.Env):
+    """Stands for an env whose optional package is not installed."""
+
+    def __init__(self):
+        raise gym.error.DependencyNotInstalled("fakephysics is not installed")
+
+
 def register():
     if "jaxdqn-test/Counting-v0" not in gym.registry:
         gym.register("jaxdqn-test/Counting-v0", entry_point=CountingEnv, max_episode_steps=4)
         gym.register("jaxdqn-test/NanObs-v0", entry_point=BrokenEnv, kwargs={"broken": "obs"})
         gym.register("jaxdqn-test/NanReward-v0", entry_point=BrokenEnv, kwargs={"broken": "reward"})
+        gym.register("jaxdqn-test/NeedsExtra-v0", entry_point=MissingDependencyEnv)

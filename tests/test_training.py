@@ -100,6 +100,7 @@ def test_cartpole_preset_is_cleanrl():
     [
         (lambda: small(env_id="Pendulum-v1"), r"continuous action space Box.*actor-critic.*discretising"),
         (lambda: small(env_id="FrozenLake-v1"), r"observation space Discrete\(16\).*Box"),
+        (lambda: small(env_id="jaxdqn-test/NeedsExtra-v0"), r"needs a package that is not installed.*fakephysics.*\[box2d\]"),
         (lambda: small(env_id="CartPole-v9"), r"env_id='CartPole-v9' is not a registered.*CartPole-v1"),
         (lambda: get_preset("cartpol"), r"preset='cartpol' is unknown. Did you mean 'cartpole'"),
         (lambda: ReplayConfig(gamma=1.5), r"gamma=1.5 is invalid.*\[0.0, 1.0\]"),
