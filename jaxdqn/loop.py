@@ -38,6 +38,8 @@ def crossings(before: int, after: int, period: int) -> int:
 
 def check_finite(name: str, values: np.ndarray, step: int) -> None:
     """Raise ``NonFiniteError`` naming the first seed whose ``values [S, ...]`` hold NaN/Inf."""
+    if np.isfinite(values).all():  # the per-step fast path
+        return
     finite = np.isfinite(values).reshape(values.shape[0], -1).all(axis=1)
     if not finite.all():
         seed = int(np.flatnonzero(~finite)[0])

@@ -80,10 +80,12 @@ def make_replay(*, capacity: int, num_envs: int, n_step: int = 1, gamma: float =
         newest = (state.count - 1) % capacity
         return (newest - jnp.arange(capacity)) % capacity
 
-    def valid_mask(state: ReplayState):
+    def valid_given(state: ReplayState, available):
         written = jnp.arange(capacity) < jnp.minimum(state.count, capacity)
-        has_successor = written & (successors(state) >= 1)
-        return has_successor[:, None] & ((state.flags & RESET) == 0)
+        return (written & (available >= 1))[:, None] & ((state.flags & RESET) == 0)
+
+    def valid_mask(state: ReplayState):
+        return valid_given(state, successors(state))
 
     def window(state: ReplayState, slot, env, available):
         """n-step window of one row -> (G, Gamma, bootstrap slot)."""
@@ -99,14 +101,14 @@ def make_replay(*, capacity: int, num_envs: int, n_step: int = 1, gamma: float =
         return ret, bootstrap_discount, (slot + jnp.sum(alive)) % capacity
 
     def sample(state: ReplayState, key, batch_size: int) -> Batch:
-        valid = valid_mask(state).reshape(-1)
+        available = successors(state)
+        valid = valid_given(state, available).reshape(-1)
         cumulative = jnp.cumsum(valid.astype(jnp.int32))
         num_valid = jnp.maximum(cumulative[-1], 1)
         draws = jax.random.randint(key, (batch_size,), 0, num_valid)
         index = jnp.searchsorted(cumulative, draws, side="right").astype(jnp.int32)
         slot, env = index // num_envs, index % num_envs
-        available = successors(state)[slot]
-        ret, discount, boot = jax.vmap(window, in_axes=(None, 0, 0, 0))(state, slot, env, available)
+        ret, discount, boot = jax.vmap(window, in_axes=(None, 0, 0, 0))(state, slot, env, available[slot])
         return Batch(
             obs_tm1=state.obs[slot, env],
             a_tm1=state.action[slot, env],

@@ -45,10 +45,6 @@ def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
     )
 
 
-def config_dict(cfg: TrainConfig) -> dict:
-    return dataclasses.asdict(cfg)
-
-
 def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds side by side; write ``cfg.out`` if set; return the summary.
 
@@ -58,24 +54,25 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed)
     eval_envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1)
     out = Path(cfg.out) if cfg.out else None
-    writer = None
-    if out:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(config_dict(cfg), indent=2))
-        writer = JsonlWriter(out / "metrics.jsonl")
-    core = build_core(cfg, envs.num_actions)
-    state = core.init(core_lib.seed_keys(cfg.seed, cfg.num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))
-    line = ProgressLine(cfg.total_steps, cfg.num_seeds) if progress else None
-    start = time.perf_counter()
+    writer = line = None
     last_eval: dict[int, float] = {}
     try:
+        if out:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+            writer = JsonlWriter(out / "metrics.jsonl")
+        core = build_core(cfg, envs.num_actions)
+        state = core.init(core_lib.seed_keys(cfg.seed, cfg.num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))
+        line = ProgressLine(cfg.total_steps, cfg.num_seeds) if progress else None
+        start = time.perf_counter()
         for update in training_loop(cfg, core, state, envs, eval_envs):
-            state = update.state
+            state, steps = update.state, update.step
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})
             if writer:
                 writer.write(update.rows)
             if line:
                 line.update(update.step, update.rows)
+        wall = time.perf_counter() - start
     finally:
         if line:
             line.close()
@@ -83,9 +80,7 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
             writer.close()
         envs.close()
         eval_envs.close()
-    wall = time.perf_counter() - start
     final = [last_eval[s] for s in range(cfg.num_seeds)]
-    steps = (cfg.total_steps // cfg.num_envs) * cfg.num_envs
     summary = {
         "env_id": cfg.env_id,
         "num_seeds": cfg.num_seeds,
