@@ -73,16 +73,16 @@ def make_core(
         return jax.random.uniform(key, (noise_block, num_envs, 2))
 
     def init_one(key, example_obs) -> TrainState:
-        agent_key, actor_key, noise_key = jax.random.split(key, 3)
+        agent_key, noise_key, first_block_key = jax.random.split(key, 3)
         actor = ActorState(
             obs=jnp.zeros((num_envs, *example_obs.shape), example_obs.dtype),
             action=jnp.zeros((num_envs,), jnp.int32),
             reset=jnp.ones((num_envs,), bool),  # the first pending row is a placeholder
-            noise=draw_noise(noise_key),
+            noise=draw_noise(first_block_key),
             step=jnp.zeros((), jnp.int32),
-            key=actor_key,
         )
-        return TrainState(agent=agent.init(agent_key, example_obs), replay=replay.init(example_obs), actor=actor)
+        return TrainState(agent=agent.init(agent_key, example_obs), replay=replay.init(example_obs), actor=actor,
+                          noise_key=noise_key)
 
     def act_one(params, actor: ActorState, replay_state, obs, reward, terminated, truncated):
         replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
@@ -91,9 +91,9 @@ def make_core(
         actor = actor._replace(obs=obs, action=actions, reset=terminated | truncated, step=actor.step + 1)
         return actor, replay_state, actions
 
-    def refill_one(actor: ActorState) -> ActorState:
-        key, noise_key = jax.random.split(actor.key)
-        return actor._replace(noise=draw_noise(noise_key), key=key)
+    def refill_one(noise_key):
+        key, block_key = jax.random.split(noise_key)
+        return draw_noise(block_key), key
 
     def train_one(agent_state, replay_state):
         key, sample_key = jax.random.split(agent_state.key)
@@ -111,7 +111,7 @@ def make_core(
 
     init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None)))
     act_jit = jax.jit(jax.vmap(act_one), donate_argnums=(1, 2))
-    refill_jit = jax.jit(jax.vmap(refill_one), donate_argnums=0)
+    refill_jit = jax.jit(jax.vmap(refill_one))
     train_jit = jax.jit(jax.vmap(train_one), donate_argnums=0)
     greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
 
@@ -125,7 +125,8 @@ def make_core(
         return state._replace(actor=actor, replay=replay_state), actions
 
     def refill_noise(state: TrainState) -> TrainState:
-        return state._replace(actor=refill_jit(state.actor))
+        noise, noise_key = refill_jit(state.noise_key)
+        return state._replace(actor=state.actor._replace(noise=noise), noise_key=noise_key)
 
     def train_step(state: TrainState):
         agent_state, metrics = train_jit(state.agent, state.replay)

@@ -1,10 +1,11 @@
 """Host side: S seeds x E envs of one gymnasium id, stepped outside ``jit``.
 
-All ``S * E`` envs live in ONE gymnasium vector env (its numpy-vectorised form where the id has
-one, e.g. CartPole, whose cost per call is nearly flat in the number of envs; ``SyncVectorEnv``
-otherwise), and arrays are reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP:
-the step after an episode end is a reset step whose action is ignored, and the core marks that row
-RESET so it is never stored as a transition (see ``jaxdqn.replay``).
+All ``S * E`` envs live in ONE gymnasium vector env: its numpy-vectorised form where the id has
+one (e.g. CartPole) and there are at least 4 envs, since its cost per call is nearly flat in the
+number of envs; ``SyncVectorEnv`` otherwise. Arrays are reshaped to ``[S, E, ...]``. The autoreset
+mode is fixed to NEXT_STEP: the step after an episode end is a reset step whose action is
+ignored, and the core marks that row RESET so it is never stored as a transition (see
+``jaxdqn.replay``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,11 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
         )
 
 
+# Measured here on CartPole: the numpy-vectorised env costs ~40 us per call for 1-64 envs,
+# SyncVectorEnv ~16 us for 1 env and ~36 us for 4, so below 4 envs the sync form is cheaper.
+NUMPY_VECTOR_MIN_ENVS = 4
+
+
 class HostEnvs:
     """``num_seeds * num_envs`` envs as one NEXT_STEP vector env with ``[S, E, ...]`` arrays.
 
@@ -55,7 +61,7 @@ class HostEnvs:
         self.seed = seed
         total = num_seeds * num_envs
         try:
-            if gym.spec(env_id).vector_entry_point is not None:
+            if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
                 self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
             else:
                 self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="sync",

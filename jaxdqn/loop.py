@@ -106,12 +106,12 @@ def training_loop(cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnv
         live = ~resetting
         episode_return += np.where(live, reward, 0.0)
         episode_length += live
-        ended = terminated | truncated
-        for s, e in zip(*np.nonzero(ended)):
-            rows.append({"step": step, "seed": int(s), "episodic_return": float(episode_return[s, e]),
-                         "episodic_length": int(episode_length[s, e])})
-        episode_return[ended], episode_length[ended] = 0.0, 0
-        resetting = ended
+        resetting = terminated | truncated
+        if resetting.any():
+            for s, e in zip(*np.nonzero(resetting)):
+                rows.append({"step": step, "seed": int(s), "episodic_return": float(episode_return[s, e]),
+                             "episodic_length": int(episode_length[s, e])})
+            episode_return[resetting], episode_length[resetting] = 0.0, 0
 
         log_now = crossings(before, step, loop.log_every) > 0
         eval_now = loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0

@@ -61,12 +61,16 @@ class ActorState(NamedTuple):
     reset: jax.Array  # [E] bool, pending row is a reset step (not a transition)
     noise: jax.Array  # [K, E, 2] float32 uniforms for the next K steps
     step: jax.Array  # [] int32, env steps acted
-    key: jax.Array  # [] typed PRNG key for the noise blocks
 
 
 class TrainState(NamedTuple):
-    """Everything one seed's training needs on device."""
+    """Everything one seed's training needs on device.
+
+    ``noise_key`` draws the actor's noise blocks; it stays out of ``ActorState`` so the per-step
+    call carries no typed key (each one returned costs a host-side wrapper, ~20 us measured).
+    """
 
     agent: AgentState
     replay: ReplayState
     actor: ActorState
+    noise_key: jax.Array  # [] typed PRNG key

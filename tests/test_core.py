@@ -82,7 +82,7 @@ def test_vmapped_seed_equals_seed_run_alone_and_seeds_differ():
     alone, actions_alone, _ = run(core, core_lib.seed_keys(7, 1, first=2), seeds=[2])
     np.testing.assert_array_equal(actions[:, 2], actions_alone[:, 0])
     np.testing.assert_allclose(batched.agent.params[2], alone.agent.params[0], rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(jax.random.key_data(batched.actor.key[2]), jax.random.key_data(alone.actor.key[0]))
+    np.testing.assert_array_equal(jax.random.key_data(batched.noise_key[2]), jax.random.key_data(alone.noise_key[0]))
     assert not np.allclose(batched.agent.params[0], batched.agent.params[1])
     assert not np.array_equal(actions[:, 0], actions[:, 1])
 
