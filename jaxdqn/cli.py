@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
+import jax
 import tyro
 
 from jaxdqn.config import TrainConfig
@@ -54,8 +56,20 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+def use_two_cpu_devices() -> None:
+    """Split the host CPU into two JAX devices (actor and learner; see ``jaxdqn.core``) unless
+    JAX is already initialised or the user chose a device count with XLA_FLAGS."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", 2)
+    except RuntimeError:  # the backend is already up (e.g. main() called from a program)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    use_two_cpu_devices()
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2

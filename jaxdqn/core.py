@@ -2,14 +2,18 @@
 
 Step cycle (one host<->device round trip per env step, the actions): ``act_step`` writes the
 pending row of step t-1 (now that its reward and flags are known), acts on the observation of
-step t and returns the actions; every ``train_freq`` steps the host dispatches ``train_step``
-and steps the envs while XLA computes. Exploration noise comes from a block of uniforms that
+step t and returns the actions; every ``train_freq`` steps ``train_step`` samples a batch
+(a quick read of the replay) and dispatches the update, and the host goes on stepping the envs.
+Acting uses the parameters from before the latest update (``TrainState.acting_params``, one
+update old), so the update and acting never wait for each other; with an ``actor_device`` and a
+``learner_device`` (two CPU devices on a 2-core machine) the update then runs on one core while
+the host and ``act_step`` use the other. Exploration noise comes from a block of uniforms that
 ``refill_noise`` redraws every ``noise_block`` steps, because a per-step program that contains
 device RNG costs several times more than one that only reads an array.
 
 Entry points take only the leaves they need and donate what they replace (replay and actor into
-``act_step``, the agent into ``train_step``), so no buffer is copied; shapes and dtypes are fixed
-at ``init``, so each entry point compiles once.
+``act_step``; the learner state but its parameters, which acting still reads, into the update),
+so no buffer is copied; shapes and dtypes are fixed at ``init``, so each entry point compiles once.
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ from jaxdqn import policy
 from jaxdqn.agent import Agent
 from jaxdqn.replay import Replay
 from jaxdqn.types import ActorState, TrainState
+
+
+ACTOR_FIELDS = ("replay", "actor", "noise_key", "sample_key", "acting_params")
 
 
 def seed_keys(seed: int, num_seeds: int, first: int = 0) -> jax.Array:
@@ -43,7 +50,8 @@ class Core(NamedTuple):
       (zeros/False at the first call). Call ``refill_noise`` first whenever the env step
       ``t > 0`` is a multiple of ``noise_block``.
     - ``refill_noise(state) -> state``
-    - ``train_step(state) -> (state, metrics {name: [S]})``
+    - ``train_step(state) -> (state, metrics {name: [S]})``: samples ``gradient_steps`` batches,
+      dispatches the update, and moves the pre-update parameters to ``acting_params``
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
     - ``epsilon(env_step []) -> []`` the exploration schedule
     """
@@ -66,14 +74,22 @@ def make_core(
     epsilon_fn: Callable,
     gradient_steps: int = 1,
     noise_block: int = 256,
+    actor_device: jax.Device | None = None,
+    learner_device: jax.Device | None = None,
 ) -> Core:
-    """Wire agent, replay and exploration schedule ``epsilon_fn(env_step)`` into S-seed calls."""
+    """Wire agent, replay and exploration schedule ``epsilon_fn(env_step)`` into S-seed calls.
+
+    ``actor_device`` holds replay and acting; ``learner_device`` holds the agent and runs the
+    update (both default to JAX's default device).
+    """
+    actor_device = actor_device or jax.devices()[0]
+    learner_device = learner_device or actor_device
 
     def draw_noise(key):
         return jax.random.uniform(key, (noise_block, num_envs, 2))
 
     def init_one(key, example_obs) -> TrainState:
-        agent_key, noise_key, first_block_key = jax.random.split(key, 3)
+        agent_key, noise_key, first_block_key, sample_key = jax.random.split(key, 4)
         actor = ActorState(
             obs=jnp.zeros((num_envs, *example_obs.shape), example_obs.dtype),
             action=jnp.zeros((num_envs,), jnp.int32),
@@ -81,8 +97,9 @@ def make_core(
             noise=draw_noise(first_block_key),
             step=jnp.zeros((), jnp.int32),
         )
-        return TrainState(agent=agent.init(agent_key, example_obs), replay=replay.init(example_obs), actor=actor,
-                          noise_key=noise_key)
+        agent_state = agent.init(agent_key, example_obs)
+        return TrainState(agent=agent_state, replay=replay.init(example_obs), actor=actor, noise_key=noise_key,
+                          sample_key=sample_key, acting_params=agent_state.params)
 
     def act_one(params, actor: ActorState, replay_state, obs, reward, terminated, truncated):
         replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
@@ -95,32 +112,37 @@ def make_core(
         key, block_key = jax.random.split(noise_key)
         return draw_noise(block_key), key
 
-    def train_one(agent_state, replay_state):
-        key, sample_key = jax.random.split(agent_state.key)
-        weights = jnp.ones((batch_size,), jnp.float32)
+    def sample_one(replay_state, sample_key):
+        """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
+        keys = jax.random.split(sample_key, gradient_steps + 1)
+        batches = jax.vmap(lambda k: replay.sample(replay_state, k, batch_size))(keys[1:])
+        return batches, keys[0]
 
-        def gradient_step(state, step_key):
-            batch = replay.sample(replay_state, step_key, batch_size)
-            state, _, metrics = agent.update(state, batch, weights)
+    def train_one(params, agent_state, batches):
+        def gradient_step(state, batch):
+            state, _, metrics = agent.update(state, batch, batch.mask)
             return state, metrics
 
-        agent_state, metrics = jax.lax.scan(
-            gradient_step, agent_state._replace(key=key), jax.random.split(sample_key, gradient_steps)
-        )
+        agent_state, metrics = jax.lax.scan(gradient_step, agent_state._replace(params=params), batches)
         return agent_state, jax.tree.map(jnp.mean, metrics)
 
     init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None)))
     act_jit = jax.jit(jax.vmap(act_one), donate_argnums=(1, 2))
     refill_jit = jax.jit(jax.vmap(refill_one))
-    train_jit = jax.jit(jax.vmap(train_one), donate_argnums=0)
+    sample_jit = jax.jit(jax.vmap(sample_one), donate_argnums=1)
+    train_jit = jax.jit(jax.vmap(train_one), donate_argnums=1)
     greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
 
     def init(keys, example_obs) -> TrainState:
-        return init_jit(keys, jnp.asarray(example_obs))
+        state = init_jit(keys, jnp.asarray(example_obs))
+        return state._replace(
+            agent=jax.device_put(state.agent, learner_device),
+            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
+        )
 
     def act_step(state: TrainState, obs, reward, terminated, truncated):
         actor, replay_state, actions = act_jit(
-            state.agent.params, state.actor, state.replay, obs, reward, terminated, truncated
+            state.acting_params, state.actor, state.replay, obs, reward, terminated, truncated
         )
         return state._replace(actor=actor, replay=replay_state), actions
 
@@ -129,8 +151,12 @@ def make_core(
         return state._replace(actor=state.actor._replace(noise=noise), noise_key=noise_key)
 
     def train_step(state: TrainState):
-        agent_state, metrics = train_jit(state.agent, state.replay)
-        return state._replace(agent=agent_state), metrics
+        batches, sample_key = sample_jit(state.replay, state.sample_key)
+        params = state.agent.params  # acting goes on with these while the update runs
+        agent_state, metrics = train_jit(params, state.agent._replace(params=None),
+                                         jax.device_put(batches, learner_device))
+        acting_params = jax.device_put(params, actor_device)
+        return state._replace(agent=agent_state, sample_key=sample_key, acting_params=acting_params), metrics
 
     return Core(
         init=init,

@@ -11,7 +11,11 @@ n-step handling: windows are built when sampling, from 1-step rows, so ``n`` can
 refilling and the same path serves uniform and (later) prioritised sampling. A window from row
 ``i`` runs at most ``n`` steps, stops after a terminated (discount 0) or truncated (bootstrap from
 the next row) row, and never reaches past the newest written row, so it cannot cross the cursor.
-Uniform sampling is exact over valid rows: rows are written, not RESET, and have a successor.
+Uniform sampling: each draw takes the first non-RESET row among 8 candidates drawn uniformly over
+the written rows that have a successor, which is exactly uniform over valid rows, in O(B) work
+whatever the capacity (a prefix sum over the valid mask cost ~0.1 ms per 10k rows here). If all 8
+candidates are RESET rows (probability p**8 for a share p of reset rows, ~1e-18 on CartPole), the
+draw gets ``mask = 0`` and adds nothing to the loss.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from jaxdqn.types import Batch, ReplayState
 TERMINATED = 1
 TRUNCATED = 2
 RESET = 4
+CANDIDATES = 8  # draws per sample; all 8 land on RESET rows with probability p**8
 
 
 class Replay(NamedTuple):
@@ -80,12 +85,9 @@ def make_replay(*, capacity: int, num_envs: int, n_step: int = 1, gamma: float =
         newest = (state.count - 1) % capacity
         return (newest - jnp.arange(capacity)) % capacity
 
-    def valid_given(state: ReplayState, available):
-        written = jnp.arange(capacity) < jnp.minimum(state.count, capacity)
-        return (written & (available >= 1))[:, None] & ((state.flags & RESET) == 0)
-
     def valid_mask(state: ReplayState):
-        return valid_given(state, successors(state))
+        written = jnp.arange(capacity) < jnp.minimum(state.count, capacity)
+        return (written & (successors(state) >= 1))[:, None] & ((state.flags & RESET) == 0)
 
     def window(state: ReplayState, slot, env, available):
         """n-step window of one row -> (G, Gamma, bootstrap slot)."""
@@ -101,22 +103,26 @@ def make_replay(*, capacity: int, num_envs: int, n_step: int = 1, gamma: float =
         return ret, bootstrap_discount, (slot + jnp.sum(alive)) % capacity
 
     def sample(state: ReplayState, key, batch_size: int) -> Batch:
-        available = successors(state)
-        valid = valid_given(state, available).reshape(-1)
-        # associative_scan: ~4x faster than jnp.cumsum on CPU here (33 vs 138 us at 10k rows)
-        cumulative = jax.lax.associative_scan(jnp.add, valid.astype(jnp.int32))
-        num_valid = jnp.maximum(cumulative[-1], 1)
-        draws = jax.random.randint(key, (batch_size,), 0, num_valid)
-        index = jnp.searchsorted(cumulative, draws, side="right").astype(jnp.int32)
-        slot, env = index // num_envs, index % num_envs
-        ret, discount, boot = jax.vmap(window, in_axes=(None, 0, 0, 0))(state, slot, env, available[slot])
+        size = jnp.minimum(state.count, capacity)
+        oldest = jnp.where(state.count > capacity, state.count % capacity, 0)
+        # Candidates are uniform over the (size - 1) * E rows that have a successor; the first
+        # one that is not a RESET row is the draw.
+        candidates = jax.random.randint(key, (batch_size, CANDIDATES), 0, jnp.maximum(size - 1, 1) * num_envs)
+        slots, envs = (oldest + candidates // num_envs) % capacity, candidates % num_envs
+        ok = (state.flags[slots, envs] & RESET) == 0
+        first = jnp.argmax(ok, axis=1)
+        pick = jnp.arange(batch_size)
+        slot, env = slots[pick, first], envs[pick, first]
+        available = size - 1 - candidates[pick, first] // num_envs  # successors written after it
+        ret, discount, boot = jax.vmap(window, in_axes=(None, 0, 0, 0))(state, slot, env, available)
         return Batch(
             obs_tm1=state.obs[slot, env],
             a_tm1=state.action[slot, env],
             r_t=ret.astype(jnp.float32),
             discount_t=discount.astype(jnp.float32),
             obs_t=state.obs[boot, env],
-            index=index,
+            index=(slot * num_envs + env).astype(jnp.int32),
+            mask=ok[pick, first].astype(jnp.float32),
         )
 
     return Replay(init=init, add=add, sample=sample, valid_mask=valid_mask)

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from jaxdqn import core as core_lib
@@ -33,15 +34,23 @@ class TrainResult(NamedTuple):
     config: TrainConfig
 
 
+def actor_and_learner_devices() -> tuple[jax.Device, jax.Device]:
+    """The first two devices when there are two or more (the learner then gets its own core),
+    else the default device twice."""
+    devices = jax.devices()
+    return (devices[0], devices[1]) if len(devices) >= 2 else (devices[0], devices[0])
+
+
 def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
     """Wire the pure pieces that ``cfg`` describes (the exploration schedule runs per vector step)."""
+    actor_device, learner_device = actor_and_learner_devices()
     agent = make_agent(cfg.agent, make_network(cfg.network, num_actions), make_optimizer(cfg.optim))
     replay = make_replay(capacity=cfg.replay.capacity, num_envs=cfg.num_envs,
                          n_step=cfg.replay.n_step, gamma=cfg.replay.gamma)
     return core_lib.make_core(
         agent=agent, replay=replay, num_envs=cfg.num_envs, batch_size=cfg.replay.batch_size,
         epsilon_fn=epsilon_schedule(cfg.explore, cfg.total_steps // cfg.num_envs),
-        gradient_steps=cfg.loop.gradient_steps,
+        gradient_steps=cfg.loop.gradient_steps, actor_device=actor_device, learner_device=learner_device,
     )
 
 

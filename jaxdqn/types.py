@@ -22,7 +22,7 @@ class AgentState(NamedTuple):
     target_params: jax.Array  # [P] float32, target network
     opt_state: Any  # optax state over the flat [P] parameters
     step: jax.Array  # [] int32, gradient updates done
-    key: jax.Array  # [] typed PRNG key of the learner (replay sampling)
+    key: jax.Array  # [] typed PRNG key of the learner (for agents whose update draws noise)
 
 
 class Batch(NamedTuple):
@@ -37,6 +37,7 @@ class Batch(NamedTuple):
     discount_t: jax.Array  # [B] float32 gamma**k, or 0 after a termination
     obs_t: jax.Array  # [B, *obs_shape] observation bootstrapped from
     index: jax.Array  # [B] int32 flat replay row (slot * num_envs + env)
+    mask: jax.Array  # [B] float32, 0 for a draw that found no valid row (multiplies the weights)
 
 
 class ReplayState(NamedTuple):
@@ -68,9 +69,12 @@ class TrainState(NamedTuple):
 
     ``noise_key`` draws the actor's noise blocks; it stays out of ``ActorState`` so the per-step
     call carries no typed key (each one returned costs a host-side wrapper, ~20 us measured).
+    ``acting_params`` lags ``agent.params`` by one update so that acting never waits for it.
     """
 
     agent: AgentState
     replay: ReplayState
     actor: ActorState
     noise_key: jax.Array  # [] typed PRNG key
+    sample_key: jax.Array  # [] typed PRNG key of replay sampling
+    acting_params: jax.Array  # [P] parameters acting uses: agent.params from before the latest update

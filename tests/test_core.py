@@ -15,14 +15,14 @@ from jaxdqn.replay import RESET, make_replay
 NUM_ENVS, OBS_DIM, BATCH = 2, 3, 8
 
 
-def build(gradient_steps=1, noise_block=16, double=True, n_step=2):
+def build(gradient_steps=1, noise_block=16, double=True, n_step=2, **devices):
     agent = make_agent(AgentConfig(double=double, target_update_period=4),
                        make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), 3),
                        make_optimizer(OptimizerConfig(learning_rate=1e-2)))
     replay = make_replay(capacity=32, num_envs=NUM_ENVS, n_step=n_step, gamma=0.9)
     schedule = epsilon_schedule(ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=0.5), 60)
     return core_lib.make_core(agent=agent, replay=replay, num_envs=NUM_ENVS, batch_size=BATCH,
-                              epsilon_fn=schedule, gradient_steps=gradient_steps, noise_block=noise_block)
+                              epsilon_fn=schedule, gradient_steps=gradient_steps, noise_block=noise_block, **devices)
 
 
 def host_stream(seeds, steps):
@@ -95,7 +95,7 @@ def test_entry_points_compile_once(caplog):
         caplog.clear()
         run(core, keys, steps=40)
     compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
-    recompiled = [m for m in compiles if any(n in m for n in ("act_one", "train_one", "refill_one", "init_one"))]
+    recompiled = [m for m in compiles if any(n in m for n in ("act_one", "train_one", "sample_one", "refill_one", "init_one"))]
     assert recompiled == [], recompiled
 
 
@@ -124,3 +124,30 @@ def test_refill_noise_draws_new_block():
     after = np.asarray(state.actor.noise)
     assert after.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(before, after)
     assert 0.0 <= after.min() and after.max() < 1.0
+
+
+def test_actor_and_learner_on_two_devices_equal_one_device():
+    assert len(jax.devices()) >= 2, "conftest sets jax_num_cpu_devices=2"
+    keys = core_lib.seed_keys(4, 2)
+    one, actions_one, metrics_one = run(build(), keys)
+    two_core = build(actor_device=jax.devices()[0], learner_device=jax.devices()[1])
+    two, actions_two, metrics_two = run(two_core, keys)
+    assert two.agent.params.devices() == {jax.devices()[1]} and two.replay.obs.devices() == {jax.devices()[0]}
+    np.testing.assert_array_equal(actions_one, actions_two)
+    np.testing.assert_allclose(one.agent.params, two.agent.params, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(metrics_one[-1]["loss"], metrics_two[-1]["loss"], rtol=1e-6)
+
+
+def test_acting_uses_the_parameters_from_before_the_latest_update():
+    core = build()
+    state = core.init(core_lib.seed_keys(0, 1), np.zeros(OBS_DIM, np.float32))
+    zeros = np.zeros((1, NUM_ENVS), np.float32), np.zeros((1, NUM_ENVS), bool), np.zeros((1, NUM_ENVS), bool)
+    for t in range(12):
+        state, _ = core.act_step(state, np.full((1, NUM_ENVS, OBS_DIM), t, np.float32), *zeros)
+    before = np.asarray(state.agent.params)
+    state, _ = core.train_step(state)
+    np.testing.assert_array_equal(state.acting_params, before)
+    after_first = np.asarray(state.agent.params)
+    assert not np.array_equal(after_first, before)
+    state, _ = core.train_step(state)
+    np.testing.assert_array_equal(state.acting_params, after_first)

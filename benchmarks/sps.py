@@ -1,0 +1,115 @@
+"""Training speed on CartPole-v1 with the ``cartpole`` preset's hyperparameters, against peers.
+
+jaxdqn runs S seeds in one process (``--seeds``, default 1 4 16 64); Stable-Baselines3's DQN (and
+SBX's, when installed) run one seed with the same hyperparameters. Every run is the full training
+loop for ``--steps`` env steps per seed, learning included, timed end to end (jit compilation
+included), each in a fresh subprocess so its peak memory (max RSS) is its own.
+
+    pip install torch==2.13.0 -e ".[bench]"   # CPU torch for the SB3 peer
+    python benchmarks/sps.py [--steps 100000] [--seeds 1 4 16 64] [--peers sb3 sbx]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+PEER_KWARGS = dict(  # CleanRL's dqn_jax.py CartPole settings in SB3's names
+    learning_rate=2.5e-4, buffer_size=10_000, learning_starts=10_000, batch_size=128, gamma=0.99,
+    train_freq=10, gradient_steps=1, target_update_interval=500, exploration_fraction=0.5,
+    exploration_initial_eps=1.0, exploration_final_eps=0.05, policy_kwargs=dict(net_arch=[120, 84]),
+)
+
+
+def run_jaxdqn(num_seeds: int, steps: int) -> dict:
+    from jaxdqn.cli import use_two_cpu_devices
+
+    use_two_cpu_devices()  # as `jaxdqn train` does: the learner gets its own CPU device
+    from jaxdqn.presets import get_preset
+    from jaxdqn.training import train
+
+    preset = get_preset("cartpole")
+    loop = dataclasses.replace(preset.loop, eval_every=0, eval_episodes=1, log_every=steps)
+    cfg = dataclasses.replace(preset, num_seeds=num_seeds, total_steps=steps, loop=loop)
+    start = time.perf_counter()
+    train(cfg, progress=False)
+    wall = time.perf_counter() - start
+    return {"wall_s": wall, "sps": num_seeds * steps / wall}
+
+
+def run_peer(name: str, steps: int) -> dict:
+    import gymnasium as gym
+
+    if name == "sb3":
+        from stable_baselines3 import DQN
+    else:
+        from sbx import DQN
+    env = gym.make("CartPole-v1")
+    kwargs = dict(PEER_KWARGS)
+    if name == "sb3":
+        kwargs["max_grad_norm"] = 1e9  # CleanRL does not clip; SB3 clips at 10 by default
+    model = DQN("MlpPolicy", env, seed=1, verbose=0, **kwargs)
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    wall = time.perf_counter() - start
+    return {"wall_s": wall, "sps": steps / wall}
+
+
+def one(kind: str, num_seeds: int, steps: int) -> None:
+    result = run_jaxdqn(num_seeds, steps) if kind == "jaxdqn" else run_peer(kind, steps)
+    result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(result))
+
+
+def measure(kind: str, num_seeds: int, steps: int) -> dict | None:
+    cmd = [sys.executable, __file__, "--one", kind, "--seeds", str(num_seeds), "--steps", str(steps)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        print(f"{kind} failed:\n{done.stderr[-2000:]}", file=sys.stderr)
+        return None
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 4, 16, 64])
+    parser.add_argument("--peers", nargs="*", default=["sb3", "sbx"])
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        return one(args.one, args.seeds[0], args.steps)
+
+    print(f"# CartPole-v1, cartpole preset, {args.steps} env steps per seed; {platform.machine()}, "
+          f"{platform.processor() or platform.platform()}, Python {platform.python_version()}, "
+          f"{time.strftime('%Y-%m-%d')}")
+    peers = {}
+    for peer in args.peers:
+        result = measure(peer, 1, args.steps)
+        if result:
+            peers[peer] = result
+    base = peers.get("sb3", {}).get("sps")
+    print("| run | seeds | wall (s) | SPS (all seeds) | SPS per seed | x SB3 | peak RSS (MiB) |")
+    print("|---|---|---|---|---|---|---|")
+
+    def row(name, seeds, r):
+        ratio = f"{r['sps'] / base:.2f}" if base else "-"
+        print(f"| {name} | {seeds} | {r['wall_s']:.1f} | {r['sps']:,.0f} | {r['sps'] / seeds:,.0f} | {ratio} "
+              f"| {r['peak_rss_mib']:,.0f} |", flush=True)
+
+    for peer, r in peers.items():
+        row({"sb3": "Stable-Baselines3 DQN", "sbx": "SBX DQN"}[peer], 1, r)
+    for num_seeds in args.seeds:
+        result = measure("jaxdqn", num_seeds, args.steps)
+        if result:
+            row("jaxdqn", num_seeds, result)
+
+
+if __name__ == "__main__":
+    main()
