@@ -32,7 +32,8 @@ class Agent(NamedTuple):
     - ``act(state, obs [N, *obs_shape], epsilon []) -> (state, actions [N])``
     - ``update(state, batch, weights [B]) -> (state, td_error [B], metrics)``
     - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
-    - ``params_tree(params [P], example_obs) -> flax params pytree``
+    - ``params_tree(params [P], obs [N, *obs_shape]) -> flax params pytree``
+    - ``network``: the flax module, ``network.apply(params_tree, obs) -> [N, A]``
     """
 
     init: Callable
@@ -40,6 +41,7 @@ class Agent(NamedTuple):
     update: Callable
     q_values: Callable
     params_tree: Callable
+    network: nn.Module
 
 
 def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
@@ -137,4 +139,4 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
         new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
         return new_state, td, metrics
 
-    return Agent(init=init, act=act, update=update, q_values=q_values, params_tree=params_tree)
+    return Agent(init=init, act=act, update=update, q_values=q_values, params_tree=params_tree, network=network)

@@ -99,12 +99,12 @@ def make_core(
         )
         agent_state = agent.init(agent_key, example_obs)
         return TrainState(agent=agent_state, replay=replay.init(example_obs), actor=actor, noise_key=noise_key,
-                          sample_key=sample_key, acting_params=agent_state.params)
+                          sample_key=sample_key, acting_params=agent.params_tree(agent_state.params, actor.obs))
 
     def act_one(params, actor: ActorState, replay_state, obs, reward, terminated, truncated):
         replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
         u = actor.noise[actor.step % noise_block]
-        actions = policy.epsilon_greedy(agent.q_values(params, obs), epsilon_fn(actor.step), u[:, 0], u[:, 1])
+        actions = policy.epsilon_greedy(agent.network.apply(params, obs), epsilon_fn(actor.step), u[:, 0], u[:, 1])
         actor = actor._replace(obs=obs, action=actions, reset=terminated | truncated, step=actor.step + 1)
         return actor, replay_state, actions
 
@@ -131,6 +131,7 @@ def make_core(
     refill_jit = jax.jit(jax.vmap(refill_one))
     sample_jit = jax.jit(jax.vmap(sample_one), donate_argnums=1)
     train_jit = jax.jit(jax.vmap(train_one), donate_argnums=1)
+    params_tree_jit = jax.jit(jax.vmap(agent.params_tree))
     greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
 
     def init(keys, example_obs) -> TrainState:
@@ -153,9 +154,9 @@ def make_core(
     def train_step(state: TrainState):
         batches, sample_key = sample_jit(state.replay, state.sample_key)
         params = state.agent.params  # acting goes on with these while the update runs
+        acting_params = jax.device_put(params_tree_jit(params, state.actor.obs), actor_device)
         agent_state, metrics = train_jit(params, state.agent._replace(params=None),
                                          jax.device_put(batches, learner_device))
-        acting_params = jax.device_put(params, actor_device)
         return state._replace(agent=agent_state, sample_key=sample_key, acting_params=acting_params), metrics
 
     return Core(

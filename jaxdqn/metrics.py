@@ -36,6 +36,15 @@ def iqm(values) -> float:
     return float(np.sum(weight * x) / np.sum(weight))
 
 
+def bootstrap_ci(values, statistic=np.mean, level: float = 0.95, resamples: int = 2000, seed: int = 0):
+    """Percentile bootstrap confidence interval ``(lo, hi)`` of ``statistic`` over ``values [N]``."""
+    x = np.asarray(values, np.float64)
+    idx = np.random.default_rng(seed).integers(0, x.size, (resamples, x.size))
+    stats = np.array([statistic(x[i]) for i in idx])
+    tail = (1.0 - level) / 2 * 100
+    return float(np.percentile(stats, tail)), float(np.percentile(stats, 100 - tail))
+
+
 def summarize(values) -> dict:
     """Mean, std (ddof 0) and IQM of per-seed values."""
     x = np.asarray(values, np.float64)

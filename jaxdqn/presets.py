@@ -42,7 +42,7 @@ PRESETS: dict[str, TrainConfig] = {
     "lunarlander": TrainConfig(
         env_id="LunarLander-v3",
         total_steps=500_000,
-        network=NetworkConfig(hidden_sizes=(256, 256), dueling=True),
+        network=NetworkConfig(hidden_sizes=(128, 128), dueling=True),
         optim=OptimizerConfig(learning_rate=5e-4, max_grad_norm=10.0),
         agent=AgentConfig(double=True, loss="huber", target_update_period=1, tau=0.005),
         replay=ReplayConfig(capacity=100_000, batch_size=128, n_step=3, gamma=0.99),

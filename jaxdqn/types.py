@@ -77,4 +77,5 @@ class TrainState(NamedTuple):
     actor: ActorState
     noise_key: jax.Array  # [] typed PRNG key
     sample_key: jax.Array  # [] typed PRNG key of replay sampling
-    acting_params: jax.Array  # [P] parameters acting uses: agent.params from before the latest update
+    acting_params: Any  # flax pytree of agent.params from before the latest update (acting reads it
+    # as a tree: slicing the flat vector inside the per-step call cost ~20 us, once per update it is free)

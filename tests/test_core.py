@@ -15,10 +15,14 @@ from jaxdqn.replay import RESET, make_replay
 NUM_ENVS, OBS_DIM, BATCH = 2, 3, 8
 
 
+def make_test_agent(double=True):
+    return make_agent(AgentConfig(double=double, target_update_period=4),
+                      make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), 3),
+                      make_optimizer(OptimizerConfig(learning_rate=1e-2)))
+
+
 def build(gradient_steps=1, noise_block=16, double=True, n_step=2, **devices):
-    agent = make_agent(AgentConfig(double=double, target_update_period=4),
-                       make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), 3),
-                       make_optimizer(OptimizerConfig(learning_rate=1e-2)))
+    agent = make_test_agent(double)
     replay = make_replay(capacity=32, num_envs=NUM_ENVS, n_step=n_step, gamma=0.9)
     schedule = epsilon_schedule(ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=0.5), 60)
     return core_lib.make_core(agent=agent, replay=replay, num_envs=NUM_ENVS, batch_size=BATCH,
@@ -144,10 +148,12 @@ def test_acting_uses_the_parameters_from_before_the_latest_update():
     zeros = np.zeros((1, NUM_ENVS), np.float32), np.zeros((1, NUM_ENVS), bool), np.zeros((1, NUM_ENVS), bool)
     for t in range(12):
         state, _ = core.act_step(state, np.full((1, NUM_ENVS, OBS_DIM), t, np.float32), *zeros)
+    flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])  # noqa: E731
+    as_tree = jax.vmap(make_test_agent().params_tree)
     before = np.asarray(state.agent.params)
     state, _ = core.train_step(state)
-    np.testing.assert_array_equal(state.acting_params, before)
+    np.testing.assert_array_equal(flat(state.acting_params), flat(as_tree(before, state.actor.obs)))
     after_first = np.asarray(state.agent.params)
     assert not np.array_equal(after_first, before)
     state, _ = core.train_step(state)
-    np.testing.assert_array_equal(state.acting_params, after_first)
+    np.testing.assert_array_equal(flat(state.acting_params), flat(as_tree(after_first, state.actor.obs)))

@@ -1,0 +1,97 @@
+"""Final returns of the classic presets over 8 seeds, beside CleanRL's published figures.
+
+Runs ``jaxdqn train --preset NAME --num-seeds 8`` for cartpole, acrobot, mountaincar (CleanRL's
+``dqn_jax.py`` settings, 500k steps) and lunarlander (jaxdqn's settings), each in its own process,
+into ``runs/returns/NAME``; then prints a table (final eval return mean +- std and IQM over seeds,
+wall time) and saves one learning-curve PNG per env (mean over seeds, 95% bootstrap band).
+
+    pip install -e ".[bench]"
+    python benchmarks/returns.py [--presets cartpole acrobot mountaincar lunarlander] [--plot-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from jaxdqn.metrics import bootstrap_ci
+
+CLEANRL = {"CartPole-v1": (498.38, 2.29), "Acrobot-v1": (-88.89, 1.56), "MountainCar-v0": (-188.90, 11.78)}
+ROOT = Path("runs/returns")
+PLOTS = Path(__file__).parent / "plots"
+
+
+def curves(run: Path, key: str, bin_steps: int):
+    """``steps [T]`` and ``values [S, T]``: per-seed mean of ``key`` in bins of ``bin_steps``."""
+    per_seed = defaultdict(lambda: defaultdict(list))
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        if key in row:
+            per_seed[row["seed"]][int(np.ceil(row["step"] / bin_steps)) * bin_steps].append(row[key])
+    steps = sorted(set().union(*[d.keys() for d in per_seed.values()]))
+    values = np.array([[np.mean(per_seed[s].get(t, [np.nan])) for t in steps] for s in sorted(per_seed)])
+    return np.array(steps), values
+
+
+def plot(name: str, run: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = json.loads((run / "summary.json").read_text())
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, bin_steps, label in (("episodic_return", 10_000, "training episodes"), ("eval_return", 1, "greedy evaluation")):
+        steps, values = curves(run, key, bin_steps)
+        mean = np.nanmean(values, axis=0)
+        band = np.array([bootstrap_ci(v[~np.isnan(v)]) for v in values.T])
+        ax.plot(steps, mean, label=label)
+        ax.fill_between(steps, band[:, 0], band[:, 1], alpha=0.25)
+    if summary["env_id"] in CLEANRL:
+        ax.axhline(CLEANRL[summary["env_id"]][0], color="gray", ls="--", lw=1, label="CleanRL dqn_jax (published)")
+    ax.set(xlabel="env steps per seed", ylabel="episodic return",
+           title=f"{summary['env_id']}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI")
+    ax.legend(loc="lower right")
+    PLOTS.mkdir(exist_ok=True)
+    out = PLOTS / f"{name}.png"
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--presets", nargs="+", default=["cartpole", "acrobot", "mountaincar", "lunarlander"])
+    parser.add_argument("--num-seeds", type=int, default=8)
+    parser.add_argument("--plot-only", action="store_true", help="re-plot existing runs")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    for name in args.presets:
+        if not args.plot_only:
+            cmd = ["jaxdqn", "train", "--preset", name, "--num-seeds", str(args.num_seeds), "--out", str(ROOT / name)]
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+    print(f"\nruntime of this script: {time.perf_counter() - start:.0f} s\n")
+    print("| preset | env | seeds x steps | final eval return (mean +- std) | IQM | CleanRL published | wall (s) | SPS |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in args.presets:
+        run = ROOT / name
+        s = json.loads((run / "summary.json").read_text())
+        stats = s["final_eval_return_stats"]
+        ref = CLEANRL.get(s["env_id"])
+        ref_text = f"{ref[0]:.2f} +- {ref[1]:.2f}" if ref else "-"
+        print(f"| {name} | {s['env_id']} | {s['num_seeds']} x {s['total_steps']:,} | {stats['mean']:.2f} +- "
+              f"{stats['std']:.2f} | {stats['iqm']:.2f} | {ref_text} | {s['wall_s']:.0f} | {s['sps']:,.0f} |")
+        print(f"  plot: {plot(name, run)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
