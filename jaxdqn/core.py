@@ -137,8 +137,8 @@ def make_core(
     def init(keys, example_obs) -> TrainState:
         state = init_jit(keys, jnp.asarray(example_obs))
         return state._replace(
-            agent=jax.device_put(state.agent, learner_device),
-            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
+            agent=to_device(state.agent, learner_device),
+            **to_device({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
         )
 
     def act_step(state: TrainState, obs, reward, terminated, truncated):
@@ -151,12 +151,15 @@ def make_core(
         noise, noise_key = refill_jit(state.noise_key)
         return state._replace(actor=state.actor._replace(noise=noise), noise_key=noise_key)
 
+    def to_device(tree, device):
+        # device_put costs ~18 us per leaf even onto the device a leaf is already on
+        return tree if actor_device == learner_device else jax.device_put(tree, device)
+
     def train_step(state: TrainState):
         batches, sample_key = sample_jit(state.replay, state.sample_key)
         params = state.agent.params  # acting goes on with these while the update runs
-        acting_params = jax.device_put(params_tree_jit(params, state.actor.obs), actor_device)
-        agent_state, metrics = train_jit(params, state.agent._replace(params=None),
-                                         jax.device_put(batches, learner_device))
+        acting_params = params_tree_jit(to_device(params, actor_device), state.actor.obs)
+        agent_state, metrics = train_jit(params, state.agent._replace(params=None), to_device(batches, learner_device))
         return state._replace(agent=agent_state, sample_key=sample_key, acting_params=acting_params), metrics
 
     return Core(
