@@ -137,8 +137,8 @@ def make_core(
     def init(keys, example_obs) -> TrainState:
         state = init_jit(keys, jnp.asarray(example_obs))
         return state._replace(
-            agent=to_device(state.agent, learner_device),
-            **to_device({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
+            agent=jax.device_put(state.agent, learner_device),
+            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
         )
 
     def act_step(state: TrainState, obs, reward, terminated, truncated):
