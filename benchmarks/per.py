@@ -18,7 +18,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from returns import curves, new_axes, plot_mean_and_band, save_plot, train_preset
+from returns import PLOTS, train_preset
+
+from jaxdqn.plots import load_curves, new_figure, plot_curve, save_figure
 
 PAIRS = {
     "cartpole": (("cartpole-fast", "cartpole-per"), ["--total-steps", "100000", "--loop.eval-every", "5000"]),
@@ -33,16 +35,18 @@ def area_under_curve(steps: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def plot(env: str, names: tuple[str, ...]) -> Path:
-    fig, ax = new_axes()
+    fig = new_figure((6, 4))
+    ax = fig.subplots()
     for name in names:
-        plot_mean_and_band(ax, *curves(ROOT / name, "eval_return", 1), name)
+        plot_curve(ax, *load_curves(ROOT / name, "eval_return"), name)
     summary = json.loads((ROOT / names[0] / "summary.json").read_text())
     ax.set(
         xlabel="env steps per seed",
         ylabel="greedy eval return",
         title=f"{summary['env_id']}: uniform vs prioritised, {summary['num_seeds']} seeds (95% CI)",
     )
-    return save_plot(fig, ax, f"per_{env}")
+    ax.legend(loc="lower right")
+    return save_figure(fig, PLOTS / f"per_{env}.png", dpi=110)
 
 
 def main() -> None:
@@ -75,7 +79,7 @@ def main() -> None:
         for name in names:
             s = json.loads((ROOT / name / "summary.json").read_text())
             stats = s["final_eval_return_stats"]
-            auc = area_under_curve(*curves(ROOT / name, "eval_return", 1))
+            auc = area_under_curve(*load_curves(ROOT / name, "eval_return"))
             print(
                 f"| {name} | {s['env_id']} | {s['num_seeds']} x {s['total_steps']:,} | {stats['mean']:.2f} +- "
                 f"{stats['std']:.2f} | {stats['iqm']:.2f} | {auc.mean():.2f} +- {auc.std():.2f} | "

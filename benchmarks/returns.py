@@ -16,56 +16,13 @@ import json
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
-
-from jaxdqn.metrics import bootstrap_ci
+from jaxdqn.plots import load_curves, new_figure, plot_curve, save_figure
 
 CLEANRL = {"CartPole-v1": (498.38, 2.29), "Acrobot-v1": (-88.89, 1.56), "MountainCar-v0": (-188.90, 11.78)}
 ROOT = Path("runs/returns")
 PLOTS = Path(__file__).parent / "plots"
-
-
-def curves(run: Path, key: str, bin_steps: int):
-    """``steps [T]`` and ``values [S, T]``: per-seed mean of ``key`` in bins of ``bin_steps``."""
-    per_seed = defaultdict(lambda: defaultdict(list))
-    for line in (run / "metrics.jsonl").read_text().splitlines():
-        row = json.loads(line)
-        if key in row:
-            per_seed[row["seed"]][int(np.ceil(row["step"] / bin_steps)) * bin_steps].append(row[key])
-    steps = sorted(set().union(*[d.keys() for d in per_seed.values()]))
-    values = np.array([[np.mean(per_seed[s].get(t, [np.nan])) for t in steps] for s in sorted(per_seed)])
-    return np.array(steps), values
-
-
-def new_axes():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt.subplots(figsize=(6, 4))
-
-
-def plot_mean_and_band(ax, steps: np.ndarray, values: np.ndarray, label: str) -> None:
-    """Mean over seeds of ``values [S, T]`` with its 95% bootstrap band (NaNs skipped)."""
-    band = np.array([bootstrap_ci(v[~np.isnan(v)]) for v in values.T])
-    ax.plot(steps, np.nanmean(values, axis=0), label=label)
-    ax.fill_between(steps, band[:, 0], band[:, 1], alpha=0.25)
-
-
-def save_plot(fig, ax, name: str) -> Path:
-    import matplotlib.pyplot as plt
-
-    ax.legend(loc="lower right")
-    PLOTS.mkdir(exist_ok=True)
-    out = PLOTS / f"{name}.png"
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
 
 
 def train_preset(name: str, num_seeds: int, out: Path, *flags: str) -> None:
@@ -77,12 +34,13 @@ def train_preset(name: str, num_seeds: int, out: Path, *flags: str) -> None:
 
 def plot(name: str, run: Path) -> Path:
     summary = json.loads((run / "summary.json").read_text())
-    fig, ax = new_axes()
+    fig = new_figure((6, 4))
+    ax = fig.subplots()
     for key, bin_steps, label in (
         ("episodic_return", 10_000, "training episodes"),
-        ("eval_return", 1, "greedy evaluation"),
+        ("eval_return", None, "greedy evaluation"),
     ):
-        plot_mean_and_band(ax, *curves(run, key, bin_steps), label)
+        plot_curve(ax, *load_curves(run, key, bin_steps), label)
     if summary["env_id"] in CLEANRL:
         ax.axhline(CLEANRL[summary["env_id"]][0], color="gray", ls="--", lw=1, label="CleanRL dqn_jax (published)")
     ax.set(
@@ -90,7 +48,8 @@ def plot(name: str, run: Path) -> Path:
         ylabel="episodic return",
         title=f"{summary['env_id']}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI",
     )
-    return save_plot(fig, ax, name)
+    ax.legend(loc="lower right")
+    return save_figure(fig, PLOTS / f"{name}.png", dpi=110)
 
 
 def main() -> None:

@@ -216,7 +216,17 @@ class TrainConfig:
     seed: int = 1
     """Run seed: seed s of the run uses key fold_in(key(seed), s) and env seeds derived from it."""
     out: str | None = None
-    """Output folder for config.json, metrics.jsonl and summary.json (None: write nothing)."""
+    """Output folder for config.json, metrics.jsonl, summary.json and checkpoints/ (None: write
+    nothing)."""
+    schedule_steps: int | None = None
+    """Env steps per seed over which the schedules (epsilon, beta) run (None: ``total_steps``).
+    A resumed run given a new ``total_steps`` keeps the horizon it started with."""
+    checkpoint_every: int = 50_000
+    """Env steps between checkpoints in ``out/checkpoints`` (0: only at the end; needs ``out``)."""
+    checkpoint_keep: int = 2
+    """Checkpoints kept (the oldest are deleted)."""
+    tensorboard: bool = False
+    """Also write TensorBoard scalars to ``out/tensorboard`` (needs ``out`` and tensorboardX)."""
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     optim: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
@@ -231,6 +241,13 @@ class TrainConfig:
         require_int("num_envs", self.num_envs, 1)
         require_int("total_steps", self.total_steps, 1)
         require_int("seed", self.seed, 0)
+        if self.schedule_steps is not None:
+            require_int("schedule_steps", self.schedule_steps, 1)
+        require_int("checkpoint_every", self.checkpoint_every, 0)
+        require_int("checkpoint_keep", self.checkpoint_keep, 1)
+        if not isinstance(self.tensorboard, bool):
+            raise TypeError(f"tensorboard={self.tensorboard!r} must be a bool.")
+        require(self.out is not None or not self.tensorboard, "tensorboard", True, "it needs out= (a run folder)")
         rows = self.replay.capacity * self.num_envs
         require(
             self.replay.batch_size <= rows,
@@ -250,3 +267,30 @@ class TrainConfig:
             self.total_steps,
             f"must be >= num_envs={self.num_envs} (one vector step)",
         )
+
+    @property
+    def schedule_horizon(self) -> int:
+        """Env steps per seed the schedules run over."""
+        return self.total_steps if self.schedule_steps is None else self.schedule_steps
+
+
+SECTIONS = {
+    "network": NetworkConfig,
+    "optim": OptimizerConfig,
+    "agent": AgentConfig,
+    "replay": ReplayConfig,
+    "explore": ExplorationConfig,
+    "loop": LoopConfig,
+}
+
+
+def train_config_from_dict(data: dict) -> TrainConfig:
+    """Rebuild a ``TrainConfig`` from ``dataclasses.asdict`` output (e.g. a saved config.json);
+    validation runs as usual, an unknown field raises ``ValueError`` naming it."""
+    try:
+        sections = {name: cls(**data[name]) for name, cls in SECTIONS.items() if name in data}
+        return TrainConfig(**{**data, **sections})
+    except TypeError as error:
+        if "unexpected keyword argument" in str(error):
+            raise ValueError(f"saved config does not match this jaxdqn version: {error}") from error
+        raise

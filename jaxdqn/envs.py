@@ -11,10 +11,12 @@ ignored, and the core marks that row RESET so it is never stored as a transition
 from __future__ import annotations
 
 import difflib
+import pickle
 import typing
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 
 
@@ -98,6 +100,25 @@ class HostEnvs:
 
     def _split(self, obs) -> np.ndarray:
         return np.asarray(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
+
+    def get_state(self) -> bytes | None:
+        """The vector env's state as a pickle (everything but its env factories), or ``None``
+        where it cannot be pickled; ``set_state`` puts it back.
+
+        Envs built on ``gymnasium.utils.EzPickle`` (Box2D, MuJoCo, Atari) pickle their
+        constructor arguments, not their state, so they count as not picklable.
+        """
+        singles = getattr(self.vec, "envs", [self.vec])
+        if any(isinstance(env.unwrapped, EzPickle) for env in singles):
+            return None
+        state = {name: value for name, value in vars(self.vec).items() if name != "env_fns"}
+        try:
+            return pickle.dumps(state)
+        except (pickle.PicklingError, TypeError, AttributeError, ValueError):
+            return None
+
+    def set_state(self, state: bytes) -> None:
+        vars(self.vec).update(pickle.loads(state))
 
     def close(self) -> None:
         self.vec.close()

@@ -1,80 +1,145 @@
-"""Host-side metric output: JSONL rows, summary statistics over seeds, the progress line."""
+"""Host-side metric output: JSONL rows, TensorBoard scalars, statistics over seeds and the
+progress bar.
+
+Statistics follow Agarwal et al. (2021, "Deep RL at the edge of the statistical precipice"):
+the interquartile mean (IQM, ``scipy.stats.trim_mean`` with 25% cut at each end) and percentile
+bootstrap confidence intervals (``scipy.stats.bootstrap``) over seeds.
+"""
 
 from __future__ import annotations
 
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+import scipy.stats
 
 
 class JsonlWriter:
-    """Append one JSON object per line to ``path`` (flushed per batch of rows)."""
+    """Append one JSON object per line to ``path`` (flushed per batch of rows).
 
-    def __init__(self, path: Path):
+    ``truncate_to``: cut the file to that many bytes first (0: a fresh run; a resumed run drops
+    the rows written after its checkpoint, then appends). ``tell()`` is the file's size in bytes.
+    """
+
+    def __init__(self, path: Path, truncate_to: int | None = None):
         self.file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - open across writes, closed by close()
+        if truncate_to is not None:
+            self.file.truncate(truncate_to)
 
     def write(self, rows: list[dict]) -> None:
         for row in rows:
             self.file.write(json.dumps(row) + "\n")
         self.file.flush()
 
+    def tell(self) -> int:
+        return self.file.tell()
+
     def close(self) -> None:
         self.file.close()
 
 
-def iqm(values) -> float:
-    """Interquartile mean: the mean of the middle 50% (Agarwal et al. 2021), fractional ends
-    weighted, so it is defined for any number of values."""
-    x = np.sort(np.asarray(values, np.float64))
-    n = x.size
-    lo, hi = 0.25 * n, 0.75 * n
-    edges = np.arange(n)
-    weight = np.clip(np.minimum(edges + 1, hi) - np.maximum(edges, lo), 0.0, None)
-    return float(np.sum(weight * x) / np.sum(weight))
+class TensorBoardWriter:
+    """TensorBoard scalars of the metric rows: tag ``NAME/seed_S`` for every numeric field but
+    ``step`` and ``seed``, at the row's env step.
+
+    ``purge_step``: on resume, TensorBoard drops the events an earlier, killed process wrote at
+    or after it (they are written again). Needs ``tensorboardX`` (the ``tensorboard`` extra).
+    """
+
+    def __init__(self, logdir: Path, purge_step: int | None = None):
+        self.writer = tensorboard_writer_class()(str(logdir), purge_step=purge_step)
+
+    def write(self, rows: list[dict]) -> None:
+        for row in rows:
+            for name, value in row.items():
+                if name not in ("step", "seed") and isinstance(value, (int, float)):
+                    self.writer.add_scalar(f"{name}/seed_{row['seed']}", value, row["step"])
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def tensorboard_writer_class():
+    """``tensorboardX.SummaryWriter``, or a ``ValueError`` saying how to install it."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError as error:
+        raise ValueError(
+            "tensorboard=True needs the tensorboardX package, which is not installed; "
+            "pip install -e '.[tensorboard]' (or pip install tensorboardX)."
+        ) from error
+    return SummaryWriter
+
+
+def iqm(values, axis: int | None = None):
+    """Interquartile mean: the mean after cutting 25% of the values at each end (as rliable)."""
+    return scipy.stats.trim_mean(np.asarray(values, np.float64), 0.25, axis=axis)
 
 
 def bootstrap_ci(values, statistic=np.mean, level: float = 0.95, resamples: int = 2000, seed: int = 0):
-    """Percentile bootstrap confidence interval ``(lo, hi)`` of ``statistic`` over ``values [N]``."""
+    """Percentile bootstrap confidence interval ``(lo, hi)`` of ``statistic(x, axis=0)`` over
+    ``values [N, ...]`` (vectorised over the trailing axes); NaN where ``N < 2``.
+
+    ``statistic`` must take ``axis`` (``np.mean``, ``iqm``, ...).
+    """
     x = np.asarray(values, np.float64)
-    idx = np.random.default_rng(seed).integers(0, x.size, (resamples, x.size))
-    stats = np.array([statistic(x[i]) for i in idx])
-    tail = (1.0 - level) / 2 * 100
-    return float(np.percentile(stats, tail)), float(np.percentile(stats, 100 - tail))
+    if x.shape[0] < 2:
+        nan = np.full(x.shape[1:], np.nan)
+        return (float(nan), float(nan)) if nan.ndim == 0 else (nan, nan)
+    ci = scipy.stats.bootstrap(
+        (x,),
+        statistic,
+        n_resamples=resamples,
+        confidence_level=level,
+        method="percentile",
+        vectorized=True,
+        axis=0,
+        rng=seed,
+    ).confidence_interval
+    if x.ndim == 1:
+        return float(ci.low), float(ci.high)
+    return ci.low, ci.high
 
 
 def summarize(values) -> dict:
-    """Mean, std (ddof 0) and IQM of per-seed values."""
+    """Mean, std (ddof 0), IQM and the 95% bootstrap CI of the mean of per-seed ``values [S]``
+    (``ci95`` is ``None`` for a single seed)."""
     x = np.asarray(values, np.float64)
-    return {"mean": float(x.mean()), "std": float(x.std()), "iqm": iqm(x)}
+    lo, hi = bootstrap_ci(x)
+    return {
+        "mean": float(x.mean()),
+        "std": float(x.std()),
+        "iqm": float(iqm(x)),
+        "ci95": None if np.isnan(lo) else [lo, hi],
+    }
 
 
-class ProgressLine:
-    """One live status line on stderr: steps, SPS (all seeds), ETA and recent returns."""
+class ProgressBar:
+    """A tqdm bar over env steps per seed, with SPS over all seeds, ETA and recent returns."""
 
-    def __init__(self, total_steps: int, num_seeds: int, stream=sys.stderr):
-        self.total, self.num_seeds = total_steps, num_seeds
-        self.stream, self.start = stream, time.perf_counter()
+    def __init__(self, total_steps: int, num_seeds: int, initial: int = 0, stream=sys.stderr):
+        from tqdm import tqdm
+
+        self.num_seeds, self.last = num_seeds, initial
         self.recent: list[float] = []
-        self.tty = stream.isatty()
+        self.bar = tqdm(total=total_steps, initial=initial, unit="step", file=stream, dynamic_ncols=True)
 
     def update(self, step: int, rows: list[dict]) -> None:
-        self.recent = (self.recent + [r["episodic_return"] for r in rows if "episodic_return" in r])[
-            -10 * self.num_seeds :
-        ]
+        returns = [r["episodic_return"] for r in rows if "episodic_return" in r]
+        self.recent = (self.recent + returns)[-10 * self.num_seeds :]
         evals = [r["eval_return"] for r in rows if "eval_return" in r]
-        elapsed = time.perf_counter() - self.start
-        sps = step * self.num_seeds / max(elapsed, 1e-9)
-        eta = (self.total - step) * self.num_seeds / max(sps, 1e-9)
-        recent = f"{np.mean(self.recent):.1f}" if self.recent else "-"
-        line = f"step {step}/{self.total} | {sps:,.0f} SPS | ETA {eta:,.0f}s | return {recent}"
+        rate = self.bar.format_dict.get("rate") or 0.0
+        postfix = {"SPS": f"{rate * self.num_seeds:,.0f}"}
+        if self.recent:
+            postfix["return"] = f"{np.mean(self.recent):.1f}"
         if evals:
-            line += f" | eval {np.mean(evals):.1f}"
-        self.stream.write(("\r" + line + " " * 4) if self.tty else line + "\n")
-        self.stream.flush()
+            postfix["eval"] = f"{np.mean(evals):.1f}"
+        self.bar.set_postfix(postfix, refresh=False)
+        self.bar.update(step - self.last)
+        self.last = step
 
     def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
+        self.bar.close()

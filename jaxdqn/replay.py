@@ -11,6 +11,9 @@ n-step handling: windows are built when sampling, from 1-step rows, so ``n`` can
 refilling and the same path serves uniform and prioritised sampling. A window from row
 ``i`` runs at most ``n`` steps, stops after a terminated (discount 0) or truncated (bootstrap from
 the next row) row, and never reaches past the newest written row, so it cannot cross the cursor.
+It also stops before a RESET row, bootstrapping from its observation (the true successor): a
+RESET row normally follows an episode end anyway, but a run resumed without env state marks the
+step it lost RESET in the middle of an episode (see ``jaxdqn.training``).
 Uniform sampling: each draw takes the first non-RESET row among 8 candidates drawn uniformly over
 the written rows that have a successor, which is exactly uniform over valid rows, in O(B) work
 whatever the capacity (a prefix sum over the valid mask cost ~0.1 ms per 10k rows here). If all 8
@@ -140,7 +143,7 @@ def make_replay(
 
         ``G = sum_j alive_j * prod_{k<j} d_k * r_j`` and ``Gamma = prod_{alive k} d_k`` with
         ``d_k = gamma * (1 - terminated_k)``, where step ``j`` is alive if it has been written
-        (``j < successors``) and no earlier step of the window ended its episode; the target
+        (``j < successors``), is not a RESET row and no earlier step of the window ended its episode; the target
         bootstraps from the row after the last alive step. The loop over the ``n`` columns is
         unrolled into elementwise work that XLA fuses into one kernel (a scan or cumsum over
         ``n`` costs a kernel each).
@@ -151,7 +154,7 @@ def make_replay(
         ret, discount = jnp.zeros(slot.shape, jnp.float32), jnp.ones(slot.shape, jnp.float32)
         alive, length = jnp.ones(slot.shape, bool), jnp.zeros_like(slot)
         for j in range(n_step):
-            alive = alive & (j < available)
+            alive = alive & (j < available) & ((flags[:, j] & RESET) == 0)
             ret = ret + jnp.where(alive, discount * rewards[:, j], 0.0)
             length = length + alive
             terminated = (flags[:, j] & TERMINATED) != 0

@@ -1,8 +1,16 @@
-"""``jaxdqn.train(config)``: build envs, agent, replay and core from a ``TrainConfig``, run the
-loop, write the output folder and return the summary.
+"""``jaxdqn.train(config)`` and ``jaxdqn.resume(run_dir)``: build envs, agent, replay and core
+from a ``TrainConfig``, run the loop, write the output folder and return the summary.
 
 Output contract (``cfg.out``): ``config.json`` (the resolved config), ``metrics.jsonl`` (one
-object per event, always with ``step`` and ``seed``) and ``summary.json``.
+object per event, always with ``step`` and ``seed``), ``summary.json``, ``checkpoints/STEP/``
+(see ``jaxdqn.checkpoint``) and, with ``tensorboard``, ``tensorboard/``.
+
+Resuming restores the latest checkpoint (train state, loop state, envs) and cuts
+``metrics.jsonl`` back to the bytes it had when that checkpoint was saved before appending, so a
+run killed and resumed writes the same rows and ends with the same parameters as one that was
+never stopped (bit for bit under the single-thread XLA flags). Envs that cannot be pickled
+restart their episodes instead: the step each env was in is lost, so its pending replay row is
+marked RESET (never a transition, and n-step windows stop before it), and the run warns once.
 """
 
 from __future__ import annotations
@@ -10,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -18,10 +27,11 @@ import numpy as np
 
 from jaxdqn import core as core_lib
 from jaxdqn.agent import make_agent, make_optimizer
-from jaxdqn.config import TrainConfig
+from jaxdqn.checkpoint import RunCheckpoints
+from jaxdqn.config import TrainConfig, train_config_from_dict
 from jaxdqn.envs import HostEnvs
-from jaxdqn.loop import training_loop
-from jaxdqn.metrics import JsonlWriter, ProgressLine, summarize
+from jaxdqn.loop import LoopState, training_loop
+from jaxdqn.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import make_replay
@@ -56,7 +66,7 @@ def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
         priority_eps=rc.priority_eps,
         sync_every=-(-cfg.loop.train_freq // cfg.num_envs),
     )
-    vector_steps = cfg.total_steps // cfg.num_envs
+    vector_steps = cfg.schedule_horizon // cfg.num_envs
     return core_lib.make_core(
         agent=agent,
         replay=replay,
@@ -73,45 +83,119 @@ def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
 def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
     """Train ``cfg.num_seeds`` seeds side by side; write ``cfg.out`` if set; return the summary.
 
-    Bad input (unknown env id, non-Discrete actions, non-Box observations) raises before any
-    compute; NaN/Inf in observations, rewards or the loss raises ``NonFiniteError``.
+    Bad input (unknown env id, non-Discrete actions, non-Box observations, an ``out`` that
+    already holds checkpoints) raises before any compute; NaN/Inf in observations, rewards or
+    the loss raises ``NonFiniteError``.
     """
+    return run(cfg, resuming=False, progress=progress)
+
+
+def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) -> TrainResult:
+    """Continue the run saved in ``run_dir`` from its latest checkpoint, to its own
+    ``total_steps`` or to ``total_steps`` (the schedules keep their original horizon)."""
+    checkpoints = RunCheckpoints(run_dir, create=False)
+    try:
+        step = checkpoints.pick(None)
+        saved = train_config_from_dict(checkpoints.restore_config(step))
+    finally:
+        checkpoints.close()
+    total = saved.total_steps if total_steps is None else total_steps
+    if total // saved.num_envs <= step // saved.num_envs:
+        raise ValueError(
+            f"total_steps={total} leaves nothing to do: the run in {run_dir} is at step {step}; "
+            f"pass a larger total_steps to extend it."
+        )
+    cfg = dataclasses.replace(
+        saved,
+        total_steps=total,
+        schedule_steps=saved.schedule_steps if total == saved.total_steps else saved.schedule_horizon,
+        out=str(run_dir),
+    )
+    return run(cfg, resuming=True, progress=progress)
+
+
+def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: LoopState):
+    """Fresh episodes for a run restored without env state: each env's pending row is marked
+    RESET (its outcome is lost) and the envs reset with a seed drawn from the run seed and step."""
+    warnings.warn(
+        f"env_id={cfg.env_id!r}: the checkpoint holds no env state (these envs cannot be pickled), so the "
+        "resumed run restarts their episodes; the interrupted episodes are not logged.",
+        stacklevel=3,
+    )
+    seed = int(np.random.SeedSequence([cfg.seed, loop.iteration]).generate_state(1)[0])
+    fresh = LoopState.begin(envs.reset(seed=seed), loop.iteration, loop.num_evals)
+    fresh.metrics = loop.metrics
+    reset = jax.device_put(np.ones(state.actor.reset.shape, bool), state.actor.reset.sharding)
+    return state._replace(actor=state.actor._replace(reset=reset)), fresh
+
+
+def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True) -> TrainResult:
+    """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``."""
+    if cfg.tensorboard:
+        tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
+    out = Path(cfg.out) if cfg.out else None
+    checkpoints = RunCheckpoints(out, cfg.checkpoint_keep) if out else None
+    if checkpoints and not resuming and checkpoints.steps():
+        checkpoints.close()
+        raise ValueError(
+            f"out={cfg.out!r} already holds checkpoints of a run; continue it with jaxdqn train --resume "
+            f"{cfg.out} (jaxdqn.resume), or choose another out."
+        )
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed)
     eval_envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1)
-    out = Path(cfg.out) if cfg.out else None
-    writer = line = None
+    writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
+        core = build_core(cfg, envs.num_actions)
+        state = core.init(core_lib.seed_keys(cfg.seed, cfg.num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))
+        start, wall_before, metrics_bytes = None, 0.0, 0
+        if checkpoints and resuming:
+            restored = checkpoints.restore(state)
+            state, start = restored.state, restored.loop
+            if restored.meta["envs"] is None:
+                state, start = restart_envs(cfg, envs, state, start)
+            else:
+                envs.set_state(restored.meta["envs"])
+            wall_before, metrics_bytes = restored.meta["wall_s"], restored.meta["metrics_bytes"]
+        first_step = start.iteration * cfg.num_envs if start else 0
         if out:
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-            writer = JsonlWriter(out / "metrics.jsonl")
-        core = build_core(cfg, envs.num_actions)
-        state = core.init(core_lib.seed_keys(cfg.seed, cfg.num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))
-        line = ProgressLine(cfg.total_steps, cfg.num_seeds) if progress else None
-        start = time.perf_counter()
-        for update in training_loop(cfg, core, state, envs, eval_envs):
+            writer = JsonlWriter(out / "metrics.jsonl", truncate_to=metrics_bytes)
+            if cfg.tensorboard:
+                board = TensorBoardWriter(out / "tensorboard", purge_step=first_step + 1 if resuming else None)
+        bar = ProgressBar(cfg.total_steps, cfg.num_seeds, initial=first_step) if progress else None
+        started = time.perf_counter()
+        steps = first_step
+        for update in training_loop(cfg, core, state, envs, eval_envs, start):
             state, steps = update.state, update.step
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})
             if writer:
                 writer.write(update.rows)
-            if line:
-                line.update(update.step, update.rows)
-        wall = time.perf_counter() - start
+            if board:
+                board.write(update.rows)
+            if bar:
+                bar.update(update.step, update.rows)
+            if checkpoints and writer and update.checkpoint:
+                meta = {
+                    "step": update.step,
+                    "metrics_bytes": writer.tell(),
+                    "wall_s": wall_before + time.perf_counter() - started,
+                    "envs": envs.get_state(),
+                }
+                checkpoints.save(update.step, state, update.checkpoint, meta, dataclasses.asdict(cfg))
+        elapsed = time.perf_counter() - started
     finally:
-        if line:
-            line.close()
-        if writer:
-            writer.close()
-        envs.close()
-        eval_envs.close()
+        for closable in (bar, board, writer, checkpoints, envs, eval_envs):
+            if closable:
+                closable.close()
     final = [last_eval[s] for s in range(cfg.num_seeds)]
     summary = {
         "env_id": cfg.env_id,
         "num_seeds": cfg.num_seeds,
         "total_steps": steps,
-        "wall_s": wall,
-        "sps": steps * cfg.num_seeds / wall,
+        "wall_s": wall_before + elapsed,
+        "sps": (steps - first_step) * cfg.num_seeds / elapsed,
         "final_eval_return": final,
         "final_eval_return_stats": summarize(final),
         "eval_episodes": cfg.loop.eval_episodes,

@@ -1,0 +1,137 @@
+"""Orbax checkpoints of a whole run: ``RUN/checkpoints/STEP/`` with five items.
+
+- ``agent``: the agents of all seeds (params, target, optimiser, update count, key), alone so
+  that evaluation reads only them.
+- ``train_state``: the rest of the ``TrainState`` (replay storage, cursor, sum tree and max
+  priority; actor and noise block; pending TD errors). RNG keys are saved as
+  ``jax.random.key_data`` and both items are restored onto the devices and key types of a
+  template state.
+- ``loop``: the host loop's arrays (``jaxdqn.loop.LoopState``) and the latest update's metrics.
+- ``meta`` (JSON): step, vector-step iteration, evaluations done, bytes of ``metrics.jsonl``
+  written, wall time so far, and the envs' pickled state (base64) or ``null``.
+- ``config`` (JSON): the resolved ``TrainConfig``.
+
+Saves go through orbax's ``CheckpointManager``: written into ``STEP.orbax-checkpoint-tmp`` and
+renamed when complete, so a process killed during a save leaves the previous checkpoint as the
+latest one; only the newest ``keep`` are kept. Saves are asynchronous: the state is copied to
+host memory first, so the training loop may donate its device buffers at once.
+"""
+
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from jaxdqn.loop import LoopState
+from jaxdqn.types import TrainState
+
+CHECKPOINTS = "checkpoints"
+
+
+class Restored(NamedTuple):
+    state: TrainState
+    loop: LoopState
+    meta: dict  # with "envs": the pickled env state as bytes, or None
+
+
+def is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def to_host(tree):
+    """Numpy copy of ``tree``; typed keys become their ``key_data`` (uint32)."""
+    return jax.tree.map(lambda x: np.asarray(jax.random.key_data(x) if is_key(x) else x), tree)
+
+
+def like_template(saved, template):
+    """``saved`` (numpy, from ``to_host``) on the devices of ``template``, keys re-typed."""
+
+    def one(value, like):
+        value = jax.device_put(value, like.sharding)
+        return jax.random.wrap_key_data(value, impl=jax.random.key_impl(like)) if is_key(like) else value
+
+    return jax.tree.map(one, saved, template)
+
+
+def without_agent(state: TrainState) -> TrainState:
+    """``state`` with its agent left out (saved as an item of its own)."""
+    return state._replace(agent=None)  # type: ignore[arg-type]
+
+
+def checkpoint_dir(run_dir) -> Path:
+    return Path(run_dir).absolute() / CHECKPOINTS
+
+
+class RunCheckpoints:
+    """The checkpoints of one run folder: ``save`` / ``restore`` / ``restore_config``."""
+
+    def __init__(self, run_dir, keep: int = 2, *, create: bool = True):
+        directory = checkpoint_dir(run_dir)
+        if not create and not directory.is_dir():
+            raise ValueError(f"run_dir={str(run_dir)!r} has no {CHECKPOINTS}/ folder; is it a jaxdqn run with out=?")
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
+        self.manager = ocp.CheckpointManager(directory, options=options)
+
+    def steps(self) -> list[int]:
+        return list(self.manager.all_steps())
+
+    def pick(self, step: int | None) -> int:
+        """``step``, or the latest, checked against the saved steps."""
+        steps = self.steps()
+        if not steps:
+            raise ValueError(f"no complete checkpoint in {self.manager.directory}")
+        if step is None:
+            return max(steps)
+        if step not in steps:
+            raise ValueError(f"checkpoint={step} is not saved; saved steps: {sorted(steps)}")
+        return step
+
+    def save(self, step: int, state: TrainState, loop: LoopState, meta: dict, config: dict) -> None:
+        envs = meta.get("envs")
+        meta = {**meta, "envs": None if envs is None else base64.b64encode(envs).decode("ascii")}
+        self.manager.save(
+            step,
+            args=ocp.args.Composite(
+                agent=ocp.args.StandardSave(to_host(state.agent)),
+                train_state=ocp.args.StandardSave(to_host(without_agent(state))),
+                loop=ocp.args.StandardSave(loop.to_tree()),
+                meta=ocp.args.JsonSave(meta),
+                config=ocp.args.JsonSave(config),
+            ),
+        )
+
+    def restore(self, template: TrainState, step: int | None = None) -> Restored:
+        """The run at ``step`` (default: latest); ``template`` (e.g. a fresh ``Core.init``) gives
+        the tree structure, devices and key types."""
+        restored = self.manager.restore(
+            self.pick(step),
+            args=ocp.args.Composite(
+                agent=ocp.args.StandardRestore(to_host(template.agent)),
+                train_state=ocp.args.StandardRestore(to_host(without_agent(template))),
+                loop=ocp.args.StandardRestore(),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
+        meta = dict(restored.meta)
+        meta["envs"] = None if meta["envs"] is None else base64.b64decode(meta["envs"])
+        state = like_template(restored.train_state._replace(agent=restored.agent), template)
+        return Restored(state, LoopState.from_tree(restored.loop), meta)
+
+    def restore_params(self, step: int | None = None) -> np.ndarray:
+        """The online parameters ``[S, P]`` alone, as numpy (for evaluation)."""
+        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(agent=ocp.args.StandardRestore()))
+        return np.asarray(restored.agent["params"])
+
+    def restore_config(self, step: int | None = None) -> dict:
+        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        return dict(restored.config)
+
+    def close(self) -> None:
+        """Wait for the pending save, then release the manager."""
+        self.manager.wait_until_finished()
+        self.manager.close()
