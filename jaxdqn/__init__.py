@@ -19,9 +19,9 @@ from jaxdqn.replay import Replay, make_replay
 
 
 def __getattr__(name: str):
-    """``train`` and ``TrainResult`` load the host layer (gymnasium) on first use, so importing
-    the pure core does not."""
-    if name in ("train", "TrainResult"):
+    """``train``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on first use, so
+    importing the pure core does not."""
+    if name in ("train", "resume", "TrainResult"):
         from jaxdqn import training
 
         return getattr(training, name)
@@ -47,6 +47,7 @@ __all__ = [
     "make_network",
     "make_optimizer",
     "make_replay",
+    "resume",
     "seed_keys",
     "sum_tree",
     "train",

@@ -1,9 +1,13 @@
-"""``jaxdqn`` command line: ``jaxdqn train [--preset NAME] [--FIELD VALUE ...]``.
+"""``jaxdqn`` command line.
 
-``train`` is tyro over ``TrainConfig``: top-level flags (``--env-id``, ``--num-seeds``,
-``--total-steps``, ``--seed``, ``--out``, ``--num-envs``) and one flag per field of each section
-(``--agent.double``, ``--replay.n-step``, ``--loop.train-freq``, ...). ``--preset NAME`` picks the
-defaults that the other flags then override.
+- ``jaxdqn train [--preset NAME] [--FIELD VALUE ...]``: tyro over ``TrainConfig``: top-level
+  flags (``--env-id``, ``--num-seeds``, ``--total-steps``, ``--seed``, ``--out``,
+  ``--checkpoint-every``, ``--tensorboard``, ...) and one flag per field of each section
+  (``--agent.double``, ``--replay.n-step``, ``--loop.train-freq``, ...). ``--preset NAME`` picks
+  the defaults that the other flags then override.
+- ``jaxdqn train --resume DIR [--total-steps N]``: continue a saved run.
+- ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
+- ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 import jax
 import tyro
@@ -19,9 +24,12 @@ import tyro
 from jaxdqn.config import TrainConfig
 from jaxdqn.presets import PRESETS, get_preset
 
-USAGE = (
-    "usage: jaxdqn train [--preset NAME] [--help] [flags]\n\ncommands:\n  train   train DQN on S seeds in one process"
-)
+USAGE = """usage: jaxdqn COMMAND [--help] [flags]
+
+commands:
+  train   train DQN on S seeds in one process (jaxdqn train --resume DIR continues a saved run)
+  eval    evaluate every seed of a saved run from a checkpoint
+  plot    learning curves of one or more runs as a PNG"""
 
 
 def fail(command: str, error: Exception) -> int:
@@ -42,24 +50,110 @@ def parse_train_config(argv: list[str]) -> TrainConfig:
     return tyro.cli(TrainConfig, default=default, args=rest, prog="jaxdqn train", description=description)
 
 
+def parse_resume(argv: list[str]) -> argparse.Namespace | None:
+    """``--resume DIR [--total-steps N]``, or ``None`` when ``--resume`` is absent; any other
+    flag is an error (a resumed run keeps its saved config)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--resume", default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.resume is None:
+        return None
+    resume = argparse.ArgumentParser(prog="jaxdqn train --resume DIR", exit_on_error=False)
+    resume.add_argument("--resume", required=True)
+    resume.add_argument("--total-steps", type=int, default=None)
+    args, unknown = resume.parse_known_args(argv)
+    if unknown:
+        raise ValueError(
+            f"--resume continues a run with its saved config; only --total-steps may be added (got {' '.join(unknown)})"
+        )
+    return args
+
+
 def train_command(argv: list[str]) -> int:
-    from jaxdqn.training import train
+    from jaxdqn.training import resume, train
 
     try:
-        cfg = parse_train_config(argv)
-        result = train(cfg)
+        resumed = parse_resume(argv)
+        if resumed is not None:
+            result = resume(resumed.resume, total_steps=resumed.total_steps)
+        else:
+            result = train(parse_train_config(argv))
     except SystemExit as exit_:  # tyro has printed the help, or the flag error with its message
         return int(exit_.code or 0)
-    except (ValueError, TypeError) as error:
+    except (ValueError, TypeError, argparse.ArgumentError) as error:
         return fail("train", error)
     summary = result.summary
     stats = summary["final_eval_return_stats"]
     print(json.dumps({k: summary[k] for k in ("env_id", "num_seeds", "total_steps", "wall_s", "sps")}))
     print(
-        f"final eval return over {cfg.num_seeds} seeds: {stats['mean']:.2f} +- {stats['std']:.2f} "
+        f"final eval return over {summary['num_seeds']} seeds: {stats['mean']:.2f} +- {stats['std']:.2f} "
         f"(IQM {stats['iqm']:.2f}); wall {summary['wall_s']:.1f}s; {summary['sps']:,.0f} SPS"
     )
     return 0
+
+
+def parse_eval(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="jaxdqn eval", description="Evaluate every seed of a saved run from one of its checkpoints."
+    )
+    parser.add_argument("run_dir", help="a run folder written by jaxdqn train --out")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
+    parser.add_argument("--epsilon", type=float, default=0.0, help="epsilon-greedy evaluation (default 0: greedy)")
+    parser.add_argument("--checkpoint", type=int, default=None, help="checkpoint step (default: the latest)")
+    parser.add_argument("--video", default=None, help="also record one episode of seed 0 as this .mp4 file")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation envs (default 0)")
+    parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+    return parser.parse_args(argv)
+
+
+def eval_command(argv: list[str]) -> int:
+    from jaxdqn.evaluation import evaluate_run
+
+    args = parse_eval(argv)
+    try:
+        result = evaluate_run(
+            args.run_dir,
+            episodes=args.episodes,
+            epsilon=args.epsilon,
+            checkpoint=args.checkpoint,
+            video=args.video,
+            seed=args.seed,
+        )
+    except (ValueError, TypeError) as error:
+        return fail("eval", error)
+    print(f"{result['env_id']} at step {result['step']}, {args.episodes} episodes per seed, epsilon {args.epsilon}:")
+    for s, row in enumerate(result["per_seed"]):
+        print(f"  seed {s}: {row['mean']:.2f} +- {row['std']:.2f}")
+    over = result["over_seeds"]
+    ci = f", 95% CI [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]" if over["ci95"] else ""
+    print(f"over {len(result['per_seed'])} seeds: {over['mean']:.2f} +- {over['std']:.2f} (IQM {over['iqm']:.2f}{ci})")
+    if "video" in result:
+        print(f"video of seed 0: {result['video']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def plot_command(argv: list[str]) -> int:
+    from jaxdqn.plots import plot_runs
+
+    parser = argparse.ArgumentParser(
+        prog="jaxdqn plot", description="Learning curves (eval and training returns) of one or more runs."
+    )
+    parser.add_argument("run_dirs", nargs="+", help="run folders written by jaxdqn train --out")
+    parser.add_argument("--out", required=True, help="the PNG file to write")
+    parser.add_argument("--iqm", action="store_true", help="interquartile mean over seeds instead of the mean")
+    parser.add_argument("--labels", nargs="+", default=None, help="legend labels, one per run (default: folder names)")
+    args = parser.parse_args(argv)
+    try:
+        path = plot_runs(args.run_dirs, args.out, use_iqm=args.iqm, labels=args.labels)
+    except (ValueError, TypeError) as error:
+        return fail("plot", error)
+    print(f"wrote {path}")
+    return 0
+
+
+COMMANDS = {"train": train_command, "eval": eval_command, "plot": plot_command}
 
 
 def use_two_cpu_devices() -> None:
@@ -80,9 +174,12 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command == "train":
-        return train_command(rest)
-    return fail(command, ValueError(f"unknown command {command!r}; available: train"))
+    if command not in COMMANDS:
+        return fail(command, ValueError(f"unknown command {command!r}; available: {', '.join(COMMANDS)}"))
+    try:
+        return COMMANDS[command](rest)
+    except SystemExit as exit_:  # argparse has printed the help, or a flag error with its message
+        return int(exit_.code or 0)
 
 
 if __name__ == "__main__":

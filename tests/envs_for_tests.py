@@ -2,6 +2,10 @@
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.utils import EzPickle
+
+from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, TrainConfig
+from jaxdqn.replay import RESET, TERMINATED, TRUNCATED
 
 
 class CountingEnv(gym.Env):
@@ -20,6 +24,55 @@ class CountingEnv(gym.Env):
         self.k += 1
         terminated = bool(action == 1 and self.k >= 2)
         return np.array([self.k], np.float32), float(10 * self.k + action), terminated, False, {}
+
+
+class EzPickleCountingEnv(CountingEnv, EzPickle):
+    """A CountingEnv whose pickle holds its constructor arguments only, as Box2D and Atari envs."""
+
+    def __init__(self):
+        EzPickle.__init__(self)
+
+
+def counting_config(**kwargs) -> TrainConfig:
+    """A tiny run on the counting env (2 seeds x 2 envs, 300 steps); ``kwargs`` override."""
+    base = dict(
+        env_id="jaxdqn-test/Counting-v0",
+        num_seeds=2,
+        num_envs=2,
+        total_steps=300,
+        replay=ReplayConfig(capacity=1000, batch_size=16),
+        explore=ExplorationConfig(start_e=1.0, end_e=1.0),
+        loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=0, eval_episodes=2),
+    )
+    base.update(kwargs)
+    return TrainConfig(**base)
+
+
+def check_counting_rows(replay, capacity: int) -> int:
+    """Assert that every stored row of a CountingEnv replay (``[S, C, E, ...]``) is a correct
+    transition or a RESET row followed by an episode start; return the transitions checked."""
+    count = int(replay.count[0])
+    order = [(count - capacity + i) % capacity for i in range(capacity)] if count > capacity else list(range(count))
+    num_seeds, _, num_envs = replay.flags.shape
+    checked = 0
+    for s in range(num_seeds):
+        for e in range(num_envs):
+            obs = np.asarray(replay.obs[s, order, e, 0])
+            action = np.asarray(replay.action[s, order, e])
+            reward = np.asarray(replay.reward[s, order, e])
+            flags = np.asarray(replay.flags[s, order, e])
+            for i in range(len(order) - 1):  # the newest row has no successor yet
+                k, a = obs[i], action[i]
+                if flags[i] & RESET:
+                    # a reset row holds the final observation; the next row starts an episode
+                    assert obs[i + 1] == 0.0
+                    continue
+                assert obs[i + 1] == k + 1, "a transition's successor is the next row"
+                assert reward[i] == 10 * (k + 1) + a
+                assert bool(flags[i] & TERMINATED) == (a == 1 and k + 1 >= 2)
+                assert bool(flags[i] & TRUNCATED) == (k + 1 == 4)  # TimeLimit flags it even on termination
+                checked += 1
+    return checked
 
 
 class BrokenEnv(gym.Env):
@@ -53,6 +106,7 @@ class MissingDependencyEnv(gym.Env):
 def register():
     if "jaxdqn-test/Counting-v0" not in gym.registry:
         gym.register("jaxdqn-test/Counting-v0", entry_point=CountingEnv, max_episode_steps=4)
+        gym.register("jaxdqn-test/CountingEzPickle-v0", entry_point=EzPickleCountingEnv, max_episode_steps=4)
         gym.register("jaxdqn-test/NanObs-v0", entry_point=BrokenEnv, kwargs={"broken": "obs"})
         gym.register("jaxdqn-test/NanReward-v0", entry_point=BrokenEnv, kwargs={"broken": "reward"})
         gym.register("jaxdqn-test/NeedsExtra-v0", entry_point=MissingDependencyEnv)

@@ -46,6 +46,8 @@ def reference(history, capacity, n_step, gamma, t, env):
         if t + j >= newest:  # the row needs a written successor
             break
         row = history[t + j]
+        if row["reset"][env]:  # a RESET row is never part of a window
+            break
         ret += disc * row["reward"][env]
         k = j + 1
         if row["term"][env]:
@@ -170,6 +172,28 @@ def test_window_cut_at_termination_and_bootstrap_at_truncation():
     assert by_time[3] == pytest.approx((4, 0.5, 4))  # truncation bootstraps from final obs (t4)
     assert by_time[5] == pytest.approx((6, 0.5, 6))  # shortened by the newest row, not crossed
     assert int(state.flags[2, 0]) & RESET
+
+
+def test_window_stops_before_a_reset_row_inside_an_episode():
+    # A run resumed without env state marks the step it lost RESET with no episode end before it:
+    # t0 r=1, t1 r=2, t2 RESET (lost step), t3 r=4 (new episode), t4 newest.
+    replay = make_replay(capacity=16, num_envs=1, n_step=3, gamma=0.5)
+    state = replay.init(np.zeros(2, np.float32))
+    for t, (r, reset) in enumerate([(1, False), (2, False), (99, True), (4, False), (0, False)]):
+        no = np.array([False])
+        state = replay.add(
+            state, np.array([[t, 0]], np.float32), np.zeros(1), np.array([r], np.float32), no, no, np.array([reset])
+        )
+    batch = replay.sample(state, jax.random.key(0), 256)
+    by_time = {
+        int(o): (float(r), float(d), int(ot))
+        for o, r, d, ot, m in zip(batch.obs_tm1[:, 0], batch.r_t, batch.discount_t, batch.obs_t[:, 0], batch.weight)
+        if m > 0
+    }
+    assert set(by_time) == {0, 1, 3}
+    assert by_time[0] == pytest.approx((1 + 0.5 * 2, 0.25, 2))  # bootstraps from the RESET row's obs
+    assert by_time[1] == pytest.approx((2, 0.5, 2))
+    assert by_time[3] == pytest.approx((4, 0.5, 4))
 
 
 def test_n_step_one_is_one_step():

@@ -4,29 +4,16 @@ import json
 import envs_for_tests
 import numpy as np
 import pytest
+from envs_for_tests import counting_config as small
 
 from jaxdqn import cli
-from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, TrainConfig
+from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.loop import NonFiniteError
 from jaxdqn.presets import get_preset
-from jaxdqn.replay import RESET, TERMINATED, TRUNCATED
+from jaxdqn.replay import RESET
 from jaxdqn.training import train
 
 envs_for_tests.register()
-
-
-def small(**kwargs):
-    base = dict(
-        env_id="jaxdqn-test/Counting-v0",
-        num_seeds=2,
-        num_envs=2,
-        total_steps=300,
-        replay=ReplayConfig(capacity=1000, batch_size=16),
-        explore=ExplorationConfig(start_e=1.0, end_e=1.0),
-        loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=0, eval_episodes=2),
-    )
-    base.update(kwargs)
-    return TrainConfig(**base)
 
 
 @pytest.mark.parametrize("prioritized", [False, True], ids=["uniform", "prioritized"])
@@ -34,29 +21,9 @@ def small(**kwargs):
 def test_reset_steps_are_never_stored_as_transitions(capacity, prioritized):
     cfg = small(replay=ReplayConfig(capacity=capacity, batch_size=16, prioritized=prioritized))
     replay = train(cfg, progress=False).state.replay
-    count = int(replay.count[0])
-    order = [(count - capacity + i) % capacity for i in range(capacity)] if count > capacity else list(range(count))
-    checked = 0
-    for s in range(cfg.num_seeds):
-        for e in range(cfg.num_envs):
-            obs = np.asarray(replay.obs[s, order, e, 0])
-            action = np.asarray(replay.action[s, order, e])
-            reward = np.asarray(replay.reward[s, order, e])
-            flags = np.asarray(replay.flags[s, order, e])
-            for i in range(len(order) - 1):  # the newest row has no successor yet
-                k, a = obs[i], action[i]
-                if flags[i] & RESET:
-                    # a reset row holds the final observation; the next row starts an episode
-                    assert obs[i + 1] == 0.0
-                    continue
-                assert obs[i + 1] == k + 1, "a transition's successor is the next row"
-                assert reward[i] == 10 * (k + 1) + a
-                assert bool(flags[i] & TERMINATED) == (a == 1 and k + 1 >= 2)
-                assert bool(flags[i] & TRUNCATED) == (k + 1 == 4)  # TimeLimit flags it even on termination
-                checked += 1
-    assert checked > 100
+    assert envs_for_tests.check_counting_rows(replay, capacity) > 100
     # the first row (placeholder) is flagged RESET when nothing has overwritten it
-    if count <= capacity:
+    if int(replay.count[0]) <= capacity:
         assert np.all(np.asarray(replay.flags[:, 0]) & RESET)
 
 

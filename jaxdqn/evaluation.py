@@ -1,0 +1,103 @@
+"""``jaxdqn eval``: evaluate every seed of a saved run from one of its checkpoints, and
+optionally record a video of seed 0 with gymnasium's ``RecordVideo``."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from jaxdqn.checkpoint import RunCheckpoints
+from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
+from jaxdqn.envs import HostEnvs
+from jaxdqn.loop import evaluate
+from jaxdqn.metrics import summarize
+from jaxdqn.training import build_core
+
+
+def check_video_path(video) -> None:
+    """``video`` must be a ``.mp4`` path and moviepy (the ``video`` extra) importable."""
+    require(str(video).endswith(".mp4"), "video", str(video), "it must be a file path ending in .mp4")
+    try:
+        import moviepy  # noqa: F401 - RecordVideo encodes with it
+    except ImportError as error:
+        raise ValueError(
+            "video= needs the moviepy package, which is not installed; pip install -e '.[video]'."
+        ) from error
+
+
+def record_video(env_id: str, greedy_actions, params: np.ndarray, path: Path, epsilon: float, seed: int) -> Path:
+    """One episode of the policy ``params [1, P]`` as ``path`` (mp4), epsilon-greedy as in
+    ``evaluate``; returns the path."""
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "video"  # a new folder: RecordVideo warns about existing ones
+        env = gym.wrappers.RecordVideo(
+            gym.make(env_id, render_mode="rgb_array"), str(folder), episode_trigger=lambda _: True, name_prefix="eval"
+        )
+        obs, _ = env.reset(seed=seed)
+        dtype = np.uint8 if env.observation_space.dtype == np.uint8 else np.float32
+        done = False
+        while not done:
+            action = int(np.asarray(greedy_actions(params, np.asarray(obs, dtype)[None, None]))[0, 0])
+            if epsilon > 0 and rng.uniform() < epsilon:
+                action = int(rng.integers(env.action_space.n))  # type: ignore[attr-defined]
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        env.close()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(next(folder.glob("*.mp4")), path)
+    return path
+
+
+def evaluate_run(
+    run_dir,
+    *,
+    episodes: int = 10,
+    epsilon: float = 0.0,
+    checkpoint: int | None = None,
+    video=None,
+    seed: int = 0,
+) -> dict:
+    """Evaluate every seed of the run in ``run_dir`` at ``checkpoint`` (default: the latest).
+
+    Each seed plays ``episodes`` episodes (in parallel envs, seeded from ``seed``); with
+    ``epsilon > 0`` each action is uniform w.p. epsilon. Returns ``returns [S][episodes]``,
+    ``per_seed`` mean and std, and ``over_seeds``: the mean, std, IQM and 95% bootstrap CI of
+    the per-seed means. ``video``: also record one episode of seed 0 as this mp4 file.
+    """
+    require_int("episodes", episodes, 1)
+    require_finite("epsilon", epsilon, 0.0, 1.0)
+    require_int("seed", seed, 0)
+    if video is not None:
+        check_video_path(video)
+    checkpoints = RunCheckpoints(run_dir, create=False)
+    try:
+        step = checkpoints.pick(checkpoint)
+        cfg = train_config_from_dict(checkpoints.restore_config(step))
+        params = checkpoints.restore_params(step)
+    finally:
+        checkpoints.close()
+    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed)
+    try:
+        core = build_core(cfg, envs.num_actions)
+        returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
+    finally:
+        envs.close()
+    result = {
+        "run_dir": str(run_dir),
+        "env_id": cfg.env_id,
+        "step": step,
+        "episodes": episodes,
+        "epsilon": epsilon,
+        "seed": seed,
+        "returns": returns.tolist(),
+        "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
+        "over_seeds": summarize(returns.mean(axis=1)),
+    }
+    if video is not None:
+        result["video"] = str(record_video(cfg.env_id, core.greedy_actions, params[:1], Path(video), epsilon, seed))
+    return result

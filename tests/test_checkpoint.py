@@ -1,0 +1,205 @@
+"""Checkpoints: bitwise round trips, exact resume in a fresh process, SIGKILL during saves, envs
+that cannot be pickled, and the errors of resuming."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import envs_for_tests
+import jax
+import numpy as np
+import pytest
+from envs_for_tests import counting_config
+
+from jaxdqn import cli
+from jaxdqn.checkpoint import RunCheckpoints, checkpoint_dir, is_key
+from jaxdqn.config import LoopConfig, ReplayConfig
+from jaxdqn.core import seed_keys
+from jaxdqn.loop import LoopState
+from jaxdqn.replay import RESET
+from jaxdqn.training import build_core, resume, train
+
+envs_for_tests.register()
+
+SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def cli_process(args, **popen) -> subprocess.Popen:
+    """``jaxdqn ARGS`` in a fresh process under the single-thread XLA flags."""
+    env = {**os.environ, "XLA_FLAGS": SINGLE_THREAD}
+    return subprocess.Popen([sys.executable, "-m", "jaxdqn.cli", *args], env=env, **popen)
+
+
+def run_cli(args) -> None:
+    process = cli_process(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, err = process.communicate(timeout=600)
+    assert process.returncode == 0, err[-2000:]
+
+
+def host_leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if is_key(x) else x) for x in jax.tree.leaves(tree)]
+
+
+def test_every_leaf_round_trips_bit_for_bit(tmp_path):
+    cfg = counting_config(replay=ReplayConfig(capacity=64, batch_size=16, n_step=2, prioritized=True))
+    state = train(cfg, progress=False).state  # trained: every leaf has moved from its init value
+    rng = np.random.default_rng(0)
+    loop = LoopState(
+        iteration=150,
+        num_evals=3,
+        obs=rng.normal(size=(2, 2, 1)).astype(np.float32),
+        reward=rng.normal(size=(2, 2)).astype(np.float32),
+        terminated=np.array([[True, False], [False, False]]),
+        truncated=np.array([[False, False], [False, True]]),
+        episode_return=rng.normal(size=(2, 2)),
+        episode_length=np.array([[1, 2], [3, 4]]),
+        resetting=np.array([[False, True], [False, False]]),
+        metrics={"loss": np.array([0.5, 0.25], np.float32), "td_nonfinite": np.array([0, 1], np.int32)},
+    )
+    meta = {"step": 300, "metrics_bytes": 1234, "wall_s": 1.5, "envs": bytes(range(256))}
+    checkpoints = RunCheckpoints(tmp_path)
+    checkpoints.save(300, state, loop, meta, dataclasses.asdict(cfg))
+    checkpoints.close()
+
+    core = build_core(cfg, num_actions=2)
+    template = core.init(seed_keys(99, cfg.num_seeds), np.zeros(1, np.float32))  # other keys than the run's
+    reader = RunCheckpoints(tmp_path, create=False)
+    restored = reader.restore(template)
+    assert jax.tree.structure(restored.state) == jax.tree.structure(state)
+    for got, want, like in zip(
+        jax.tree.leaves(restored.state), jax.tree.leaves(state), jax.tree.leaves(template), strict=True
+    ):
+        assert got.dtype == want.dtype and got.sharding == like.sharding
+        assert is_key(got) == is_key(want)
+    for got, want in zip(host_leaves(restored.state), host_leaves(state), strict=True):
+        np.testing.assert_array_equal(got, want)
+    # the parts that matter most, named: keys, the sum tree and the priority bookkeeping
+    np.testing.assert_array_equal(jax.random.key_data(restored.state.sample_key), jax.random.key_data(state.sample_key))
+    np.testing.assert_array_equal(restored.state.replay.priorities.nodes, state.replay.priorities.nodes)
+    assert np.asarray(state.replay.priorities.nodes).any() and float(state.replay.max_priority[0]) > 0
+    assert restored.loop.iteration == 150 and restored.loop.num_evals == 3
+    for field in ("obs", "reward", "terminated", "truncated", "episode_return", "episode_length", "resetting"):
+        got, want = getattr(restored.loop, field), getattr(loop, field)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    assert {k: v.tolist() for k, v in restored.loop.metrics.items()} == {"loss": [0.5, 0.25], "td_nonfinite": [0, 1]}
+    assert restored.meta == meta
+    assert reader.restore_config(300) == json.loads(json.dumps(dataclasses.asdict(cfg)))
+    np.testing.assert_array_equal(reader.restore_params(), state.agent.params)
+    reader.close()
+
+
+def test_resume_in_a_fresh_process_equals_the_uninterrupted_run(tmp_path):
+    flags = ["--preset", "cartpole-per", "--num-seeds", "2", "--seed", "5", "--loop.learning-starts", "1000"]
+    flags += ["--loop.log-every", "1000", "--loop.eval-every", "5000", "--loop.eval-episodes", "2"]
+    flags += ["--checkpoint-every", "2500"]
+    whole, halves = tmp_path / "whole", tmp_path / "halves"
+    processes = [
+        cli_process(
+            ["train", *flags, "--total-steps", "10000", "--out", str(whole)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        ),
+        cli_process(
+            ["train", *flags, "--total-steps", "5000", "--schedule-steps", "10000", "--out", str(halves)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        ),
+    ]
+    for process in processes:  # the two runs share the machine's two cores
+        assert process.wait(timeout=600) == 0
+    run_cli(["train", "--resume", str(halves), "--total-steps", "10000"])
+
+    assert (halves / "metrics.jsonl").read_bytes() == (whole / "metrics.jsonl").read_bytes()
+    rows = [json.loads(line) for line in (whole / "metrics.jsonl").read_text().splitlines()]
+    assert {r["step"] for r in rows if "loss" in r} == set(range(2000, 10001, 1000))  # updates start after 1000
+    a, b = RunCheckpoints(whole, create=False), RunCheckpoints(halves, create=False)
+    assert a.steps() == b.steps() == [7500, 10000]
+    np.testing.assert_array_equal(a.restore_params(10000), b.restore_params(10000))
+    a.close(), b.close()
+    final = [json.loads((d / "summary.json").read_text())["final_eval_return"] for d in (whole, halves)]
+    assert final[0] == final[1]
+
+
+def saves_in_progress(run: Path) -> list[int]:
+    """Steps whose save has begun but not completed (orbax writes STEP.orbax-checkpoint-tmp*)."""
+    folder = checkpoint_dir(run)
+    return [int(p.name.split(".")[0]) for p in folder.glob("*.orbax-checkpoint-tmp*")] if folder.is_dir() else []
+
+
+def complete_steps(run: Path) -> list[int]:
+    folder = checkpoint_dir(run)
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit()) if folder.is_dir() else []
+
+
+def test_sigkill_during_saves_leaves_a_checkpoint_that_restores_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    # a large replay makes each save take a while, so that the kills land inside one
+    flags = ["--env-id", "CartPole-v1", "--num-seeds", "2", "--total-steps", "1600", "--replay.capacity", "1000000"]
+    flags += ["--replay.batch-size", "32", "--loop.learning-starts", "100", "--loop.log-every", "100"]
+    flags += ["--loop.eval-every", "0", "--loop.eval-episodes", "1", "--checkpoint-every", "100", "--out", str(run)]
+    killed_inside_a_save = 0
+    for attempt, delay in enumerate([0.0, 0.03, 0.1]):
+        newest_before = max(complete_steps(run), default=0)
+        args = ["train", *flags] if attempt == 0 else ["train", "--resume", str(run)]
+        process = cli_process(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 300
+        # wait for a save newer than every complete one, after at least one save has completed
+        while not (complete_steps(run) and [s for s in saves_in_progress(run) if s > newest_before]):
+            assert process.poll() is None, "the run ended before it could be killed"
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
+        time.sleep(delay)
+        inside = bool([s for s in saves_in_progress(run) if s > newest_before])
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        killed_inside_a_save += inside
+        checkpoints = RunCheckpoints(run, create=False)
+        assert checkpoints.steps(), "a complete checkpoint survives the kill"
+        checkpoints.close()
+    assert killed_inside_a_save >= 1
+
+    assert cli.main(["train", "--resume", str(run)]) == 0
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    logged = [(r["step"], r["seed"]) for r in rows if "loss" in r]
+    assert sorted(logged) == [(step, seed) for step in range(200, 1601, 100) for seed in (0, 1)]  # once each
+    assert json.loads((run / "summary.json").read_text())["total_steps"] == 1600
+
+
+def test_envs_that_cannot_be_pickled_restart_their_episodes(tmp_path):
+    cfg = counting_config(env_id="jaxdqn-test/CountingEzPickle-v0", out=str(tmp_path), checkpoint_every=100)
+    train(dataclasses.replace(cfg, total_steps=200), progress=False)
+    assert not [s for s in saves_in_progress(tmp_path)]
+    with pytest.warns(UserWarning, match="restarts their episodes"):
+        result = resume(tmp_path, total_steps=300, progress=False)
+    replay = result.state.replay
+    # the row of the step each env was in when the run stopped (vector step 100) is RESET
+    assert np.all(np.asarray(replay.flags[:, 100]) & RESET)
+    assert envs_for_tests.check_counting_rows(replay, cfg.replay.capacity) > 100
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["step"] for r in rows) == 300
+    assert all(1 <= r["episodic_length"] <= 4 for r in rows if "episodic_length" in r)
+
+
+def test_checkpoints_keep_the_newest_and_the_end(tmp_path):
+    cfg = counting_config(out=str(tmp_path), checkpoint_every=64, checkpoint_keep=2)
+    train(cfg, progress=False)
+    assert complete_steps(tmp_path) == [256, 300]
+
+
+def test_resume_errors_name_the_problem(tmp_path, capsys):
+    with pytest.raises(ValueError, match="has no checkpoints/ folder"):
+        resume(tmp_path / "nothing")
+    cfg = counting_config(out=str(tmp_path), loop=LoopConfig(learning_starts=32, log_every=100, eval_episodes=1))
+    train(cfg, progress=False)
+    with pytest.raises(ValueError, match="already holds checkpoints of a run; continue it with jaxdqn train --resume"):
+        train(cfg, progress=False)
+    with pytest.raises(ValueError, match=r"total_steps=300 leaves nothing to do: the run .* is at step 300"):
+        resume(tmp_path)
+    assert cli.main(["train", "--resume", str(tmp_path), "--num-seeds", "3"]) == 2
+    assert "only --total-steps may be added (got --num-seeds 3)" in capsys.readouterr().err
