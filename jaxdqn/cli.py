@@ -130,7 +130,11 @@ def eval_command(argv: list[str]) -> int:
     if "video" in result:
         print(f"video of seed 0: {result['video']}")
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+        try:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(result, indent=2))
+        except OSError as error:
+            return fail("eval", error)
     return 0
 
 

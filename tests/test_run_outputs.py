@@ -138,7 +138,8 @@ def test_tensorboard_scalars_equal_the_metric_rows(runs):
     scalars = scalars_of(events)
     assert {"eval_return/seed_0", "eval_return/seed_1", "episodic_return/seed_0", "loss/seed_0"} <= set(scalars)
     for seed in (0, 1):
-        evals = [(r["step"], np.float32(r["eval_return"])) for r in runs.rows if "eval_return" in r and r["seed"] == seed]
+        rows = [r for r in runs.rows if "eval_return" in r and r["seed"] == seed]
+        evals = [(r["step"], np.float32(r["eval_return"])) for r in rows]
         assert [s for s, _ in evals] == [500, 1000, 1500]
         assert scalars[f"eval_return/seed_{seed}"] == evals
     # every numeric field of every row, and nothing else, at the row's env step
