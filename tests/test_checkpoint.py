@@ -27,6 +27,7 @@ from jaxdqn.training import build_core, resume, train
 envs_for_tests.register()
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+QUIET = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
 
 
 def cli_process(args, **popen) -> subprocess.Popen:
@@ -100,15 +101,9 @@ def test_resume_in_a_fresh_process_equals_the_uninterrupted_run(tmp_path):
     flags += ["--checkpoint-every", "2500"]
     whole, halves = tmp_path / "whole", tmp_path / "halves"
     processes = [
+        cli_process(["train", *flags, "--total-steps", "10000", "--out", str(whole)], **QUIET),
         cli_process(
-            ["train", *flags, "--total-steps", "10000", "--out", str(whole)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        ),
-        cli_process(
-            ["train", *flags, "--total-steps", "5000", "--schedule-steps", "10000", "--out", str(halves)],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            ["train", *flags, "--total-steps", "5000", "--schedule-steps", "10000", "--out", str(halves)], **QUIET
         ),
     ]
     for process in processes:  # the two runs share the machine's two cores
@@ -137,17 +132,18 @@ def complete_steps(run: Path) -> list[int]:
     return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit()) if folder.is_dir() else []
 
 
-def test_sigkill_during_saves_leaves_a_checkpoint_that_restores_and_resumes(tmp_path):
-    run = tmp_path / "run"
+def test_sigkill_during_saves_leaves_a_checkpoint_that_resumes_exactly(tmp_path):
+    run, whole = tmp_path / "run", tmp_path / "whole"
     # a large replay makes each save take a while, so that the kills land inside one
     flags = ["--env-id", "CartPole-v1", "--num-seeds", "2", "--total-steps", "1600", "--replay.capacity", "1000000"]
     flags += ["--replay.batch-size", "32", "--loop.learning-starts", "100", "--loop.log-every", "100"]
-    flags += ["--loop.eval-every", "0", "--loop.eval-episodes", "1", "--checkpoint-every", "100", "--out", str(run)]
+    flags += ["--loop.eval-every", "0", "--loop.eval-episodes", "1", "--checkpoint-every", "100"]
+    uninterrupted = cli_process(["train", *flags, "--out", str(whole)], **QUIET)
     killed_inside_a_save = 0
     for attempt, delay in enumerate([0.0, 0.03, 0.1]):
         newest_before = max(complete_steps(run), default=0)
-        args = ["train", *flags] if attempt == 0 else ["train", "--resume", str(run)]
-        process = cli_process(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        args = ["train", *flags, "--out", str(run)] if attempt == 0 else ["train", "--resume", str(run)]
+        process = cli_process(args, **QUIET)
         deadline = time.monotonic() + 300
         # wait for a save newer than every complete one, after at least one save has completed
         while not (complete_steps(run) and [s for s in saves_in_progress(run) if s > newest_before]):
@@ -164,11 +160,16 @@ def test_sigkill_during_saves_leaves_a_checkpoint_that_restores_and_resumes(tmp_
         checkpoints.close()
     assert killed_inside_a_save >= 1
 
-    assert cli.main(["train", "--resume", str(run)]) == 0
+    run_cli(["train", "--resume", str(run)])
+    assert uninterrupted.wait(timeout=600) == 0
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     logged = [(r["step"], r["seed"]) for r in rows if "loss" in r]
     assert sorted(logged) == [(step, seed) for step in range(200, 1601, 100) for seed in (0, 1)]  # once each
-    assert json.loads((run / "summary.json").read_text())["total_steps"] == 1600
+    # three kills later, the same rows and parameters as the run that was never stopped
+    assert (run / "metrics.jsonl").read_bytes() == (whole / "metrics.jsonl").read_bytes()
+    a, b = RunCheckpoints(run, create=False), RunCheckpoints(whole, create=False)
+    np.testing.assert_array_equal(a.restore_params(1600), b.restore_params(1600))
+    a.close(), b.close()
 
 
 def test_envs_that_cannot_be_pickled_restart_their_episodes(tmp_path):
