@@ -10,6 +10,7 @@ leaves. The flax structure is rebuilt at trace time from the observation's featu
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -22,15 +23,19 @@ from jax.flatten_util import ravel_pytree
 
 from jaxdqn import policy, targets
 from jaxdqn.config import AgentConfig, OptimizerConfig
-from jaxdqn.types import AgentState, Batch
+from jaxdqn.types import AgentState, Batch, Hyper
 
 
 class Agent(NamedTuple):
     """Pure functions of one seed's agent (batch over seeds with ``jax.vmap``).
 
-    - ``init(key, example_obs [*obs_shape]) -> AgentState``
+    - ``init(key, example_obs [*obs_shape], hyper=None) -> AgentState``
     - ``act(state, obs [N, *obs_shape], epsilon []) -> (state, actions [N])``
-    - ``update(state, batch, weights [B]) -> (state, td_error [B], metrics)``
+    - ``update(state, batch, weights [B], hyper=None) -> (state, td_error [B], metrics)``
+
+    ``hyper`` (a ``jaxdqn.types.Hyper`` of one member) overrides the learning rate and clipping
+    norm (at ``init``) and ``tau``, ``target_update_period`` and ``huber_delta`` (at ``update``);
+    ``None`` keeps the values the agent and optimiser were built with.
     - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
     - ``params_tree(params [P], obs [N, *obs_shape]) -> flax params pytree``
     - ``network``: the flax module, ``network.apply(params_tree, obs) -> [N, A]``
@@ -46,16 +51,26 @@ class Agent(NamedTuple):
 
 def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
     """Adam, or centred RMSProp with epsilon inside the sqrt (Nature DQN), optionally after
-    global-norm clipping."""
-    if cfg.name == "adam":
-        opt = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
-    else:
-        opt = optax.rmsprop(
-            cfg.learning_rate, decay=cfg.rmsprop_decay, eps=cfg.rmsprop_eps, centered=True, eps_in_sqrt=True
-        )
-    if cfg.max_grad_norm is not None:
-        opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), opt)
-    return opt
+    global-norm clipping.
+
+    Built with ``optax.inject_hyperparams``: the learning rate and the clipping norm live in the
+    optimiser state (``opt_state.hyperparams``), so members of one process may differ in them
+    (``Agent.init`` with a ``Hyper``).
+    """
+
+    def build(learning_rate, max_grad_norm):
+        if cfg.name == "adam":
+            opt = optax.adam(learning_rate, eps=cfg.adam_eps)
+        else:
+            opt = optax.rmsprop(
+                learning_rate, decay=cfg.rmsprop_decay, eps=cfg.rmsprop_eps, centered=True, eps_in_sqrt=True
+            )
+        if cfg.max_grad_norm is None:
+            return opt
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
+
+    max_grad_norm = math.inf if cfg.max_grad_norm is None else cfg.max_grad_norm
+    return optax.inject_hyperparams(build)(learning_rate=cfg.learning_rate, max_grad_norm=max_grad_norm)
 
 
 def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTransformation) -> Agent:
@@ -80,14 +95,18 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
     def q_values(params, obs):
         return network.apply(params_tree(params, obs), obs)
 
-    def init(key, example_obs) -> AgentState:
+    def init(key, example_obs, hyper: Hyper | None = None) -> AgentState:
         example_obs = jnp.asarray(example_obs)[None]
         net_key, key = jax.random.split(key)
         params, _ = ravel_pytree(network.init(net_key, example_obs))
+        opt_state = optimizer.init(params)
+        if hyper is not None:  # an optax.inject_hyperparams state (make_optimizer)
+            for name in ("learning_rate", "max_grad_norm"):
+                opt_state.hyperparams[name] = jnp.asarray(getattr(hyper, name), jnp.float32)
         return AgentState(
             params=params,
             target_params=params,
-            opt_state=optimizer.init(params),
+            opt_state=opt_state,
             step=jnp.zeros((), jnp.int32),
             key=key,
         )
@@ -99,11 +118,9 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
         return state._replace(key=key), actions
 
     td_kernel: Callable = jax.vmap(targets.double_q_learning if cfg.double else targets.q_learning)
-    loss_fn: Callable
-    if cfg.loss == "huber":
-        loss_fn = functools.partial(targets.huber_loss, delta=cfg.huber_delta)
-    else:
-        loss_fn = targets.l2_loss
+
+    def loss_fn(td, huber_delta):
+        return targets.huber_loss(td, huber_delta) if cfg.loss == "huber" else targets.l2_loss(td)
 
     def td_errors(params, target_params, batch: Batch):
         """TD errors ``[B]`` and the online Q of ``obs_tm1`` ``[B, A]``."""
@@ -120,17 +137,23 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
             td = td_kernel(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
         return td, q_tm1
 
-    def update(state: AgentState, batch: Batch, weights):
+    def update(state: AgentState, batch: Batch, weights, hyper: Hyper | None = None):
+        tau, period, huber_delta = (
+            (cfg.tau, cfg.target_update_period, cfg.huber_delta)
+            if hyper is None
+            else (hyper.tau, jnp.asarray(hyper.target_update_period).astype(jnp.int32), hyper.huber_delta)
+        )
+
         def loss_of(params):
             td, q_tm1 = td_errors(params, state.target_params, batch)
-            return jnp.mean(weights * loss_fn(td)), (td, q_tm1)
+            return jnp.mean(weights * loss_fn(td, huber_delta)), (td, q_tm1)
 
         (loss, (td, q_tm1)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         step = state.step + 1
-        synced = optax.incremental_update(params, state.target_params, cfg.tau)
-        target_params = jnp.where(step % cfg.target_update_period == 0, synced, state.target_params)
+        synced = optax.incremental_update(params, state.target_params, tau)
+        target_params = jnp.where(step % period == 0, synced, state.target_params)
         metrics = {
             "loss": loss,
             "q_mean": jnp.mean(q_tm1),

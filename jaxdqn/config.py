@@ -11,6 +11,8 @@ import dataclasses
 import math
 from typing import Literal
 
+from jaxdqn.types import Hyper
+
 ACTIVATIONS = ("relu", "tanh", "gelu", "silu", "elu")
 
 
@@ -272,6 +274,41 @@ class TrainConfig:
     def schedule_horizon(self) -> int:
         """Env steps per seed the schedules run over."""
         return self.total_steps if self.schedule_steps is None else self.schedule_steps
+
+
+# Hyper field -> (TrainConfig section, field): the settings a sweep may vary per member
+SWEEPABLE = {
+    "learning_rate": ("optim", "learning_rate"),
+    "max_grad_norm": ("optim", "max_grad_norm"),
+    "gamma": ("replay", "gamma"),
+    "start_e": ("explore", "start_e"),
+    "end_e": ("explore", "end_e"),
+    "exploration_fraction": ("explore", "exploration_fraction"),
+    "tau": ("agent", "tau"),
+    "target_update_period": ("agent", "target_update_period"),
+    "huber_delta": ("agent", "huber_delta"),
+    "alpha": ("replay", "alpha"),
+    "beta0": ("replay", "beta0"),
+}
+
+
+def hyper_of(cfg: TrainConfig) -> Hyper:
+    """The per-member hyperparameters of ``cfg`` (Python floats; no clipping -> inf)."""
+    values = {name: getattr(getattr(cfg, section), field) for name, (section, field) in SWEEPABLE.items()}
+    if values["max_grad_norm"] is None:
+        values["max_grad_norm"] = math.inf
+    return Hyper(**{name: float(value) for name, value in values.items()})
+
+
+def with_hyper(cfg: TrainConfig, values: dict) -> TrainConfig:
+    """``cfg`` with the ``SWEEPABLE`` fields named in ``values`` replaced (validated as usual)."""
+    sections: dict[str, dict] = {}
+    for name, value in values.items():
+        section, field = SWEEPABLE[name]
+        sections.setdefault(section, {})[field] = value
+    return dataclasses.replace(
+        cfg, **{section: dataclasses.replace(getattr(cfg, section), **fields) for section, fields in sections.items()}
+    )
 
 
 SECTIONS = {

@@ -33,21 +33,28 @@ import jax.numpy as jnp
 from jaxdqn import policy
 from jaxdqn.agent import Agent
 from jaxdqn.replay import Replay
-from jaxdqn.types import ActorState, TDErrors, TrainState
+from jaxdqn.types import ActorState, Hyper, TDErrors, TrainState
 
-ACTOR_FIELDS = ("replay", "actor", "noise_key", "sample_key", "pending_td", "acting_params")
+ACTOR_FIELDS = ("replay", "actor", "noise_key", "sample_key", "pending_td", "hyper", "acting_params")
 
 
 def seed_keys(seed: int, num_seeds: int, first: int = 0) -> jax.Array:
     """``[num_seeds]`` typed keys; key ``s`` is ``fold_in(key(seed), first + s)``, so seed ``s``
     gets the same stream whether it runs alone or inside any batch."""
-    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.key(seed), jnp.arange(first, first + num_seeds))
+    return member_keys(seed, jnp.arange(first, first + num_seeds))
+
+
+def member_keys(seed: int, seed_index) -> jax.Array:
+    """``[M]`` typed keys for members whose seed indices are ``seed_index [M]``: every member
+    with seed index ``i`` (whatever its setting) gets the stream of seed ``i`` of a plain run."""
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.key(seed), jnp.asarray(seed_index))
 
 
 class Core(NamedTuple):
     """Jitted, seed-batched entry points. Host arrays are ``[S, E, ...]``.
 
-    - ``init(keys [S], example_obs [*obs_shape]) -> TrainState``
+    - ``init(keys [S], example_obs [*obs_shape], hyper=None) -> TrainState``; ``hyper [S, K]``
+      gives every member its own packed ``Hyper`` (default: ``make_core``'s for all)
     - ``act_step(state, obs [S,E,...], reward [S,E], terminated [S,E], truncated [S,E])
       -> (state, actions [S,E] int32)``; reward and flags are those of the previous step
       (zeros/False at the first call). Call ``refill_noise`` first whenever the env step
@@ -57,7 +64,7 @@ class Core(NamedTuple):
       previous update (prioritised replay), samples ``gradient_steps`` batches, dispatches the
       update, and moves the pre-update parameters to ``acting_params``
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
-    - ``epsilon(env_step []) -> []`` the exploration schedule
+    - ``epsilon(state) -> [S]`` each member's exploration epsilon now
     """
 
     init: Callable
@@ -76,14 +83,18 @@ def make_core(
     num_envs: int,
     batch_size: int,
     epsilon_fn: Callable,
+    hyper: Hyper,
     gradient_steps: int = 1,
     noise_block: int = 256,
     beta_fn: Callable | None = None,
     actor_device: jax.Device | None = None,
     learner_device: jax.Device | None = None,
 ) -> Core:
-    """Wire agent, replay and exploration schedule ``epsilon_fn(env_step)`` into S-seed calls;
-    ``beta_fn(env_step)`` is the importance exponent of prioritised replay (default 1).
+    """Wire agent, replay and exploration schedule into S-member calls.
+
+    ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` and ``beta_fn(env_step,
+    beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
+    each member's ``Hyper``; ``hyper`` is the default for every member.
 
     ``actor_device`` holds replay and acting; ``learner_device`` holds the agent and runs the
     update (both default to JAX's default device).
@@ -94,7 +105,8 @@ def make_core(
     def draw_noise(key):
         return jax.random.uniform(key, (noise_block, num_envs, 2))
 
-    def init_one(key, example_obs) -> TrainState:
+    def init_one(key, example_obs, hyper_vector) -> TrainState:
+        h = Hyper.unpack(hyper_vector)
         agent_key, noise_key, first_block_key, sample_key = jax.random.split(key, 4)
         actor = ActorState(
             obs=jnp.zeros((num_envs, *example_obs.shape), example_obs.dtype),
@@ -103,7 +115,7 @@ def make_core(
             noise=draw_noise(first_block_key),
             step=jnp.zeros((), jnp.int32),
         )
-        agent_state = agent.init(agent_key, example_obs)
+        agent_state = agent.init(agent_key, example_obs, h)
         # NaN TD errors leave their rows alone, so the first refresh is a no-op
         pending_td = (
             TDErrors(
@@ -120,13 +132,19 @@ def make_core(
             noise_key=noise_key,
             sample_key=sample_key,
             pending_td=pending_td,
+            hyper=hyper_vector,
             acting_params=agent.params_tree(agent_state.params, actor.obs),
         )
 
-    def act_one(params, actor: ActorState, replay_state, obs, reward, terminated, truncated):
+    def epsilon_one(step, hyper_vector):
+        h = Hyper.unpack(hyper_vector)
+        return epsilon_fn(step, h.start_e, h.end_e, h.exploration_fraction)
+
+    def act_one(params, actor: ActorState, replay_state, hyper_vector, obs, reward, terminated, truncated):
         replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
         u = actor.noise[actor.step % noise_block]
-        actions = policy.epsilon_greedy(agent.network.apply(params, obs), epsilon_fn(actor.step), u[:, 0], u[:, 1])
+        epsilon = epsilon_one(actor.step, hyper_vector)
+        actions = policy.epsilon_greedy(agent.network.apply(params, obs), epsilon, u[:, 0], u[:, 1])
         actor = actor._replace(obs=obs, action=actions, reset=terminated | truncated, step=actor.step + 1)
         return actor, replay_state, actions
 
@@ -134,19 +152,21 @@ def make_core(
         key, block_key = jax.random.split(noise_key)
         return draw_noise(block_key), key
 
-    def sample_one(replay_state, sample_key, env_step):
+    def sample_one(replay_state, sample_key, env_step, hyper_vector):
         """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
+        h = Hyper.unpack(hyper_vector)
         keys = jax.random.split(sample_key, gradient_steps + 1)
-        beta = beta_fn(env_step) if beta_fn else 1.0
-        batches = jax.vmap(lambda k: replay.sample(replay_state, k, batch_size, beta))(keys[1:])
+        beta = beta_fn(env_step, h.beta0) if beta_fn else 1.0
+        batches = jax.vmap(lambda k: replay.sample(replay_state, k, batch_size, beta, h.gamma))(keys[1:])
         return batches, keys[0]
 
     update_priorities = cast(Callable, replay.update_priorities)  # both set when prioritised
     sync, sync_fits = cast(Callable, replay.sync), cast(Callable, replay.sync_fits)
 
-    def refresh_and_sample_one(replay_state, sample_key, env_step, pending: TDErrors):
-        replay_state = update_priorities(replay_state, pending.index.ravel(), pending.td.ravel())
-        return (replay_state, *sample_one(replay_state, sample_key, env_step))
+    def refresh_and_sample_one(replay_state, sample_key, env_step, pending: TDErrors, hyper_vector):
+        alpha = Hyper.unpack(hyper_vector).alpha
+        replay_state = update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
+        return (replay_state, *sample_one(replay_state, sample_key, env_step, hyper_vector))
 
     def sync_all_seeds(replay_states):
         """One ``lax.cond`` for all seeds (a per-seed one under vmap would run both paths)."""
@@ -157,12 +177,15 @@ def make_core(
             replay_states,
         )
 
-    def prioritized_sample(replay_states, sample_keys, env_steps, pending: TDErrors):
-        return jax.vmap(refresh_and_sample_one)(sync_all_seeds(replay_states), sample_keys, env_steps, pending)
+    def prioritized_sample(replay_states, sample_keys, env_steps, pending: TDErrors, hyper_vectors):
+        synced = sync_all_seeds(replay_states)
+        return jax.vmap(refresh_and_sample_one)(synced, sample_keys, env_steps, pending, hyper_vectors)
 
-    def train_one(params, agent_state, batches):
+    def train_one(params, agent_state, batches, hyper_vector):
+        h = Hyper.unpack(hyper_vector)
+
         def gradient_step(state, batch):
-            state, td, metrics = agent.update(state, batch, batch.weight)
+            state, td, metrics = agent.update(state, batch, batch.weight, h)
             return state, (td, metrics)
 
         agent_state, (td, metrics) = jax.lax.scan(gradient_step, agent_state._replace(params=params), batches)
@@ -170,7 +193,7 @@ def make_core(
         metrics["td_nonfinite"] = jnp.sum(~jnp.isfinite(td))  # such errors never reach the priorities
         return agent_state, metrics, td
 
-    init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None)))
+    init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None, 0)))
     act_jit = jax.jit(jax.vmap(act_one), donate_argnums=(1, 2))
     refill_jit = jax.jit(jax.vmap(refill_one))
     if replay.prioritized:
@@ -179,10 +202,13 @@ def make_core(
         sample_jit = jax.jit(jax.vmap(sample_one), donate_argnums=1)
     train_jit = jax.jit(jax.vmap(train_one), donate_argnums=1)
     params_tree_jit = jax.jit(jax.vmap(agent.params_tree))
+    epsilon_jit = jax.jit(jax.vmap(epsilon_one))
     greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
 
-    def init(keys, example_obs) -> TrainState:
-        state = init_jit(keys, jnp.asarray(example_obs))
+    def init(keys, example_obs, hyper_vectors=None) -> TrainState:
+        if hyper_vectors is None:
+            hyper_vectors = jnp.tile(hyper.pack(), (keys.shape[0], 1))
+        state = init_jit(keys, jnp.asarray(example_obs), jnp.asarray(hyper_vectors, jnp.float32))
         return state._replace(
             agent=jax.device_put(state.agent, learner_device),
             **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
@@ -190,7 +216,7 @@ def make_core(
 
     def act_step(state: TrainState, obs, reward, terminated, truncated):
         actor, replay_state, actions = act_jit(
-            state.acting_params, state.actor, state.replay, obs, reward, terminated, truncated
+            state.acting_params, state.actor, state.replay, state.hyper, obs, reward, terminated, truncated
         )
         return state._replace(actor=actor, replay=replay_state), actions
 
@@ -206,13 +232,16 @@ def make_core(
         replay_state = state.replay
         if replay.prioritized:
             pending = state.pending_td._replace(td=to_device(state.pending_td.td, actor_device))
-            replay_state, batches, sample_key = sample_jit(replay_state, state.sample_key, state.actor.step, pending)
+            replay_state, batches, sample_key = sample_jit(
+                replay_state, state.sample_key, state.actor.step, pending, state.hyper
+            )
         else:
-            batches, sample_key = sample_jit(replay_state, state.sample_key, state.actor.step)
+            batches, sample_key = sample_jit(replay_state, state.sample_key, state.actor.step, state.hyper)
         params = state.agent.params  # acting goes on with these while the update runs
         acting_params = params_tree_jit(to_device(params, actor_device), state.actor.obs)
         without_params = state.agent._replace(params=None)  # type: ignore[arg-type]  # donated without them
-        agent_state, metrics, td = train_jit(params, without_params, to_device(batches, learner_device))
+        hyper_vectors = to_device(state.hyper, learner_device)
+        agent_state, metrics, td = train_jit(params, without_params, to_device(batches, learner_device), hyper_vectors)
         pending_td = TDErrors(index=batches.index, td=td) if replay.prioritized else None
         return state._replace(
             agent=agent_state,
@@ -228,6 +257,6 @@ def make_core(
         refill_noise=refill_noise,
         train_step=train_step,
         greedy_actions=greedy_jit,
-        epsilon=jax.jit(epsilon_fn),
+        epsilon=lambda state: epsilon_jit(state.actor.step, state.hyper),
         noise_block=noise_block,
     )

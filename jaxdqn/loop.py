@@ -185,9 +185,9 @@ def training_loop(
             for name in ("loss", "q_mean"):
                 check_finite(f"training {name}", fetched[name], step)
             check_td_errors(fetched["td_nonfinite"], step)
-            epsilon = float(np.asarray(core.epsilon(state.actor.step[0])))
+            epsilon = np.asarray(core.epsilon(state))
             rows += [
-                {"step": step, "seed": s, "epsilon": epsilon, **{k: float(v[s]) for k, v in fetched.items()}}
+                {"step": step, "seed": s, "epsilon": float(epsilon[s]), **{k: float(v[s]) for k, v in fetched.items()}}
                 for s in range(num_seeds)
             ]
         if eval_now:

@@ -11,8 +11,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import optax
 
-from jaxdqn.config import ExplorationConfig
-
 
 def epsilon_greedy(q, epsilon, u_explore, u_action):
     """Greedy action w.p. ``1 - epsilon``, else uniform over the A actions.
@@ -26,20 +24,32 @@ def epsilon_greedy(q, epsilon, u_explore, u_action):
     return jnp.where(u_explore < epsilon, random, greedy)
 
 
-def beta_schedule(beta0: float, total_steps: int) -> optax.Schedule:
-    """Importance exponent of prioritised replay: ``beta0 -> 1`` linearly over ``total_steps``
-    env steps, then 1 (Schaul et al. 2016)."""
-    return optax.linear_schedule(beta0, 1.0, max(1, total_steps))
+def beta_schedule(total_steps: int):
+    """Importance exponent of prioritised replay: ``beta(step, beta0)`` runs ``beta0 -> 1``
+    linearly over ``total_steps`` env steps, then stays 1 (Schaul et al. 2016)."""
+
+    def beta(step, beta0):
+        return optax.linear_schedule(beta0, 1.0, max(1, total_steps))(step)
+
+    return beta
 
 
-def epsilon_schedule(cfg: ExplorationConfig, total_steps: int) -> optax.Schedule:
-    """Epsilon as a function of the env step: ``start_e -> end_e`` over
-    ``exploration_fraction * total_steps`` steps, then constant.
+def epsilon_schedule(kind: str, total_steps: int):
+    """``epsilon(step, start_e, end_e, exploration_fraction)``: ``start_e -> end_e`` over
+    ``T = max(1, floor(exploration_fraction * total_steps))`` steps, then constant.
 
-    ``linear``: ``optax.linear_schedule``; ``exponential``: ``start_e * (end_e / start_e) **
-    (t / T)`` via ``optax.exponential_decay`` clipped at ``end_e``.
+    ``linear``: ``start_e + (end_e - start_e) * min(t / T, 1)``; ``exponential``:
+    ``start_e * (end_e / start_e) ** min(t / T, 1)``, the same line in log space. Both are
+    ``optax.linear_schedule`` on the progress ``t / T``, so the values may be traced (one
+    member's hyperparameters, see ``jaxdqn.types.Hyper``).
     """
-    decay_steps = max(1, int(cfg.exploration_fraction * total_steps))
-    if cfg.schedule == "linear":
-        return optax.linear_schedule(cfg.start_e, cfg.end_e, decay_steps)
-    return optax.exponential_decay(cfg.start_e, decay_steps, decay_rate=cfg.end_e / cfg.start_e, end_value=cfg.end_e)
+    if kind not in ("linear", "exponential"):
+        raise ValueError(f"schedule={kind!r} is invalid: choose 'linear' or 'exponential'.")
+
+    def epsilon(step, start_e, end_e, exploration_fraction):
+        progress = step / jnp.maximum(1.0, jnp.floor(exploration_fraction * total_steps))
+        if kind == "linear":
+            return optax.linear_schedule(start_e, end_e, 1)(progress)
+        return jnp.exp(optax.linear_schedule(jnp.log(start_e), jnp.log(end_e), 1)(progress))
+
+    return epsilon

@@ -55,12 +55,14 @@ class Replay(NamedTuple):
 
     - ``init(example_obs [*obs_shape]) -> ReplayState``
     - ``add(state, obs [E, ...], action [E], reward [E], terminated [E], truncated [E], reset [E])``
-    - ``sample(state, key, batch_size, beta=1.0) -> Batch`` (``batch_size`` is static; ``beta``
-      is the importance exponent of prioritised sampling)
+    - ``sample(state, key, batch_size, beta=1.0, gamma=None) -> Batch`` (``batch_size`` is
+      static; ``beta`` is the importance exponent of prioritised sampling; ``gamma`` may be
+      traced, default: the one the replay was built with)
     - ``sync(state, whole=None) -> state``: prioritised only (else ``None``); gives the rows
       added since the last sync their priorities (prioritised sampling sees the rows as of the
       last sync); ``sync_fits(state) -> [] bool`` whether ``whole=False`` suffices
-    - ``update_priorities(state, index [K], td [K]) -> state`` (prioritised only, else ``None``)
+    - ``update_priorities(state, index [K], td [K], alpha=None) -> state`` (prioritised only,
+      else ``None``)
     - ``valid_mask(state) -> [C, E] bool`` rows that can start a transition
     - ``prioritized``: whether sampling follows the priorities
     """
@@ -95,6 +97,7 @@ def make_replay(
     if n_step >= capacity:
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")
     num_rows = capacity * num_envs
+    default_gamma, default_alpha = gamma, alpha
     sync_rows = min(sync_every + 1, capacity)  # rows per env a windowed sync recomputes
 
     def init(example_obs) -> ReplayState:
@@ -138,7 +141,7 @@ def make_replay(
     def valid_mask(state: ReplayState):
         return row_valid(state, jnp.arange(capacity)[:, None], jnp.arange(num_envs)[None, :])
 
-    def transitions(state: ReplayState, slot, env, weight) -> Batch:
+    def transitions(state: ReplayState, slot, env, weight, gamma) -> Batch:
         """The n-step transitions that start at rows ``(slot [B], env [B])``.
 
         ``G = sum_j alive_j * prod_{k<j} d_k * r_j`` and ``Gamma = prod_{alive k} d_k`` with
@@ -171,7 +174,7 @@ def make_replay(
             weight=weight.astype(jnp.float32),
         )
 
-    def sample_uniform(state: ReplayState, key, batch_size: int) -> Batch:
+    def sample_uniform(state: ReplayState, key, batch_size: int, gamma) -> Batch:
         size = jnp.minimum(state.count, capacity)
         oldest = jnp.where(state.count > capacity, state.count % capacity, 0)
         # Candidates are uniform over the (size - 1) * E rows that have a successor; the first
@@ -181,21 +184,22 @@ def make_replay(
         ok = (state.flags[slots, envs] & RESET) == 0
         first = jnp.argmax(ok, axis=1)
         pick = jnp.arange(batch_size)
-        return transitions(state, slots[pick, first], envs[pick, first], ok[pick, first])
+        return transitions(state, slots[pick, first], envs[pick, first], ok[pick, first], gamma)
 
-    def sample_prioritized(state: ReplayState, key, batch_size: int, beta) -> Batch:
+    def sample_prioritized(state: ReplayState, key, batch_size: int, beta, gamma) -> Batch:
         index = sum_tree.sample(state.priorities, key, batch_size)
         priority = sum_tree.get(state.priorities, index)
         # (N P(i))**-beta / max_j (N P(j))**-beta == (p_i / min_j p_j)**-beta: N and the total
         # cancel, so no pass over the buffer counts the valid rows. An empty tree gives weight 0.
         smallest = jnp.min(jnp.where(priority > 0, priority, jnp.inf))
         weight = jnp.where(priority > 0, (priority / smallest) ** -beta, 0.0)
-        return transitions(state, index // num_envs, index % num_envs, weight)
+        return transitions(state, index // num_envs, index % num_envs, weight, gamma)
 
-    def sample(state: ReplayState, key, batch_size: int, beta=1.0) -> Batch:
+    def sample(state: ReplayState, key, batch_size: int, beta=1.0, gamma=None) -> Batch:
+        gamma = default_gamma if gamma is None else gamma
         if prioritized:
-            return sample_prioritized(state, key, batch_size, beta)
-        return sample_uniform(state, key, batch_size)
+            return sample_prioritized(state, key, batch_size, beta, gamma)
+        return sample_uniform(state, key, batch_size, gamma)
 
     def sync_fits(state: ReplayState):
         """``[]`` bool: the rows added since the last sync fit the windowed path of ``sync``."""
@@ -236,14 +240,15 @@ def make_replay(
             tree = (rebuilt if whole else windowed)(state.priorities)
         return state._replace(priorities=tree, synced=state.count)
 
-    def update_priorities(state: ReplayState, index, td) -> ReplayState:
+    def update_priorities(state: ReplayState, index, td, alpha=None) -> ReplayState:
         """Leaves ``index [K]`` <- ``(|td| + eps)**alpha``, except for non-finite ``td [K]`` and
-        rows not sampleable now (e.g. the newest row); the running max follows.
+        rows not sampleable now (e.g. the newest row); the running max follows. ``alpha``
+        defaults to the one the replay was built with.
 
         Validity is read from the flags and the cursor (the tree's leaf is positive exactly on
         valid rows once synced), not from the tree, so the tree is updated in place.
         """
-        fresh = (jnp.abs(td) + priority_eps) ** alpha
+        fresh = (jnp.abs(td) + priority_eps) ** (default_alpha if alpha is None else alpha)
         usable = jnp.isfinite(fresh) & row_valid(state, index // num_envs, index % num_envs)
         return state._replace(
             priorities=sum_tree.set(state.priorities, jnp.where(usable, index, -1), fresh),

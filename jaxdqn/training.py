@@ -28,7 +28,7 @@ import numpy as np
 from jaxdqn import core as core_lib
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.checkpoint import RunCheckpoints
-from jaxdqn.config import TrainConfig, train_config_from_dict
+from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict
 from jaxdqn.envs import HostEnvs
 from jaxdqn.loop import LoopState, training_loop
 from jaxdqn.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
@@ -72,8 +72,9 @@ def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
         replay=replay,
         num_envs=cfg.num_envs,
         batch_size=rc.batch_size,
-        epsilon_fn=epsilon_schedule(cfg.explore, vector_steps),
-        beta_fn=beta_schedule(rc.beta0, vector_steps) if rc.prioritized else None,
+        epsilon_fn=epsilon_schedule(cfg.explore.schedule, vector_steps),
+        hyper=hyper_of(cfg),
+        beta_fn=beta_schedule(vector_steps) if rc.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
         actor_device=actor_device,
         learner_device=learner_device,

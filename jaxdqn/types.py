@@ -9,6 +9,39 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
+
+
+class Hyper(NamedTuple):
+    """The numeric hyperparameters that may differ between the members of one process (a sweep's
+    settings): each ``[]`` float32 for one member.
+
+    They are read inside the jitted functions, so one compiled program serves every setting;
+    whatever changes an array shape (network sizes, batch size, n-step, capacity) or the program
+    (double, dueling, loss kind, prioritised or not) stays a constant of the built functions.
+    ``TrainState.hyper`` holds them packed into one ``[K]`` vector (``pack`` / ``unpack``), so the
+    per-step call takes one leaf for all of them.
+    """
+
+    learning_rate: Any
+    max_grad_norm: Any  # inf: no clipping
+    gamma: Any
+    start_e: Any
+    end_e: Any
+    exploration_fraction: Any
+    tau: Any
+    target_update_period: Any  # a whole number of gradient updates
+    huber_delta: Any
+    alpha: Any
+    beta0: Any
+
+    def pack(self) -> jax.Array:
+        """``[K]`` float32 vector in field order."""
+        return jnp.stack([jnp.asarray(v, jnp.float32) for v in self])
+
+    @classmethod
+    def unpack(cls, vector) -> Hyper:
+        return cls(*(vector[i] for i in range(len(cls._fields))))
 
 
 class AgentState(NamedTuple):
@@ -94,5 +127,6 @@ class TrainState(NamedTuple):
     sample_key: jax.Array  # [] typed PRNG key of replay sampling
     pending_td: Any  # TDErrors or None: prioritised replay: the latest update's TD errors, written into
     # the priorities by the next train_step (so acting never waits for the update), else None
+    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed
     acting_params: Any  # flax pytree of agent.params from before the latest update (acting reads it
     # as a tree: slicing the flat vector inside the per-step call cost ~20 us, once per update it is free)

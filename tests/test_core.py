@@ -8,12 +8,26 @@ import pytest
 from jaxdqn import core as core_lib
 from jaxdqn import sum_tree
 from jaxdqn.agent import make_agent, make_optimizer
-from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import RESET, make_replay
+from jaxdqn.types import Hyper
 
 NUM_ENVS, OBS_DIM, BATCH = 2, 3, 8
+HYPER = Hyper(
+    learning_rate=1e-2,
+    max_grad_norm=float("inf"),
+    gamma=0.9,
+    start_e=1.0,
+    end_e=0.1,
+    exploration_fraction=0.5,
+    tau=1.0,
+    target_update_period=4,
+    huber_delta=1.0,
+    alpha=0.6,
+    beta0=0.4,
+)
 
 
 def make_test_agent(double=True):
@@ -36,16 +50,16 @@ def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=F
         priority_eps=1e-3,
         sync_every=2,
     )
-    schedule = epsilon_schedule(ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=0.5), 60)
     return core_lib.make_core(
         agent=agent,
         replay=replay,
         num_envs=NUM_ENVS,
         batch_size=BATCH,
-        epsilon_fn=schedule,
+        epsilon_fn=epsilon_schedule("linear", 60),
+        hyper=HYPER,
         gradient_steps=gradient_steps,
         noise_block=noise_block,
-        beta_fn=beta_schedule(0.4, 60) if prioritized else None,
+        beta_fn=beta_schedule(60) if prioritized else None,
         **devices,
     )
 

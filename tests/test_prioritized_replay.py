@@ -8,7 +8,6 @@ from test_replay import fill
 
 from jaxdqn import sum_tree
 from jaxdqn.loop import NonFiniteError, check_td_errors
-from jaxdqn.policy import beta_schedule
 
 
 def leaves(state):
@@ -66,13 +65,6 @@ def test_importance_weights_against_hand_computed_values():
     np.testing.assert_allclose(np.asarray(batch.weight), raw[index] / raw[in_batch].max(), rtol=1e-5)
     counts = np.bincount(index, minlength=4)
     np.testing.assert_allclose(counts / 64, prob, atol=1.5 / 64)  # stratified: within one draw per row
-
-
-def test_beta_schedule_is_linear_from_beta0_to_one():
-    beta = beta_schedule(0.4, 1000)
-    np.testing.assert_allclose(
-        [float(beta(t)) for t in (0, 250, 500, 1000, 5000)], [0.4, 0.55, 0.7, 1.0, 1.0], rtol=1e-6
-    )
 
 
 def test_nonfinite_td_errors_stop_the_run_with_step_and_seed():
