@@ -127,6 +127,11 @@ class RunCheckpoints:
         restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(agent=ocp.args.StandardRestore()))
         return np.asarray(restored.agent["params"])
 
+    def restore_meta(self, step: int | None = None) -> dict:
+        """The ``meta`` item (env state left base64-encoded)."""
+        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(restored.meta)
+
     def restore_config(self, step: int | None = None) -> dict:
         restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
         return dict(restored.config)

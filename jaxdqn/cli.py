@@ -5,7 +5,9 @@
   ``--checkpoint-every``, ``--tensorboard``, ...) and one flag per field of each section
   (``--agent.double``, ``--replay.n-step``, ``--loop.train-freq``, ...). ``--preset NAME`` picks
   the defaults that the other flags then override.
-- ``jaxdqn train --resume DIR [--total-steps N]``: continue a saved run.
+- ``jaxdqn train --resume DIR [--total-steps N]``: continue a saved run (or sweep).
+- ``jaxdqn sweep [train flags] --grid lr=1e-4,1e-3 gamma=0.98,0.99 [--random N]``: every
+  setting x ``--num-seeds`` seeds in one process (``jaxdqn.sweeps``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
 """
@@ -28,6 +30,7 @@ USAGE = """usage: jaxdqn COMMAND [--help] [flags]
 
 commands:
   train   train DQN on S seeds in one process (jaxdqn train --resume DIR continues a saved run)
+  sweep   train a grid (or random draws) of hyperparameter settings x S seeds in one process
   eval    evaluate every seed of a saved run from a checkpoint
   plot    learning curves of one or more runs as a PNG"""
 
@@ -92,6 +95,46 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+def parse_sweep(argv: list[str]):
+    """``(TrainConfig, settings)`` from sweep flags: ``--grid SPEC ...`` and ``--random N`` are the
+    sweep's own, everything else is a ``jaxdqn train`` flag."""
+    from jaxdqn.sweeps import grid, random_settings
+
+    pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    pre.add_argument("--grid", nargs="+", default=None)
+    pre.add_argument("--random", type=int, default=None)
+    known, rest = pre.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        print(
+            "jaxdqn sweep [train flags] --grid NAME=V1,V2 [NAME=V1,V2 ...] | --random N --grid NAME=LO:HI[:log] ...\n"
+            "  runs every setting x --num-seeds seeds in one process; the train flags are below.\n"
+        )
+    cfg = parse_train_config(rest)
+    if not known.grid:
+        raise ValueError("jaxdqn sweep needs --grid NAME=VALUES ... (e.g. --grid lr=1e-4,1e-3 gamma=0.98,0.99)")
+    settings = grid(known.grid) if known.random is None else random_settings(known.grid, known.random, cfg.seed)
+    return cfg, settings
+
+
+def sweep_command(argv: list[str]) -> int:
+    from jaxdqn.sweeps import setting_label
+    from jaxdqn.training import sweep
+
+    try:
+        cfg, settings = parse_sweep(argv)
+        result = sweep(cfg, settings)
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    except (ValueError, TypeError, argparse.ArgumentError) as error:
+        return fail("sweep", error)
+    summary = result.summary
+    print(json.dumps({k: summary[k] for k in ("env_id", "num_seeds", "total_steps", "wall_s", "sps")}))
+    print(f"final eval return over {cfg.num_seeds} seeds, per setting:")
+    for row in summary["settings"]:
+        print(f"  {setting_label(row['params'])}: {row['mean']:.2f} +- {row['std']:.2f} (IQM {row['iqm']:.2f})")
+    return 0
+
+
 def parse_eval(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="jaxdqn eval", description="Evaluate every seed of a saved run from one of its checkpoints."
@@ -108,6 +151,7 @@ def parse_eval(argv: list[str]) -> argparse.Namespace:
 
 def eval_command(argv: list[str]) -> int:
     from jaxdqn.evaluation import evaluate_run
+    from jaxdqn.sweeps import setting_label
 
     args = parse_eval(argv)
     try:
@@ -124,6 +168,8 @@ def eval_command(argv: list[str]) -> int:
     print(f"{result['env_id']} at step {result['step']}, {args.episodes} episodes per seed, epsilon {args.epsilon}:")
     for s, row in enumerate(result["per_seed"]):
         print(f"  seed {s}: {row['mean']:.2f} +- {row['std']:.2f}")
+    for row in result.get("settings", []):
+        print(f"  setting {setting_label(row['params'])}: {row['mean']:.2f} +- {row['std']:.2f} over its seeds")
     over = result["over_seeds"]
     ci = f", 95% CI [{over['ci95'][0]:.2f}, {over['ci95'][1]:.2f}]" if over["ci95"] else ""
     print(f"over {len(result['per_seed'])} seeds: {over['mean']:.2f} +- {over['std']:.2f} (IQM {over['iqm']:.2f}{ci})")
@@ -157,7 +203,7 @@ def plot_command(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": train_command, "eval": eval_command, "plot": plot_command}
+COMMANDS = {"train": train_command, "sweep": sweep_command, "eval": eval_command, "plot": plot_command}
 
 
 def use_two_cpu_devices() -> None:

@@ -5,11 +5,14 @@ pending row of step t-1 (now that its reward and flags are known), acts on the o
 step t and returns the actions; every ``train_freq`` steps ``train_step`` samples a batch
 (a quick read of the replay) and dispatches the update, and the host goes on stepping the envs.
 Acting uses the parameters from before the latest update (``TrainState.acting_params``, one
-update old), so the update and acting never wait for each other; with an ``actor_device`` and a
-``learner_device`` (two CPU devices on a 2-core machine) the update then runs on one core while
-the host and ``act_step`` use the other. Exploration noise comes from a block of uniforms that
-``refill_noise`` redraws every ``noise_block`` steps, because a per-step program that contains
-device RNG costs several times more than one that only reads an array.
+update old), so the update and acting never wait for each other; with an ``actor_placement`` and
+a ``learner_placement`` on two devices (two CPU devices on a 2-core machine) the update then runs
+on one core while the host and ``act_step`` use the other. A placement may also be a
+``NamedSharding`` of the member axis over a mesh of devices: every state leaf then lives sharded
+across them and the jitted calls run SPMD, with the same per-member results. Exploration noise
+comes from a block of uniforms that ``refill_noise`` redraws every ``noise_block`` steps, because
+a per-step program that contains device RNG costs several times more than one that only reads an
+array.
 
 With prioritised replay, ``train_step`` first syncs the priorities with the rows added since the
 last call and writes the previous update's TD errors into them, then samples: the order of the
@@ -87,8 +90,8 @@ def make_core(
     gradient_steps: int = 1,
     noise_block: int = 256,
     beta_fn: Callable | None = None,
-    actor_device: jax.Device | None = None,
-    learner_device: jax.Device | None = None,
+    actor_placement: jax.Device | jax.sharding.Sharding | None = None,
+    learner_placement: jax.Device | jax.sharding.Sharding | None = None,
 ) -> Core:
     """Wire agent, replay and exploration schedule into S-member calls.
 
@@ -96,11 +99,12 @@ def make_core(
     beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
     each member's ``Hyper``; ``hyper`` is the default for every member.
 
-    ``actor_device`` holds replay and acting; ``learner_device`` holds the agent and runs the
-    update (both default to JAX's default device).
+    ``actor_placement`` holds replay and acting; ``learner_placement`` holds the agent and runs
+    the update (a device, or a sharding of the leading member axis; both default to JAX's
+    default device).
     """
-    actor_device = actor_device or jax.devices()[0]
-    learner_device = learner_device or actor_device
+    actor_placement = actor_placement or jax.devices()[0]
+    learner_placement = learner_placement or actor_placement
 
     def draw_noise(key):
         return jax.random.uniform(key, (noise_block, num_envs, 2))
@@ -210,8 +214,8 @@ def make_core(
             hyper_vectors = jnp.tile(hyper.pack(), (keys.shape[0], 1))
         state = init_jit(keys, jnp.asarray(example_obs), jnp.asarray(hyper_vectors, jnp.float32))
         return state._replace(
-            agent=jax.device_put(state.agent, learner_device),
-            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_device),
+            agent=jax.device_put(state.agent, learner_placement),
+            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_placement),
         )
 
     def act_step(state: TrainState, obs, reward, terminated, truncated):
@@ -226,22 +230,24 @@ def make_core(
 
     def to_device(tree, device):
         # device_put costs ~18 us per leaf even onto the device a leaf is already on
-        return tree if actor_device == learner_device else jax.device_put(tree, device)
+        return tree if actor_placement == learner_placement else jax.device_put(tree, device)
 
     def train_step(state: TrainState):
         replay_state = state.replay
         if replay.prioritized:
-            pending = state.pending_td._replace(td=to_device(state.pending_td.td, actor_device))
+            pending = state.pending_td._replace(td=to_device(state.pending_td.td, actor_placement))
             replay_state, batches, sample_key = sample_jit(
                 replay_state, state.sample_key, state.actor.step, pending, state.hyper
             )
         else:
             batches, sample_key = sample_jit(replay_state, state.sample_key, state.actor.step, state.hyper)
         params = state.agent.params  # acting goes on with these while the update runs
-        acting_params = params_tree_jit(to_device(params, actor_device), state.actor.obs)
+        acting_params = params_tree_jit(to_device(params, actor_placement), state.actor.obs)
         without_params = state.agent._replace(params=None)  # type: ignore[arg-type]  # donated without them
-        hyper_vectors = to_device(state.hyper, learner_device)
-        agent_state, metrics, td = train_jit(params, without_params, to_device(batches, learner_device), hyper_vectors)
+        hyper_vectors = to_device(state.hyper, learner_placement)
+        agent_state, metrics, td = train_jit(
+            params, without_params, to_device(batches, learner_placement), hyper_vectors
+        )
         pending_td = TDErrors(index=batches.index, td=td) if replay.prioritized else None
         return state._replace(
             agent=agent_state,

@@ -1,11 +1,11 @@
-"""Host side: S seeds x E envs of one gymnasium id, stepped outside ``jit``.
+"""Host side: S seeds x E envs of one gymnasium id (per sweep setting), stepped outside ``jit``.
 
-All ``S * E`` envs live in ONE gymnasium vector env: its numpy-vectorised form where the id has
-one (e.g. CartPole) and there are at least 4 envs, since its cost per call is nearly flat in the
-number of envs; ``SyncVectorEnv`` otherwise. Arrays are reshaped to ``[S, E, ...]``. The autoreset
-mode is fixed to NEXT_STEP: the step after an episode end is a reset step whose action is
-ignored, and the core marks that row RESET so it is never stored as a transition (see
-``jaxdqn.replay``).
+All ``S * E`` envs of a run live in ONE gymnasium vector env (a sweep has one per setting): its
+numpy-vectorised form where the id has one (e.g. CartPole) and there are at least 4 envs, since
+its cost per call is nearly flat in the number of envs; ``SyncVectorEnv`` otherwise. Arrays are
+reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP: the step after an episode
+end is a reset step whose action is ignored, and the core marks that row RESET so it is never
+stored as a transition (see ``jaxdqn.replay``).
 """
 
 from __future__ import annotations
@@ -51,50 +51,63 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
 NUMPY_VECTOR_MIN_ENVS = 4
 
 
-class HostEnvs:
-    """``num_seeds * num_envs`` envs as one NEXT_STEP vector env with ``[S, E, ...]`` arrays.
+def make_vector_env(env_id: str, total: int) -> gym.vector.VectorEnv:
+    """``total`` envs of ``env_id`` as one NEXT_STEP vector env (numpy-vectorised where it pays)."""
+    try:
+        if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
+            vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
+        else:
+            vec = gym.make_vec(
+                env_id,
+                num_envs=total,
+                vectorization_mode="sync",
+                vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP},
+            )
+    except gym.error.DependencyNotInstalled as error:
+        raise ValueError(
+            f"env_id={env_id!r} needs a package that is not installed ({error}); "
+            "install jaxdqn's extra for it, e.g. pip install -e '.[box2d]' for LunarLander."
+        ) from error
+    if vec.metadata.get("autoreset_mode") != AutoresetMode.NEXT_STEP:
+        vec.close()
+        raise ValueError(f"env_id={env_id!r}: its vector env does not use NEXT_STEP autoreset, which jaxdqn needs.")
+    return vec
 
-    Observations are cast to float32 unless they are uint8 (frames stay uint8); rewards are
-    float32, flags bool.
+
+class HostEnvs:
+    """``groups`` vector envs of ``num_seeds * num_envs`` NEXT_STEP envs each, with
+    ``[groups * num_seeds, E, ...]`` arrays.
+
+    Every group is built and seeded exactly as the envs of a plain run of ``num_seeds`` seeds,
+    so member ``(group k, seed i)`` of a sweep sees the env stream of seed ``i`` of that run (a
+    numpy-vectorised env draws all its envs from one generator, so one big vector env would
+    not). Observations are cast to float32 unless they are uint8 (frames stay uint8); rewards
+    are float32, flags bool.
     """
 
-    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int):
+    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int, groups: int = 1):
         check_env_id(env_id)
-        self.shape = (num_seeds, num_envs)
+        self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
-        total = num_seeds * num_envs
-        try:
-            if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
-                self.vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
-            else:
-                self.vec = gym.make_vec(
-                    env_id,
-                    num_envs=total,
-                    vectorization_mode="sync",
-                    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP},
-                )
-        except gym.error.DependencyNotInstalled as error:
-            raise ValueError(
-                f"env_id={env_id!r} needs a package that is not installed ({error}); "
-                "install jaxdqn's extra for it, e.g. pip install -e '.[box2d]' for LunarLander."
-            ) from error
-        if self.vec.metadata.get("autoreset_mode") != AutoresetMode.NEXT_STEP:
-            self.vec.close()
-            raise ValueError(f"env_id={env_id!r}: its vector env does not use NEXT_STEP autoreset, which jaxdqn needs.")
-        space = self.vec.single_observation_space
-        check_spaces(env_id, space, self.vec.single_action_space)
-        self.num_actions = int(typing.cast(gym.spaces.Discrete, self.vec.single_action_space).n)
+        self.vecs = [make_vector_env(env_id, num_seeds * num_envs)]
+        self.vecs += [make_vector_env(env_id, num_seeds * num_envs) for _ in range(groups - 1)]
+        first = self.vecs[0]
+        space = first.single_observation_space
+        check_spaces(env_id, space, first.single_action_space)
+        self.num_actions = int(typing.cast(gym.spaces.Discrete, first.single_action_space).n)
         self.obs_dtype = np.uint8 if space.dtype == np.uint8 else np.float32
         self.obs_shape: tuple[int, ...] = tuple(space.shape or ())
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        """Reset every env; ``seed`` (default: the constructor's) seeds them deterministically."""
-        obs, _ = self.vec.reset(seed=self.seed if seed is None else seed)
-        return self._split(obs)
+        """Reset every env; ``seed`` (default: the constructor's) seeds each group alike."""
+        seed = self.seed if seed is None else seed
+        return self._split(np.concatenate([vec.reset(seed=seed)[0] for vec in self.vecs]))
 
     def step(self, actions: np.ndarray):
-        """``actions [S, E]`` -> obs ``[S, E, ...]``, reward, terminated, truncated ``[S, E]``."""
-        obs, reward, terminated, truncated, _ = self.vec.step(np.asarray(actions).reshape(-1))
+        """``actions [M, E]`` -> obs ``[M, E, ...]``, reward, terminated, truncated ``[M, E]``."""
+        per_group = np.asarray(actions).reshape(len(self.vecs), -1)
+        results = [vec.step(a)[:4] for vec, a in zip(self.vecs, per_group)]
+        obs, reward, terminated, truncated = (np.concatenate(parts) for parts in zip(*results))
         s = self.shape
         return self._split(obs), reward.astype(np.float32).reshape(s), terminated.reshape(s), truncated.reshape(s)
 
@@ -102,23 +115,25 @@ class HostEnvs:
         return np.asarray(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
 
     def get_state(self) -> bytes | None:
-        """The vector env's state as a pickle (everything but its env factories), or ``None``
+        """The vector envs' state as a pickle (everything but their env factories), or ``None``
         where it cannot be pickled; ``set_state`` puts it back.
 
         Envs built on ``gymnasium.utils.EzPickle`` (Box2D, MuJoCo, Atari) pickle their
         constructor arguments, not their state, so they count as not picklable.
         """
-        singles = getattr(self.vec, "envs", [self.vec])
+        singles = [env for vec in self.vecs for env in getattr(vec, "envs", [vec])]
         if any(isinstance(env.unwrapped, EzPickle) for env in singles):
             return None
-        state = {name: value for name, value in vars(self.vec).items() if name != "env_fns"}
+        states = [{name: value for name, value in vars(vec).items() if name != "env_fns"} for vec in self.vecs]
         try:
-            return pickle.dumps(state)
+            return pickle.dumps(states)
         except (pickle.PicklingError, TypeError, AttributeError, ValueError):
             return None
 
     def set_state(self, state: bytes) -> None:
-        vars(self.vec).update(pickle.loads(state))
+        for vec, saved in zip(self.vecs, pickle.loads(state), strict=True):
+            vars(vec).update(saved)
 
     def close(self) -> None:
-        self.vec.close()
+        for vec in self.vecs:
+            vec.close()

@@ -67,7 +67,9 @@ def evaluate_run(
     Each seed plays ``episodes`` episodes (in parallel envs, seeded from ``seed``); with
     ``epsilon > 0`` each action is uniform w.p. epsilon. Returns ``returns [S][episodes]``,
     ``per_seed`` mean and std, and ``over_seeds``: the mean, std, IQM and 95% bootstrap CI of
-    the per-seed means. ``video``: also record one episode of seed 0 as this mp4 file.
+    the per-seed means. For a sweep the rows are its members (setting-major) and ``settings``
+    holds each setting's values with the statistics over its seeds. ``video``: also record one
+    episode of seed 0 (of the first setting) as this mp4 file.
     """
     require_int("episodes", episodes, 1)
     require_finite("epsilon", epsilon, 0.0, 1.0)
@@ -78,12 +80,13 @@ def evaluate_run(
     try:
         step = checkpoints.pick(checkpoint)
         cfg = train_config_from_dict(checkpoints.restore_config(step))
+        settings = checkpoints.restore_meta(step).get("settings")  # a sweep's, else None
         params = checkpoints.restore_params(step)
     finally:
         checkpoints.close()
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed)
+    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]))
     try:
-        core = build_core(cfg, envs.num_actions)
+        core = build_core(cfg, envs.num_actions, len(params))
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()
@@ -98,6 +101,9 @@ def evaluate_run(
         "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
         "over_seeds": summarize(returns.mean(axis=1)),
     }
+    if settings is not None:
+        means = returns.mean(axis=1).reshape(len(settings), cfg.num_seeds)
+        result["settings"] = [{"params": values, **summarize(m)} for values, m in zip(settings, means)]
     if video is not None:
         result["video"] = str(record_video(cfg.env_id, core.greedy_actions, params[:1], Path(video), epsilon, seed))
     return result

@@ -131,7 +131,8 @@ def training_loop(
     """Run env steps per seed up to ``cfg.total_steps``, from ``start`` (a restored run; default:
     reset the envs and begin); yield ``Progress`` at each log, evaluation and checkpoint period,
     and once after the final evaluation, which always ends the run."""
-    loop, num_seeds, num_envs = cfg.loop, cfg.num_seeds, cfg.num_envs
+    loop, num_envs = cfg.loop, cfg.num_envs
+    num_members = envs.shape[0]  # cfg.num_seeds, times the settings of a sweep
     host = start if start is not None else LoopState.begin(envs.reset())
     rows: list[dict] = []
     last = cfg.total_steps // num_envs - 1
@@ -188,7 +189,7 @@ def training_loop(
             epsilon = np.asarray(core.epsilon(state))
             rows += [
                 {"step": step, "seed": s, "epsilon": float(epsilon[s]), **{k: float(v[s]) for k, v in fetched.items()}}
-                for s in range(num_seeds)
+                for s in range(num_members)
             ]
         if eval_now:
             rows += eval_rows(step)

@@ -41,8 +41,8 @@ class JsonlWriter:
 
 
 class TensorBoardWriter:
-    """TensorBoard scalars of the metric rows: tag ``NAME/seed_S`` for every numeric field but
-    ``step`` and ``seed``, at the row's env step.
+    """TensorBoard scalars of the metric rows: tag ``NAME/seed_S`` (``NAME/setting_K/seed_S`` in
+    a sweep) for every numeric field but ``step``, ``seed`` and ``setting``, at the row's env step.
 
     ``purge_step``: on resume, TensorBoard drops the events an earlier, killed process wrote at
     or after it (they are written again). Needs ``tensorboardX`` (the ``tensorboard`` extra).
@@ -53,9 +53,10 @@ class TensorBoardWriter:
 
     def write(self, rows: list[dict]) -> None:
         for row in rows:
+            member = f"setting_{row['setting']}/seed_{row['seed']}" if "setting" in row else f"seed_{row['seed']}"
             for name, value in row.items():
-                if name not in ("step", "seed") and isinstance(value, (int, float)):
-                    self.writer.add_scalar(f"{name}/seed_{row['seed']}", value, row["step"])
+                if name not in ("step", "seed", "setting") and isinstance(value, (int, float)):
+                    self.writer.add_scalar(f"{name}/{member}", value, row["step"])
         self.writer.flush()
 
     def close(self) -> None:

@@ -6,7 +6,8 @@ the greedy evaluation return (``eval_return``, at the evaluation steps) and the 
 return (``episodic_return``, averaged per seed in bins of env steps). Each run is one line, the
 mean over seeds (``use_iqm``: the interquartile mean), in a shaded 95% percentile bootstrap band
 of that same statistic across seeds (``jaxdqn.metrics``); each step uses the seeds that have a
-value there, and a step with fewer than two has no band. The title names the env id(s).
+value there, and a step with fewer than two has no band. The title names the env id(s). A sweep's
+folder (``jaxdqn sweep``) draws one line per setting.
 
 matplotlib (the ``plot`` extra) is imported only when a figure is made, and pyplot never: the
 figures are plain ``matplotlib.figure.Figure`` objects that ``savefig`` renders with Agg, so
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxdqn.metrics import bootstrap_ci, iqm
+from jaxdqn.sweeps import setting_label
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -56,7 +58,9 @@ def read_rows(run_dir: str | Path) -> list[dict]:
     return rows
 
 
-def load_curves(run_dir: str | Path, key: str, bin_steps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def load_curves(
+    run_dir: str | Path, key: str, bin_steps: int | None = None, setting: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-seed learning curves of ``key`` (``"eval_return"``, ``"episodic_return"``, ...) in a run.
 
     Returns ``steps [T]`` (int, ascending env steps per seed) and ``values [S, T]`` (float, one row
@@ -65,6 +69,8 @@ def load_curves(run_dir: str | Path, key: str, bin_steps: int | None = None) -> 
     ``k*b``) and are averaged per seed and bin; only bins holding some seed's value are returned.
     ``bin_steps=None``: ``eval_return`` at its own steps (bins of 1), any other key in bins of
     ``ceil(total_steps / 50)`` (``total_steps`` from ``config.json``, else the last step).
+
+    ``setting``: only the rows of that setting of a sweep (rows with ``"setting": setting``).
 
     Rows appended again (a resumed run) replace the earlier ones: for each seed, a run of
     consecutive ``key`` rows at one step (several envs of a seed can end episodes at one step)
@@ -75,7 +81,7 @@ def load_curves(run_dir: str | Path, key: str, bin_steps: int | None = None) -> 
     groups: dict[tuple[int, int], list[float]] = {}  # (seed, step) -> values
     previous: dict[int, int] = {}  # seed -> step of its last `key` row so far
     for row in read_rows(run_dir):
-        if key in row:
+        if key in row and (setting is None or row.get("setting") == setting):
             seed, step = row["seed"], row["step"]
             if previous.get(seed) != step:
                 groups[seed, step] = []
@@ -116,7 +122,7 @@ def plot_curve(ax: Axes, steps: np.ndarray, values: np.ndarray, label: str, *, u
     """One run on ``ax``: the ``seed_statistic`` line of ``values [S, T]`` at ``steps [T]`` and its
     band in the line's colour (none if no step has two finite seeds)."""
     center, lo, hi = seed_statistic(values, use_iqm=use_iqm)
-    (line,) = ax.plot(steps, center, label=label)
+    (line,) = ax.plot(steps, center, label=label, marker="o" if len(steps) == 1 else None)  # a lone point shows
     if not np.isnan(lo).all():
         ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.25, linewidth=0)
 
@@ -145,6 +151,16 @@ def default_labels(run_dirs: Sequence[Path]) -> list[str]:
     return [path.name if names.count(path.name) == 1 else f"{path.parent.name}/{path.name}" for path in paths]
 
 
+def run_lines(run_dir: Path, label: str) -> list[tuple[str, int | None, Path]]:
+    """``(label, setting, run_dir)`` of each line a run draws: one, or one per setting of a
+    sweep (``sweep.json``), labelled with its values."""
+    sweep_file = run_dir / "sweep.json"
+    if not sweep_file.is_file():
+        return [(label, None, run_dir)]
+    settings = json.loads(sweep_file.read_text())["settings"]
+    return [(f"{label}: {setting_label(values)}", k, run_dir) for k, values in enumerate(settings)]
+
+
 def make_figure(
     run_dirs: Sequence[str | Path], *, use_iqm: bool = False, labels: Sequence[str] | None = None
 ) -> Figure:
@@ -158,12 +174,12 @@ def make_figure(
     if labels is not None and len(labels) != len(dirs):
         raise ValueError(f"labels={list(labels)!r} has {len(labels)} labels for {len(dirs)} run_dirs")
     fig = new_figure(FIGSIZE)
-    curves = [(load_curves(d, "eval_return"), load_curves(d, "episodic_return")) for d in dirs]
+    lines = [line for d, label in zip(dirs, labels or default_labels(dirs)) for line in run_lines(d, label)]
     stat = "IQM" if use_iqm else "mean"
     eval_ax, train_ax = fig.subplots(1, 2)
-    for (eval_curve, train_curve), label in zip(curves, labels or default_labels(dirs)):
-        plot_curve(eval_ax, *eval_curve, label, use_iqm=use_iqm)
-        plot_curve(train_ax, *train_curve, label, use_iqm=use_iqm)
+    for label, setting, run_dir in lines:
+        plot_curve(eval_ax, *load_curves(run_dir, "eval_return", setting=setting), label, use_iqm=use_iqm)
+        plot_curve(train_ax, *load_curves(run_dir, "episodic_return", setting=setting), label, use_iqm=use_iqm)
     eval_ax.set(xlabel="env steps per seed", ylabel=f"eval return ({stat} over seeds)")
     train_ax.set(xlabel="env steps per seed", ylabel=f"training episodic return ({stat} over seeds)")
     eval_ax.legend()

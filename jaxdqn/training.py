@@ -15,6 +15,7 @@ marked RESET (never a transition, and n-step windows stop before it), and the ru
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import time
@@ -24,11 +25,12 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.checkpoint import RunCheckpoints
-from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict
+from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.envs import HostEnvs
 from jaxdqn.loop import LoopState, training_loop
 from jaxdqn.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
@@ -40,20 +42,34 @@ from jaxdqn.types import TrainState
 
 class TrainResult(NamedTuple):
     summary: dict
-    state: TrainState
+    state: TrainState  # leading axis: members, setting-major (member k * num_seeds + i)
     config: TrainConfig
+    settings: list  # the sweep's settings (dicts of Hyper field -> value); [{}] for a plain run
 
 
-def actor_and_learner_devices() -> tuple[jax.Device, jax.Device]:
-    """The first two devices when there are two or more (the learner then gets its own core),
-    else the default device twice."""
+def placements(num_members: int):
+    """Where the actor and learner states live: on one CPU with two JAX devices (``jaxdqn
+    train`` splits the CPU so), the actor on the first and the learner on the second; with more
+    devices, or two or more accelerators, both sharded over all devices along the member axis
+    (``num_members`` must divide evenly); else the default device."""
     devices = jax.devices()
-    return (devices[0], devices[1]) if len(devices) >= 2 else (devices[0], devices[0])
+    if len(devices) < 2:
+        return devices[0], devices[0]
+    if devices[0].platform == "cpu" and len(devices) == 2:
+        return devices[0], devices[1]
+    if num_members % len(devices):
+        raise ValueError(
+            f"num_members={num_members} (settings x num_seeds) cannot be sharded evenly over {len(devices)} devices; "
+            f"use a multiple of {len(devices)} members."
+        )
+    sharding = NamedSharding(Mesh(np.array(devices), ("members",)), PartitionSpec("members"))
+    return sharding, sharding
 
 
-def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
-    """Wire the pure pieces that ``cfg`` describes (the exploration schedule runs per vector step)."""
-    actor_device, learner_device = actor_and_learner_devices()
+def build_core(cfg: TrainConfig, num_actions: int, num_members: int | None = None) -> core_lib.Core:
+    """Wire the pure pieces that ``cfg`` describes for ``num_members`` members (default:
+    ``cfg.num_seeds``); the exploration schedule runs per vector step."""
+    actor_placement, learner_placement = placements(num_members or cfg.num_seeds)
     agent = make_agent(cfg.agent, make_network(cfg.network, num_actions), make_optimizer(cfg.optim))
     rc = cfg.replay
     replay = make_replay(
@@ -76,8 +92,8 @@ def build_core(cfg: TrainConfig, num_actions: int) -> core_lib.Core:
         hyper=hyper_of(cfg),
         beta_fn=beta_schedule(vector_steps) if rc.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
-        actor_device=actor_device,
-        learner_device=learner_device,
+        actor_placement=actor_placement,
+        learner_placement=learner_placement,
     )
 
 
@@ -91,6 +107,17 @@ def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
     return run(cfg, resuming=False, progress=progress)
 
 
+def sweep(cfg: TrainConfig, settings: list[dict], *, progress: bool = True) -> TrainResult:
+    """Train every setting x ``cfg.num_seeds`` seeds in one process: members ``(k, i)`` run
+    ``cfg`` with ``settings[k]`` (``jaxdqn.config.SWEEPABLE`` fields -> values) and seed ``i``,
+    with the key and env streams of seed ``i`` of a plain run, so each is comparable with it.
+
+    Besides the run folder of ``train``: ``sweep.json`` (the settings), ``sweep.csv`` (final
+    eval return per setting over seeds) and, in ``summary.json``, ``members`` and ``settings``.
+    """
+    return run(cfg, resuming=False, progress=progress, settings=settings)
+
+
 def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) -> TrainResult:
     """Continue the run saved in ``run_dir`` from its latest checkpoint, to its own
     ``total_steps`` or to ``total_steps`` (the schedules keep their original horizon)."""
@@ -98,6 +125,7 @@ def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) ->
     try:
         step = checkpoints.pick(None)
         saved = train_config_from_dict(checkpoints.restore_config(step))
+        settings = checkpoints.restore_meta(step).get("settings")
     finally:
         checkpoints.close()
     total = saved.total_steps if total_steps is None else total_steps
@@ -112,7 +140,42 @@ def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) ->
         schedule_steps=saved.schedule_steps if total == saved.total_steps else saved.schedule_horizon,
         out=str(run_dir),
     )
-    return run(cfg, resuming=True, progress=progress)
+    return run(cfg, resuming=True, progress=progress, settings=settings)
+
+
+def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
+    """``[K * S, len(Hyper)]`` packed hyperparameters, setting-major; each setting is validated
+    as a ``TrainConfig``."""
+    vectors = [np.asarray(hyper_of(with_hyper(cfg, values)).pack()) for values in settings]
+    return np.repeat(np.stack(vectors), cfg.num_seeds, axis=0)
+
+
+def label_members(rows: list[dict], num_seeds: int) -> list[dict]:
+    """Sweep rows: the loop's member index ``seed`` becomes ``setting`` and ``seed`` (index)."""
+    return [{**row, "setting": row["seed"] // num_seeds, "seed": row["seed"] % num_seeds} for row in rows]
+
+
+def sweep_summary(settings: list[dict], final: list[float], num_seeds: int) -> dict:
+    """``members`` (params, setting, seed, final eval return) and per-setting statistics."""
+    members = [
+        {"setting": m // num_seeds, "seed": m % num_seeds, "params": settings[m // num_seeds], "final_eval_return": r}
+        for m, r in enumerate(final)
+    ]
+    per_setting = [
+        {"setting": k, "params": values, **summarize(final[k * num_seeds : (k + 1) * num_seeds])}
+        for k, values in enumerate(settings)
+    ]
+    return {"members": members, "settings": per_setting}
+
+
+def write_sweep_csv(path: Path, per_setting: list[dict]) -> None:
+    """One row per setting: its index, the swept values, and mean, std, IQM over seeds."""
+    names = list(per_setting[0]["params"])
+    with open(path, "w", newline="", encoding="utf-8") as file:
+        writer = csv.writer(file)
+        writer.writerow(["setting", *names, "mean", "std", "iqm"])
+        for row in per_setting:
+            writer.writerow([row["setting"], *(row["params"][n] for n in names), row["mean"], row["std"], row["iqm"]])
 
 
 def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: LoopState):
@@ -130,8 +193,15 @@ def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: Loop
     return state._replace(actor=state.actor._replace(reset=reset)), fresh
 
 
-def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True) -> TrainResult:
-    """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``."""
+def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
+    """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
+    ``settings`` makes it a sweep (see ``sweep``)."""
+    is_sweep = settings is not None
+    settings = settings if is_sweep else [{}]
+    if not settings:
+        raise ValueError("settings=[] is invalid: a sweep needs at least one setting.")
+    hyper_vectors = member_hyper(cfg, settings)  # validates every setting before any compute
+    num_members = len(hyper_vectors)
     if cfg.tensorboard:
         tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
     out = Path(cfg.out) if cfg.out else None
@@ -142,13 +212,15 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True) -> TrainResu
             f"out={cfg.out!r} already holds checkpoints of a run; continue it with jaxdqn train --resume "
             f"{cfg.out} (jaxdqn.resume), or choose another out."
         )
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed)
-    eval_envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1)
+    groups = len(settings)
+    envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed, groups=groups)
+    eval_envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1, groups=groups)
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
-        core = build_core(cfg, envs.num_actions)
-        state = core.init(core_lib.seed_keys(cfg.seed, cfg.num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))
+        core = build_core(cfg, envs.num_actions, num_members)
+        keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(cfg.num_seeds), groups))
+        state = core.init(keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
         start, wall_before, metrics_bytes = None, 0.0, 0
         if checkpoints and resuming:
             restored = checkpoints.restore(state)
@@ -162,27 +234,31 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True) -> TrainResu
         if out:
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+            if is_sweep:
+                (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
             writer = JsonlWriter(out / "metrics.jsonl", truncate_to=metrics_bytes)
             if cfg.tensorboard:
                 board = TensorBoardWriter(out / "tensorboard", purge_step=first_step + 1 if resuming else None)
-        bar = ProgressBar(cfg.total_steps, cfg.num_seeds, initial=first_step) if progress else None
+        bar = ProgressBar(cfg.total_steps, num_members, initial=first_step) if progress else None
         started = time.perf_counter()
         steps = first_step
         for update in training_loop(cfg, core, state, envs, eval_envs, start):
             state, steps = update.state, update.step
-            last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})
+            rows = label_members(update.rows, cfg.num_seeds) if is_sweep else update.rows
+            last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
             if writer:
-                writer.write(update.rows)
+                writer.write(rows)
             if board:
-                board.write(update.rows)
+                board.write(rows)
             if bar:
-                bar.update(update.step, update.rows)
+                bar.update(update.step, rows)
             if checkpoints and writer and update.checkpoint:
                 meta = {
                     "step": update.step,
                     "metrics_bytes": writer.tell(),
                     "wall_s": wall_before + time.perf_counter() - started,
                     "envs": envs.get_state(),
+                    "settings": settings if is_sweep else None,
                 }
                 checkpoints.save(update.step, state, update.checkpoint, meta, dataclasses.asdict(cfg))
         elapsed = time.perf_counter() - started
@@ -190,17 +266,23 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True) -> TrainResu
         for closable in (bar, board, writer, checkpoints, envs, eval_envs):
             if closable:
                 closable.close()
-    final = [last_eval[s] for s in range(cfg.num_seeds)]
+    final = [last_eval[m] for m in range(num_members)]
     summary = {
         "env_id": cfg.env_id,
         "num_seeds": cfg.num_seeds,
         "total_steps": steps,
         "wall_s": wall_before + elapsed,
-        "sps": (steps - first_step) * cfg.num_seeds / elapsed,
+        "sps": (steps - first_step) * num_members / elapsed,
         "final_eval_return": final,
-        "final_eval_return_stats": summarize(final),
         "eval_episodes": cfg.loop.eval_episodes,
     }
+    per_setting = sweep_summary(settings, final, cfg.num_seeds) if is_sweep else None
+    if per_setting:
+        summary.update(per_setting)
+    else:
+        summary["final_eval_return_stats"] = summarize(final)
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return TrainResult(summary=summary, state=state, config=cfg)
+        if per_setting:
+            write_sweep_csv(out / "sweep.csv", per_setting["settings"])
+    return TrainResult(summary=summary, state=state, config=cfg, settings=settings)

@@ -176,7 +176,7 @@ def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
     assert len(jax.devices()) >= 2, "conftest sets jax_num_cpu_devices=2"
     keys = core_lib.seed_keys(4, 2)
     one, actions_one, metrics_one = run(build(prioritized=prioritized), keys)
-    two_core = build(actor_device=jax.devices()[0], learner_device=jax.devices()[1], prioritized=prioritized)
+    two_core = build(actor_placement=jax.devices()[0], learner_placement=jax.devices()[1], prioritized=prioritized)
     two, actions_two, metrics_two = run(two_core, keys)
     assert two.agent.params.devices() == {jax.devices()[1]} and two.replay.obs.devices() == {jax.devices()[0]}
     np.testing.assert_array_equal(actions_one, actions_two)
