@@ -14,6 +14,7 @@ from typing import Literal
 from jaxdqn.types import Hyper
 
 ACTIVATIONS = ("relu", "tanh", "gelu", "silu", "elu")
+TORSOS = ("auto", "mlp", "minatar", "nature")
 
 
 def require(condition: bool, field: str, value, allowed: str) -> None:
@@ -49,6 +50,10 @@ class NetworkConfig:
     """Nonlinearity after every hidden layer."""
     dueling: bool = False
     """Dueling head (Wang et al. 2016): Q = V + (A - mean_a A)."""
+    torso: Literal["auto", "mlp", "minatar", "nature"] = "auto"
+    """Observation embedding: ``mlp`` (``hidden_sizes``), ``minatar`` (the MinAtar paper's CNN),
+    ``nature`` (the Nature DQN CNN); ``auto`` picks from the observation shape (vector: mlp,
+    [H, W, C] of side >= 36: nature, smaller grids: minatar)."""
 
     def __post_init__(self):
         if not isinstance(self.hidden_sizes, (tuple, list)):
@@ -57,6 +62,7 @@ class NetworkConfig:
         for width in self.hidden_sizes:
             require_int("hidden_sizes", width, 1)
         require(self.activation in ACTIVATIONS, "activation", self.activation, f"choose one of {ACTIVATIONS}")
+        require(self.torso in TORSOS, "torso", self.torso, f"choose one of {TORSOS}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -21,7 +21,16 @@ from gymnasium.vector import AutoresetMode
 
 
 def check_env_id(env_id: str) -> None:
-    """Raise ``ValueError`` for an unregistered id, listing close registered ids."""
+    """Raise ``ValueError`` for an unregistered id, listing close registered ids. ``MinAtar/``
+    ids register the ``minatar`` package's envs first."""
+    if env_id.startswith("MinAtar/") and env_id not in gym.registry:
+        try:
+            import minatar.gym
+        except ImportError as error:
+            raise ValueError(
+                f"env_id={env_id!r} needs the minatar package, which is not installed; pip install -e '.[minatar]'."
+            ) from error
+        minatar.gym.register_envs()
     if env_id in gym.registry:
         return
     close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.5)
@@ -74,6 +83,12 @@ def make_vector_env(env_id: str, total: int) -> gym.vector.VectorEnv:
     return vec
 
 
+def host_obs_dtype(space: gym.Space):
+    """uint8 frames and bool grids keep their dtype (the network scales them on device); any
+    other observation becomes float32."""
+    return space.dtype if space.dtype in (np.uint8, np.bool_) else np.float32
+
+
 class HostEnvs:
     """``groups`` vector envs of ``num_seeds * num_envs`` NEXT_STEP envs each, with
     ``[groups * num_seeds, E, ...]`` arrays.
@@ -81,8 +96,8 @@ class HostEnvs:
     Every group is built and seeded exactly as the envs of a plain run of ``num_seeds`` seeds,
     so member ``(group k, seed i)`` of a sweep sees the env stream of seed ``i`` of that run (a
     numpy-vectorised env draws all its envs from one generator, so one big vector env would
-    not). Observations are cast to float32 unless they are uint8 (frames stay uint8); rewards
-    are float32, flags bool.
+    not). Observations are cast to float32 unless they are uint8 frames or bool grids
+    (``host_obs_dtype``); rewards are float32, flags bool.
     """
 
     def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int, groups: int = 1):
@@ -95,7 +110,7 @@ class HostEnvs:
         space = first.single_observation_space
         check_spaces(env_id, space, first.single_action_space)
         self.num_actions = int(typing.cast(gym.spaces.Discrete, first.single_action_space).n)
-        self.obs_dtype = np.uint8 if space.dtype == np.uint8 else np.float32
+        self.obs_dtype = host_obs_dtype(space)
         self.obs_shape: tuple[int, ...] = tuple(space.shape or ())
 
     def reset(self, seed: int | None = None) -> np.ndarray:

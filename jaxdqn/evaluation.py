@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
-from jaxdqn.envs import HostEnvs
+from jaxdqn.envs import HostEnvs, host_obs_dtype
 from jaxdqn.loop import evaluate
 from jaxdqn.metrics import summarize
 from jaxdqn.training import build_core
@@ -39,7 +39,7 @@ def record_video(env_id: str, greedy_actions, params: np.ndarray, path: Path, ep
             gym.make(env_id, render_mode="rgb_array"), str(folder), episode_trigger=lambda _: True, name_prefix="eval"
         )
         obs, _ = env.reset(seed=seed)
-        dtype = np.uint8 if env.observation_space.dtype == np.uint8 else np.float32
+        dtype = host_obs_dtype(env.observation_space)
         done = False
         while not done:
             action = int(np.asarray(greedy_actions(params, np.asarray(obs, dtype)[None, None]))[0, 0])
@@ -86,7 +86,7 @@ def evaluate_run(
         checkpoints.close()
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]))
     try:
-        core = build_core(cfg, envs.num_actions, len(params))
+        core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()

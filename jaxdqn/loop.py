@@ -157,7 +157,7 @@ def training_loop(
                 state, host.metrics = core.train_step(state)  # dispatched; the envs step meanwhile
         host.obs, host.reward, host.terminated, host.truncated = envs.step(actions)
         host.iteration = it + 1
-        if host.obs.dtype != np.uint8:
+        if np.issubdtype(host.obs.dtype, np.floating):  # uint8 frames and bool grids are finite
             check_finite("observation", host.obs, step)
         check_finite("reward", host.reward, step)
 

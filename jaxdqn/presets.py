@@ -53,6 +53,24 @@ PRESETS: dict[str, TrainConfig] = {
         loop=LoopConfig(learning_starts=10_000, train_freq=4, log_every=10_000, eval_every=50_000),
     ),
 }
+# The MinAtar paper's DQN (Young & Tian 2019): batch 32, buffer 100k, target copy every 1000
+# updates, an update every step after 5000, epsilon 1 -> 0.1 over the first 100k steps (the
+# schedule runs over 5M steps, so the decay stays 100k whatever --total-steps), RMSProp 2.5e-4
+# (squared-gradient momentum 0.95, min squared gradient 0.01), Huber loss, gamma 0.99.
+PRESETS["minatar"] = TrainConfig(
+    env_id="MinAtar/Breakout-v1",
+    num_seeds=4,
+    total_steps=5_000_000,
+    schedule_steps=5_000_000,
+    network=NetworkConfig(torso="minatar"),
+    optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
+    agent=AgentConfig(loss="huber", target_update_period=1000),
+    replay=ReplayConfig(capacity=100_000, batch_size=32, gamma=0.99),
+    explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=100_000 / 5_000_000),
+    loop=LoopConfig(
+        learning_starts=5_000, train_freq=1, log_every=50_000, eval_every=100_000, eval_episodes=10, eval_epsilon=0.05
+    ),
+)
 # Double + Dueling + n-step + prioritised replay: the uniform presets above with PER switched on
 # (Schaul et al.'s proportional variant, alpha 0.6, beta 0.4 -> 1), so each pair compares PER alone.
 PRESETS["cartpole-per"] = dataclasses.replace(

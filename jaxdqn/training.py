@@ -66,11 +66,15 @@ def placements(num_members: int):
     return sharding, sharding
 
 
-def build_core(cfg: TrainConfig, num_actions: int, num_members: int | None = None) -> core_lib.Core:
+def build_core(
+    cfg: TrainConfig, num_actions: int, num_members: int | None = None, obs_shape: tuple[int, ...] | None = None
+) -> core_lib.Core:
     """Wire the pure pieces that ``cfg`` describes for ``num_members`` members (default:
-    ``cfg.num_seeds``); the exploration schedule runs per vector step."""
+    ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso); the
+    exploration schedule runs per vector step."""
     actor_placement, learner_placement = placements(num_members or cfg.num_seeds)
-    agent = make_agent(cfg.agent, make_network(cfg.network, num_actions), make_optimizer(cfg.optim))
+    network = make_network(cfg.network, num_actions, obs_shape)
+    agent = make_agent(cfg.agent, network, make_optimizer(cfg.optim))
     rc = cfg.replay
     replay = make_replay(
         capacity=rc.capacity,
@@ -141,6 +145,11 @@ def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) ->
         out=str(run_dir),
     )
     return run(cfg, resuming=True, progress=progress, settings=settings)
+
+
+def replay_bytes(state: TrainState) -> int:
+    """Bytes of the replay state of all members: storage, cursor and, if any, the sum tree."""
+    return int(sum(leaf.nbytes for leaf in jax.tree.leaves(state.replay)))
 
 
 def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
@@ -218,7 +227,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
-        core = build_core(cfg, envs.num_actions, num_members)
+        core = build_core(cfg, envs.num_actions, num_members, envs.obs_shape)
         keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(cfg.num_seeds), groups))
         state = core.init(keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
         start, wall_before, metrics_bytes = None, 0.0, 0
@@ -275,6 +284,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         "sps": (steps - first_step) * num_members / elapsed,
         "final_eval_return": final,
         "eval_episodes": cfg.loop.eval_episodes,
+        "replay_bytes": replay_bytes(state),
     }
     per_setting = sweep_summary(settings, final, cfg.num_seeds) if is_sweep else None
     if per_setting:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jaxdqn.config import NetworkConfig
-from jaxdqn.networks import make_network
+from jaxdqn.networks import MinAtarCNN, make_network, pick_torso, scale_inputs
 
 
 def test_mlp_sizes_and_activation():
@@ -48,3 +48,37 @@ def test_uint8_observations_are_cast():
 def test_network_config_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         NetworkConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("torso", "obs_shape", "features"),
+    [("minatar", (10, 10, 4), 128), ("nature", (84, 84, 4), 512)],
+)
+def test_cnn_torsos_have_the_papers_layers(torso, obs_shape, features):
+    net = make_network(NetworkConfig(torso=torso), num_actions=6, obs_shape=obs_shape)
+    obs = jnp.zeros((2, *obs_shape), jnp.uint8)
+    params = net.init(jax.random.key(0), obs)
+    kernels = [x.shape for x in jax.tree.leaves(params) if x.ndim == 4]
+    if torso == "minatar":
+        assert kernels == [(3, 3, 4, 16)]
+    else:
+        assert kernels == [(8, 8, 4, 32), (4, 4, 32, 64), (3, 3, 64, 64)]
+    embedded = net.apply(params, obs, method=lambda m, x: m.torso(x))
+    assert embedded.shape == (2, features)
+    assert net.apply(params, obs).shape == (2, 6)
+
+
+def test_auto_torso_follows_the_observation_shape():
+    assert pick_torso((4,)) == "mlp" and pick_torso(None) == "mlp"
+    assert pick_torso((10, 10, 6)) == "minatar" and pick_torso((84, 84, 4)) == "nature"
+    assert isinstance(make_network(NetworkConfig(), 3, (10, 10, 4)).torso, MinAtarCNN)
+    with pytest.raises(ValueError, match=r"torso='nature' needs \[H, W, C\] observations; got shape \(4,\)"):
+        make_network(NetworkConfig(torso="nature"), 3, (4,))
+    with pytest.raises(ValueError, match="torso='resnet' is invalid"):
+        NetworkConfig(torso="resnet")
+
+
+def test_inputs_are_scaled_on_device_by_dtype():
+    np.testing.assert_allclose(scale_inputs(jnp.array([0, 51, 255], jnp.uint8)), [0.0, 0.2, 1.0], rtol=1e-6)
+    np.testing.assert_array_equal(scale_inputs(jnp.array([True, False])), [1.0, 0.0])
+    np.testing.assert_array_equal(scale_inputs(jnp.array([-3.0, 7.5])), [-3.0, 7.5])

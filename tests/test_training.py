@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from envs_for_tests import counting_config as small
 
-from jaxdqn import cli
+from jaxdqn import cli, sum_tree
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.loop import NonFiniteError
 from jaxdqn.presets import get_preset
@@ -180,6 +180,7 @@ def test_non_finite_env_output_stops_the_run(env_id, what):
         train(small(env_id=env_id, num_envs=1), progress=False)
 
 
+@pytest.mark.slow
 def test_cartpole_fast_learns_within_50k_steps():
     cfg = dataclasses.replace(get_preset("cartpole-fast"), num_seeds=2, seed=1)
     assert cfg.total_steps <= 50_000
@@ -193,3 +194,33 @@ def test_cartpole_per_learns_within_50k_steps():
     assert cfg.total_steps <= 50_000 and cfg.replay.prioritized
     summary = train(cfg, progress=False).summary
     assert all(r >= 195 for r in summary["final_eval_return"]), summary["final_eval_return"]
+
+
+def test_minatar_preset_trains_on_bool_grids_with_the_minatar_cnn(tmp_path):
+    preset = get_preset("minatar")
+    assert (preset.replay.batch_size, preset.replay.capacity, preset.agent.target_update_period) == (32, 100_000, 1000)
+    assert preset.loop.train_freq == 1 and preset.loop.learning_starts == 5_000
+    assert preset.explore.exploration_fraction * preset.schedule_horizon == 100_000 and preset.explore.end_e == 0.1
+    assert preset.optim.name == "rmsprop" and preset.optim.learning_rate == 2.5e-4
+    cfg = dataclasses.replace(
+        preset,
+        num_seeds=2,
+        total_steps=1500,
+        out=str(tmp_path),
+        replay=dataclasses.replace(preset.replay, capacity=2000),
+        loop=dataclasses.replace(preset.loop, learning_starts=500, log_every=500, eval_every=0, eval_episodes=2),
+    )
+    result = train(cfg, progress=False)
+    assert result.state.replay.obs.dtype == np.bool_ and result.state.replay.obs.shape[-3:] == (10, 10, 4)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert {r["step"] for r in rows if "loss" in r} == {1000, 1500}
+    assert len(result.summary["final_eval_return"]) == 2
+
+
+def test_replay_bytes_follow_the_storage_formula():
+    # per row: obs (1 float32) + action (int32) + reward (float32) + flags (uint8); per seed: the cursor
+    uniform = train(small(replay=ReplayConfig(capacity=100, batch_size=16)), progress=False).summary
+    assert uniform["replay_bytes"] == 2 * (100 * 2 * (4 + 4 + 4 + 1) + 4)
+    per = train(small(replay=ReplayConfig(capacity=100, batch_size=16, prioritized=True)), progress=False).summary
+    tree = sum_tree.init(100 * 2).nodes.nbytes  # float32 nodes of the 16-ary tree over 200 leaves
+    assert per["replay_bytes"] == uniform["replay_bytes"] + 2 * (tree + 4 + 4)  # + max priority, synced count
