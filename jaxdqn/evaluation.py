@@ -86,7 +86,7 @@ def evaluate_run(
         checkpoints.close()
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]))
     try:
-        core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)
+        core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)  # greedy actions only
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()

@@ -154,7 +154,10 @@ def replay_bytes(state: TrainState) -> int:
 
 def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
     """``[K * S, len(Hyper)]`` packed hyperparameters, setting-major; each setting is validated
-    as a ``TrainConfig``."""
+    as a ``TrainConfig``, and all must name the same fields (so that they share one program:
+    e.g. ``max_grad_norm`` decides whether the optimiser clips at all)."""
+    if len({frozenset(values) for values in settings}) > 1:
+        raise ValueError(f"settings={settings!r}: every setting must name the same hyperparameters.")
     vectors = [np.asarray(hyper_of(with_hyper(cfg, values)).pack()) for values in settings]
     return np.repeat(np.stack(vectors), cfg.num_seeds, axis=0)
 
@@ -227,7 +230,8 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
-        core = build_core(cfg, envs.num_actions, num_members, envs.obs_shape)
+        # the program of the first setting serves all (they differ in Hyper values only)
+        core = build_core(with_hyper(cfg, settings[0]), envs.num_actions, num_members, envs.obs_shape)
         keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(cfg.num_seeds), groups))
         state = core.init(keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
         start, wall_before, metrics_bytes = None, 0.0, 0

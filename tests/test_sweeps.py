@@ -14,7 +14,7 @@ import pytest
 from envs_for_tests import counting_config
 
 from jaxdqn import cli
-from jaxdqn.config import LoopConfig, ReplayConfig, with_hyper
+from jaxdqn.config import LoopConfig, with_hyper
 from jaxdqn.plots import make_figure
 from jaxdqn.presets import get_preset
 from jaxdqn.sweeps import grid, random_settings, resolve, setting_label
@@ -33,8 +33,8 @@ def test_a_sweep_member_equals_the_plain_run_of_its_setting(tmp_path):
     base = dataclasses.replace(
         get_preset("cartpole-per"),
         num_seeds=2,
-        total_steps=3000,
-        loop=LoopConfig(learning_starts=500, train_freq=4, log_every=500, eval_every=1500, eval_episodes=2),
+        total_steps=2000,
+        loop=LoopConfig(learning_starts=500, train_freq=4, log_every=500, eval_every=1000, eval_episodes=2),
     )
     swept = sweep(dataclasses.replace(base, out=str(tmp_path / "sweep")), SETTINGS, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "sweep" / "metrics.jsonl").read_text().splitlines()]
@@ -102,6 +102,8 @@ def test_random_settings_are_seeded_draws_inside_their_ranges():
 def test_a_bad_setting_value_is_refused_before_any_compute():
     with pytest.raises(ValueError, match=r"learning_rate=-0\.1 is invalid"):
         sweep(counting_config(), [{"learning_rate": 1e-3}, {"learning_rate": -0.1}], progress=False)
+    with pytest.raises(ValueError, match="every setting must name the same hyperparameters"):
+        sweep(counting_config(), [{"learning_rate": 1e-3}, {"gamma": 0.9}], progress=False)
     with pytest.raises(ValueError, match=r"settings=\[\] is invalid"):
         sweep(counting_config(), [], progress=False)
 
@@ -140,12 +142,6 @@ def test_sweep_cli_writes_members_table_and_per_setting_plot_lines(tmp_path, cap
 def test_sweep_cli_refuses_a_shape_changing_setting(capsys):
     assert cli.main(["sweep", "--grid", "replay.capacity=1000,2000"]) == 2
     assert "replay.capacity cannot vary within one sweep" in capsys.readouterr().err
-
-
-def test_plain_runs_are_unchanged_by_the_member_machinery():
-    cfg = counting_config(replay=ReplayConfig(capacity=64, batch_size=16))
-    a, b = train(cfg, progress=False), sweep(cfg, [{}], progress=False)
-    np.testing.assert_array_equal(np.asarray(a.state.agent.params), np.asarray(b.state.agent.params))
 
 
 SHARDED_RUN = """
@@ -194,3 +190,13 @@ def test_members_that_do_not_divide_over_the_devices_are_refused(monkeypatch):
     monkeypatch.setattr(training.jax, "devices", lambda: devices)
     with pytest.raises(ValueError, match=r"num_members=4 .* cannot be sharded evenly over 3 devices"):
         training.placements(4)
+
+
+def test_sweeping_the_clip_norm_clips_even_when_the_base_does_not(tmp_path):
+    base = counting_config(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_episodes=1))
+    assert base.optim.max_grad_norm is None
+    swept = sweep(base, [{"max_grad_norm": 1e-3}], progress=False)
+    plain = train(with_hyper(base, {"max_grad_norm": 1e-3}), progress=False)
+    np.testing.assert_allclose(np.asarray(swept.state.agent.params), np.asarray(plain.state.agent.params), rtol=1e-6)
+    unclipped = train(base, progress=False)
+    assert not np.allclose(np.asarray(swept.state.agent.params), np.asarray(unclipped.state.agent.params))

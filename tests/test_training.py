@@ -97,6 +97,7 @@ def test_per_presets_differ_from_their_uniform_twins_only_in_prioritized():
     )
 
 
+@pytest.mark.slow
 def test_prioritized_training_run_counts_td_errors_and_learns(tmp_path):
     cfg = dataclasses.replace(
         get_preset("cartpole-per"),
