@@ -12,16 +12,16 @@ from jaxdqn.config import (
     ReplayConfig,
     TrainConfig,
 )
-from jaxdqn.core import Core, make_core, seed_keys
+from jaxdqn.core import Core, make_core, member_keys, seed_keys
 from jaxdqn.networks import make_network
 from jaxdqn.presets import PRESETS, get_preset
 from jaxdqn.replay import Replay, make_replay
 
 
 def __getattr__(name: str):
-    """``train``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on first use, so
+    """``train``, ``sweep``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on first use, so
     importing the pure core does not."""
-    if name in ("train", "resume", "TrainResult"):
+    if name in ("train", "sweep", "resume", "TrainResult"):
         from jaxdqn import training
 
         return getattr(training, name)
@@ -47,8 +47,10 @@ __all__ = [
     "make_network",
     "make_optimizer",
     "make_replay",
+    "member_keys",
     "resume",
     "seed_keys",
     "sum_tree",
+    "sweep",
     "train",
 ]
