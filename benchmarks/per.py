@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from returns import PLOTS, train_preset
+from returns import curves_png, train_preset
 
-from jaxdqn.plots import load_curves, new_figure, plot_curve, save_figure
+from jaxdqn.plots import load_curves
 
 PAIRS = {
     "cartpole": (("cartpole-fast", "cartpole-per"), ["--total-steps", "100000", "--loop.eval-every", "5000"]),
@@ -35,18 +35,10 @@ def area_under_curve(steps: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def plot(env: str, names: tuple[str, ...]) -> Path:
-    fig = new_figure((6, 4))
-    ax = fig.subplots()
-    for name in names:
-        plot_curve(ax, *load_curves(ROOT / name, "eval_return"), name)
     summary = json.loads((ROOT / names[0] / "summary.json").read_text())
-    ax.set(
-        xlabel="env steps per seed",
-        ylabel="greedy eval return",
-        title=f"{summary['env_id']}: uniform vs prioritised, {summary['num_seeds']} seeds (95% CI)",
-    )
-    ax.legend(loc="lower right")
-    return save_figure(fig, PLOTS / f"per_{env}.png", dpi=110)
+    title = f"{summary['env_id']}: uniform vs prioritised, {summary['num_seeds']} seeds (95% CI)"
+    lines = [(name, ROOT / name, "eval_return", None) for name in names]
+    return curves_png(lines, "greedy eval return", title, f"per_{env}")
 
 
 def main() -> None:

@@ -32,24 +32,30 @@ def train_preset(name: str, num_seeds: int, out: Path, *flags: str) -> None:
     subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
 
 
-def plot(name: str, run: Path) -> Path:
-    summary = json.loads((run / "summary.json").read_text())
+def curves_png(lines, ylabel: str, title: str, name: str, reference: tuple[float, str] | None = None) -> Path:
+    """``PLOTS/NAME.png``: one mean-and-95%-band curve per ``(label, run, key, bin_steps)`` of
+    ``lines`` against env steps, and an optional dashed ``(value, label)`` reference line."""
     fig = new_figure((6, 4))
     ax = fig.subplots()
-    for key, bin_steps, label in (
-        ("episodic_return", 10_000, "training episodes"),
-        ("eval_return", None, "greedy evaluation"),
-    ):
+    for label, run, key, bin_steps in lines:
         plot_curve(ax, *load_curves(run, key, bin_steps), label)
-    if summary["env_id"] in CLEANRL:
-        ax.axhline(CLEANRL[summary["env_id"]][0], color="gray", ls="--", lw=1, label="CleanRL dqn_jax (published)")
-    ax.set(
-        xlabel="env steps per seed",
-        ylabel="episodic return",
-        title=f"{summary['env_id']}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI",
-    )
+    if reference:
+        ax.axhline(reference[0], color="gray", ls="--", lw=1, label=reference[1])
+    ax.set(xlabel="env steps per seed", ylabel=ylabel, title=title)
     ax.legend(loc="lower right")
     return save_figure(fig, PLOTS / f"{name}.png", dpi=110)
+
+
+def plot(name: str, run: Path) -> Path:
+    summary = json.loads((run / "summary.json").read_text())
+    lines = [
+        ("training episodes", run, "episodic_return", 10_000),
+        ("greedy evaluation", run, "eval_return", None),
+    ]
+    published = CLEANRL.get(summary["env_id"])
+    reference = (published[0], "CleanRL dqn_jax (published)") if published else None
+    title = f"{summary['env_id']}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI"
+    return curves_png(lines, "episodic return", title, name, reference)
 
 
 def main() -> None:

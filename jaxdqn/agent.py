@@ -31,11 +31,12 @@ class Agent(NamedTuple):
 
     - ``init(key, example_obs [*obs_shape], hyper=None) -> AgentState``
     - ``act(state, obs [N, *obs_shape], epsilon []) -> (state, actions [N])``
-    - ``update(state, batch, weights [B], hyper=None) -> (state, td_error [B], metrics)``
+    - ``update(state, batch, weights [B]) -> (state, td_error [B], metrics)``
 
     ``hyper`` (a ``jaxdqn.types.Hyper`` of one member) overrides the learning rate and clipping
-    norm (at ``init``) and ``tau``, ``target_update_period`` and ``huber_delta`` (at ``update``);
-    ``None`` keeps the values the agent and optimiser were built with.
+    norm in the optimiser state, and is kept packed in ``AgentState.hyper`` for ``update``'s
+    ``tau``, ``target_update_period`` and ``huber_delta``; ``None`` keeps the values the agent and
+    optimiser were built with.
     - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
     - ``params_tree(params [P], obs [N, *obs_shape]) -> flax params pytree``
     - ``network``: the flax module, ``network.apply(params_tree, obs) -> [N, A]``
@@ -107,6 +108,7 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
             params=params,
             target_params=params,
             opt_state=opt_state,
+            hyper=None if hyper is None else hyper.pack(),
             step=jnp.zeros((), jnp.int32),
             key=key,
         )
@@ -137,12 +139,12 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
             td = td_kernel(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
         return td, q_tm1
 
-    def update(state: AgentState, batch: Batch, weights, hyper: Hyper | None = None):
-        tau, period, huber_delta = (
-            (cfg.tau, cfg.target_update_period, cfg.huber_delta)
-            if hyper is None
-            else (hyper.tau, jnp.asarray(hyper.target_update_period).astype(jnp.int32), hyper.huber_delta)
-        )
+    def update(state: AgentState, batch: Batch, weights):
+        if state.hyper is None:
+            tau, period, huber_delta = cfg.tau, cfg.target_update_period, cfg.huber_delta
+        else:
+            hyper = Hyper.unpack(state.hyper)
+            tau, period, huber_delta = hyper.tau, hyper.target_update_period.astype(jnp.int32), hyper.huber_delta
 
         def loss_of(params):
             td, q_tm1 = td_errors(params, state.target_params, batch)

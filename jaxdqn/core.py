@@ -185,11 +185,9 @@ def make_core(
         synced = sync_all_seeds(replay_states)
         return jax.vmap(refresh_and_sample_one)(synced, sample_keys, env_steps, pending, hyper_vectors)
 
-    def train_one(params, agent_state, batches, hyper_vector):
-        h = Hyper.unpack(hyper_vector)
-
+    def train_one(params, agent_state, batches):
         def gradient_step(state, batch):
-            state, td, metrics = agent.update(state, batch, batch.weight, h)
+            state, td, metrics = agent.update(state, batch, batch.weight)
             return state, (td, metrics)
 
         agent_state, (td, metrics) = jax.lax.scan(gradient_step, agent_state._replace(params=params), batches)
@@ -244,10 +242,7 @@ def make_core(
         params = state.agent.params  # acting goes on with these while the update runs
         acting_params = params_tree_jit(to_device(params, actor_placement), state.actor.obs)
         without_params = state.agent._replace(params=None)  # type: ignore[arg-type]  # donated without them
-        hyper_vectors = to_device(state.hyper, learner_placement)
-        agent_state, metrics, td = train_jit(
-            params, without_params, to_device(batches, learner_placement), hyper_vectors
-        )
+        agent_state, metrics, td = train_jit(params, without_params, to_device(batches, learner_placement))
         pending_td = TDErrors(index=batches.index, td=td) if replay.prioritized else None
         return state._replace(
             agent=agent_state,

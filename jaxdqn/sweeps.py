@@ -110,5 +110,5 @@ def random_settings(specs: list[str], count: int, seed: int) -> list[dict]:
 
 def setting_label(setting: dict) -> str:
     """``lr=0.0001 gamma=0.99``-style label of a setting."""
-    short = {"learning_rate": "lr"}
+    short = {name: alias for alias, name in ALIASES.items() if "." not in alias}
     return " ".join(f"{short.get(name, name)}={value:g}" for name, value in setting.items()) or "base"

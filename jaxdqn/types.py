@@ -56,6 +56,8 @@ class AgentState(NamedTuple):
     opt_state: Any  # optax state over the flat [P] parameters
     step: jax.Array  # [] int32, gradient updates done
     key: jax.Array  # [] typed PRNG key of the learner (for agents whose update draws noise)
+    hyper: Any = None  # [K] float32 packed ``Hyper`` of this member, or None: the agent's config values.
+    # The learner's own copy of ``TrainState.hyper``, so an update never moves it between devices.
 
 
 class Batch(NamedTuple):
@@ -127,6 +129,7 @@ class TrainState(NamedTuple):
     sample_key: jax.Array  # [] typed PRNG key of replay sampling
     pending_td: Any  # TDErrors or None: prioritised replay: the latest update's TD errors, written into
     # the priorities by the next train_step (so acting never waits for the update), else None
-    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed
+    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed (read by acting and the replay;
+    # ``agent.hyper`` is the learner's copy)
     acting_params: Any  # flax pytree of agent.params from before the latest update (acting reads it
     # as a tree: slicing the flat vector inside the per-step call cost ~20 us, once per update it is free)
