@@ -5,7 +5,9 @@ numpy-vectorised form where the id has one (e.g. CartPole) and there are at leas
 its cost per call is nearly flat in the number of envs; ``SyncVectorEnv`` otherwise. Arrays are
 reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP: the step after an episode
 end is a reset step whose action is ignored, and the core marks that row RESET so it is never
-stored as a transition (see ``jaxdqn.replay``).
+stored as a transition (see ``jaxdqn.replay``). Atari ids get the Nature-DQN preprocessing of
+``jaxdqn.atari`` (training envs: life loss ends the episode, rewards clipped; evaluation envs:
+full games, raw score) and ``frame_stack = 4``.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 
+from jaxdqn import atari
+
 
 def check_env_id(env_id: str) -> None:
     """Raise ``ValueError`` for an unregistered id, listing close registered ids. ``MinAtar/``
@@ -31,6 +35,8 @@ def check_env_id(env_id: str) -> None:
                 f"env_id={env_id!r} needs the minatar package, which is not installed; pip install -e '.[minatar]'."
             ) from error
         minatar.gym.register_envs()
+    if env_id.startswith("ALE/") or "NoFrameskip" in env_id:
+        atari.register_envs(env_id)
     if env_id in gym.registry:
         return
     close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.5)
@@ -60,23 +66,35 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
 NUMPY_VECTOR_MIN_ENVS = 4
 
 
-def make_vector_env(env_id: str, total: int) -> gym.vector.VectorEnv:
-    """``total`` envs of ``env_id`` as one NEXT_STEP vector env (numpy-vectorised where it pays)."""
+def missing_dependency(env_id: str, error: Exception) -> ValueError:
+    return ValueError(
+        f"env_id={env_id!r} needs a package that is not installed ({error}); "
+        "install jaxdqn's extra for it, e.g. pip install -e '.[box2d]' for LunarLander."
+    )
+
+
+def make_env(env_id: str, training: bool = True, **kwargs) -> gym.Env:
+    """One env of ``env_id`` (``kwargs`` go to ``gym.make``), preprocessed as in ``HostEnvs``."""
+    try:
+        if atari.is_atari(env_id):
+            return atari.preprocess(gym.make(env_id, **atari.base_kwargs(env_id), **kwargs), training)
+        return gym.make(env_id, **kwargs)
+    except gym.error.DependencyNotInstalled as error:
+        raise missing_dependency(env_id, error) from error
+
+
+def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vector.VectorEnv:
+    """``total`` envs of ``env_id`` as one NEXT_STEP vector env (numpy-vectorised where it pays;
+    Atari envs preprocessed for ``training`` or evaluation, see ``jaxdqn.atari``)."""
     try:
         if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
             vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
         else:
-            vec = gym.make_vec(
-                env_id,
-                num_envs=total,
-                vectorization_mode="sync",
-                vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP},
+            vec = gym.vector.SyncVectorEnv(
+                [lambda: make_env(env_id, training) for _ in range(total)], autoreset_mode=AutoresetMode.NEXT_STEP
             )
     except gym.error.DependencyNotInstalled as error:
-        raise ValueError(
-            f"env_id={env_id!r} needs a package that is not installed ({error}); "
-            "install jaxdqn's extra for it, e.g. pip install -e '.[box2d]' for LunarLander."
-        ) from error
+        raise missing_dependency(env_id, error) from error
     if vec.metadata.get("autoreset_mode") != AutoresetMode.NEXT_STEP:
         vec.close()
         raise ValueError(f"env_id={env_id!r}: its vector env does not use NEXT_STEP autoreset, which jaxdqn needs.")
@@ -97,15 +115,16 @@ class HostEnvs:
     so member ``(group k, seed i)`` of a sweep sees the env stream of seed ``i`` of that run (a
     numpy-vectorised env draws all its envs from one generator, so one big vector env would
     not). Observations are cast to float32 unless they are uint8 frames or bool grids
-    (``host_obs_dtype``); rewards are float32, flags bool.
+    (``host_obs_dtype``); rewards are float32, flags bool. ``training=False`` builds evaluation
+    envs (for Atari: full games, unclipped rewards).
     """
 
-    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int, groups: int = 1):
+    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int, groups: int = 1, training: bool = True):
         check_env_id(env_id)
         self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
-        self.vecs = [make_vector_env(env_id, num_seeds * num_envs)]
-        self.vecs += [make_vector_env(env_id, num_seeds * num_envs) for _ in range(groups - 1)]
+        self.vecs = [make_vector_env(env_id, num_seeds * num_envs, training) for _ in range(groups)]
+        self.frame_stack = atari.FRAME_STACK if atari.is_atari(env_id) else 1  # frames on the obs's last axis
         first = self.vecs[0]
         space = first.single_observation_space
         check_spaces(env_id, space, first.single_action_space)

@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
-from jaxdqn.envs import HostEnvs, host_obs_dtype
+from jaxdqn.envs import HostEnvs, host_obs_dtype, make_env
 from jaxdqn.loop import evaluate
 from jaxdqn.metrics import summarize
 from jaxdqn.training import build_core
@@ -36,7 +36,10 @@ def record_video(env_id: str, greedy_actions, params: np.ndarray, path: Path, ep
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "video"  # a new folder: RecordVideo warns about existing ones
         env = gym.wrappers.RecordVideo(
-            gym.make(env_id, render_mode="rgb_array"), str(folder), episode_trigger=lambda _: True, name_prefix="eval"
+            make_env(env_id, training=False, render_mode="rgb_array"),
+            str(folder),
+            episode_trigger=lambda _: True,
+            name_prefix="eval",
         )
         obs, _ = env.reset(seed=seed)
         dtype = host_obs_dtype(env.observation_space)
@@ -84,7 +87,7 @@ def evaluate_run(
         params = checkpoints.restore_params(step)
     finally:
         checkpoints.close()
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]))
+    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]), training=False)
     try:
         core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)  # greedy actions only
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)

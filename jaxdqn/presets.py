@@ -5,7 +5,7 @@
 every 10 steps, hard target copy every 500 steps = 50 updates, learning starts 10k, epsilon
 1 -> 0.05 over half of 500k steps, MSE loss), so results compare with theirs. ``cartpole-fast``
 and ``lunarlander`` are Double + Dueling + 3-step; ``cartpole-per`` and ``lunarlander-per`` are
-the same with prioritised replay.
+the same with prioritised replay; ``minatar`` and ``atari`` are the papers' DQN settings.
 """
 
 from __future__ import annotations
@@ -69,6 +69,26 @@ PRESETS["minatar"] = TrainConfig(
     explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=100_000 / 5_000_000),
     loop=LoopConfig(
         learning_starts=5_000, train_freq=1, log_every=50_000, eval_every=100_000, eval_episodes=10, eval_epsilon=0.05
+    ),
+)
+# The Nature DQN (Mnih et al. 2015) on Atari, with jaxdqn.atari's preprocessing: buffer 1M (each
+# frame stored once), replay start 50k, an update every 4 steps, target copy every 10k updates
+# (Nature counts C in parameter updates), epsilon 1 -> 0.1 over the first 1M steps (of a 10M-step
+# schedule, so the decay stays 1M whatever --total-steps), RMSProp as above, batch 32, Huber
+# (Nature's error clipping), gamma 0.99; evaluation at epsilon 0.05 on full, unclipped games.
+PRESETS["atari"] = TrainConfig(
+    env_id="ALE/Pong-v5",
+    num_seeds=1,
+    total_steps=10_000_000,
+    schedule_steps=10_000_000,
+    checkpoint_every=500_000,
+    network=NetworkConfig(torso="nature"),
+    optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
+    agent=AgentConfig(loss="huber", target_update_period=10_000),
+    replay=ReplayConfig(capacity=1_000_000, batch_size=32, gamma=0.99),
+    explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=1_000_000 / 10_000_000),
+    loop=LoopConfig(
+        learning_starts=50_000, train_freq=4, log_every=50_000, eval_every=250_000, eval_episodes=10, eval_epsilon=0.05
     ),
 )
 # Double + Dueling + n-step + prioritised replay: the uniform presets above with PER switched on

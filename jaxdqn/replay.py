@@ -31,6 +31,16 @@ batch's largest (computed as ``(p_i / min_j p_j)**-beta``, the same number with 
 ``update_priorities`` ignores non-finite TD errors and rows that are not sampleable now (a row
 that the ring overwrote with a valid one since it was drawn, one update ago, takes the error of
 the row it replaced: rare, and harmless beyond one stale priority).
+
+Frame stacking (``frame_stack=K > 1``, pixel envs whose observation is ``[H, W, K]``, the last
+``K`` frames channels-last): a row stores only its newest frame ``obs[..., -1]``, so each frame is
+stored once instead of ``2K`` times (``K`` stack slots, again as the next observation), and the
+stack of a row is rebuilt at sample time from the rows before it of the same env. The previous
+``K - 1`` frames come from the rows before, up to the episode start (the row after a RESET row,
+or the first row written); older slots repeat the episode's first frame, which is what
+``gymnasium.wrappers.FrameStackObservation`` (padding ``"reset"``) gives. Once the ring has
+wrapped, the ``K - 1`` oldest rows of each env may miss frames that were overwritten, so they
+are not sampleable (``(K - 1) / capacity`` of the rows).
 """
 
 from __future__ import annotations
@@ -53,7 +63,8 @@ CANDIDATES = 8  # draws per sample; all 8 land on RESET rows with probability p*
 class Replay(NamedTuple):
     """Pure functions of one seed's replay buffer.
 
-    - ``init(example_obs [*obs_shape]) -> ReplayState``
+    - ``init(example_obs [*obs_shape]) -> ReplayState`` (with ``frame_stack=K > 1`` the storage
+      holds one frame per row, ``[C, E, *obs_shape[:-1]]``)
     - ``add(state, obs [E, ...], action [E], reward [E], terminated [E], truncated [E], reset [E])``
     - ``sample(state, key, batch_size, beta=1.0, gamma=None) -> Batch`` (``batch_size`` is
       static; ``beta`` is the importance exponent of prioritised sampling; ``gamma`` may be
@@ -87,23 +98,36 @@ def make_replay(
     alpha: float = 0.6,
     priority_eps: float = 1e-6,
     sync_every: int = 1,
+    frame_stack: int = 1,
 ) -> Replay:
     """Ring buffer of ``capacity`` rows for each of ``num_envs`` envs, n-step at sample time,
     sampled uniformly or, with ``prioritized``, by priority ``(|td| + priority_eps)**alpha``.
 
     ``sync_every``: the rows per env usually added between two ``sync`` calls (the training
     period in vector steps); longer gaps are handled exactly, by a slower path.
+    ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
+    their last axis; each row then stores its newest frame only (see the module docstring).
     """
     if n_step >= capacity:
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")
+    if not isinstance(frame_stack, int) or isinstance(frame_stack, bool) or not 1 <= frame_stack < capacity:
+        raise ValueError(f"frame_stack={frame_stack!r} must be an int in [1, capacity={capacity}).")
     num_rows = capacity * num_envs
     default_gamma, default_alpha = gamma, alpha
     sync_rows = min(sync_every + 1, capacity)  # rows per env a windowed sync recomputes
 
+    history = frame_stack - 1  # earlier rows a row's stack reads
+
     def init(example_obs) -> ReplayState:
         example_obs = jnp.asarray(example_obs)
+        if history and (example_obs.ndim == 0 or example_obs.shape[-1] != frame_stack):
+            raise ValueError(
+                f"frame_stack={frame_stack} needs observations whose last axis stacks {frame_stack} frames; "
+                f"got shape {example_obs.shape}."
+            )
+        frame_shape = example_obs.shape[:-1] if history else example_obs.shape
         return ReplayState(
-            obs=jnp.zeros((capacity, num_envs, *example_obs.shape), example_obs.dtype),
+            obs=jnp.zeros((capacity, num_envs, *frame_shape), example_obs.dtype),
             action=jnp.zeros((capacity, num_envs), jnp.int32),
             reward=jnp.zeros((capacity, num_envs), jnp.float32),
             flags=jnp.zeros((capacity, num_envs), jnp.uint8),
@@ -120,8 +144,9 @@ def make_replay(
             + truncated.astype(jnp.uint8) * TRUNCATED
             + reset.astype(jnp.uint8) * RESET
         )
+        frame = obs[..., -1] if history else obs
         return state._replace(
-            obs=state.obs.at[slot].set(obs.astype(state.obs.dtype)),
+            obs=state.obs.at[slot].set(frame.astype(state.obs.dtype)),
             action=state.action.at[slot].set(action.astype(jnp.int32)),
             reward=state.reward.at[slot].set(reward.astype(jnp.float32)),
             flags=state.flags.at[slot].set(flags),
@@ -132,11 +157,36 @@ def make_replay(
         """Rows written after each slot in ``slot`` (its ring distance to the newest row)."""
         return ((state.count - 1) % capacity - slot) % capacity
 
+    def age(state: ReplayState, slot):
+        """Rows written before each slot that are still stored (its ring distance to the oldest)."""
+        return jnp.where(state.count > capacity, (slot - state.count) % capacity, slot)
+
     def row_valid(state: ReplayState, slot, env):
         """Whether rows ``(slot, env)`` (broadcast together) can start a transition: written,
-        with a successor written after them, and not a RESET row."""
+        with a successor written after them, not a RESET row and, with frame stacking, with the
+        rows its stack may read still stored."""
         written = slot < jnp.minimum(state.count, capacity)
-        return written & (successors(state, slot) >= 1) & ((state.flags[slot, env] & RESET) == 0)
+        valid = written & (successors(state, slot) >= 1) & ((state.flags[slot, env] & RESET) == 0)
+        if history:
+            valid = valid & ((state.count <= capacity) | (age(state, slot) >= history))
+        return valid
+
+    def stacked(state: ReplayState, slot, env):
+        """Observations of rows ``(slot [N], env [N])``: the stored rows or, with frame stacking,
+        their stacks ``[N, ..., K]`` rebuilt from the frames of the rows of the same episode
+        before them (the earliest one repeated where the episode is younger than ``K``)."""
+        if not history:
+            return state.obs[slot, env]
+        # depth: the earlier rows of the same episode, up to K - 1, still stored
+        depth, same_episode = jnp.zeros_like(slot), jnp.ones(slot.shape, bool)
+        stored = age(state, slot)
+        for back in range(1, frame_stack):
+            earlier = (slot - back) % capacity
+            same_episode = same_episode & (back <= stored) & ((state.flags[earlier, env] & RESET) == 0)
+            depth = depth + same_episode
+        offsets = jnp.minimum(jnp.arange(history, -1, -1)[None, :], depth[:, None])  # [N, K], oldest first
+        frames = state.obs[(slot[:, None] - offsets) % capacity, env[:, None]]  # [N, K, ...]
+        return jnp.moveaxis(frames, 1, -1)
 
     def valid_mask(state: ReplayState):
         return row_valid(state, jnp.arange(capacity)[:, None], jnp.arange(num_envs)[None, :])
@@ -163,13 +213,14 @@ def make_replay(
             terminated = (flags[:, j] & TERMINATED) != 0
             discount = jnp.where(alive, discount * gamma * (1.0 - terminated), discount)
             alive = alive & ((flags[:, j] & (TERMINATED | TRUNCATED)) == 0)
-        obs = state.obs[jnp.stack([slot, (slot + length) % capacity]), env]  # one gather for both ends
+        ends = jnp.concatenate([slot, (slot + length) % capacity])  # one gather for both ends
+        obs = stacked(state, ends, jnp.concatenate([env, env]))
         return Batch(
-            obs_tm1=obs[0],
+            obs_tm1=obs[: slot.shape[0]],
             a_tm1=state.action[slot, env],
             r_t=ret,
             discount_t=discount,
-            obs_t=obs[1],
+            obs_t=obs[slot.shape[0] :],
             index=(slot * num_envs + env).astype(jnp.int32),
             weight=weight.astype(jnp.float32),
         )
@@ -178,10 +229,10 @@ def make_replay(
         size = jnp.minimum(state.count, capacity)
         oldest = jnp.where(state.count > capacity, state.count % capacity, 0)
         # Candidates are uniform over the (size - 1) * E rows that have a successor; the first
-        # one that is not a RESET row is the draw.
+        # valid one (not a RESET row, nor one whose frames were overwritten) is the draw.
         candidates = jax.random.randint(key, (batch_size, CANDIDATES), 0, jnp.maximum(size - 1, 1) * num_envs)
         slots, envs = (oldest + candidates // num_envs) % capacity, candidates % num_envs
-        ok = (state.flags[slots, envs] & RESET) == 0
+        ok = row_valid(state, slots, envs)
         first = jnp.argmax(ok, axis=1)
         pick = jnp.arange(batch_size)
         return transitions(state, slots[pick, first], envs[pick, first], ok[pick, first], gamma)
@@ -209,7 +260,8 @@ def make_replay(
         """Bring the priorities up to date with the rows added since the last sync.
 
         Rows ``synced - 1 .. count - 1`` (ring positions) are the ones whose validity changed:
-        the row before the first new one gained its successor, and the new ones were written.
+        the row before the first new one gained its successor, and the new ones were written;
+        with frame stacking, so did the ``K - 1`` oldest rows once the ring has wrapped.
         Each gets the running max priority if it is valid, else 0. With ``whole=False`` (valid
         while ``sync_fits``) that is one ``sum_tree.set`` of ``(sync_every + 1) * E`` leaves;
         ``whole=True`` rebuilds the tree from all its leaves in ``O(capacity)`` (the first sync
@@ -220,16 +272,20 @@ def make_replay(
         first = state.synced - 1
         envs = jnp.arange(num_envs)[None, :]
 
+        wrapped = state.count > capacity  # then the `history` oldest rows per env are not sampleable
+
         def windowed(tree):
-            slots = ((first + jnp.arange(sync_rows)) % capacity)[:, None]  # the window never wraps onto itself
+            new_rows = first + jnp.arange(sync_rows)  # the window never wraps onto itself
+            slots = (jnp.concatenate([new_rows, state.count + jnp.arange(history)]) % capacity)[:, None]
             fresh = jnp.where(row_valid(state, slots, envs), state.max_priority, 0.0)
             index = slots * num_envs + envs
-            unchanged = (jnp.arange(sync_rows) >= changed)[:, None]
+            unchanged = jnp.concatenate([jnp.arange(sync_rows) >= changed, jnp.full(history, ~wrapped)])[:, None]
             return sum_tree.set(tree, jnp.where(unchanged, -1, index).ravel(), fresh.ravel())  # -1: skipped
 
         def rebuilt(tree):
             slots = jnp.arange(capacity)
             in_range = ((slots - first) % capacity < changed) | (changed >= capacity)
+            in_range = in_range | (wrapped & (age(state, slots) < history))
             current = sum_tree.get(tree, jnp.arange(num_rows)).reshape(capacity, num_envs)
             fresh = jnp.where(valid_mask(state), state.max_priority, 0.0)
             return sum_tree.rebuild(tree, jnp.where(in_range[:, None], fresh, current).ravel())

@@ -67,10 +67,15 @@ def placements(num_members: int):
 
 
 def build_core(
-    cfg: TrainConfig, num_actions: int, num_members: int | None = None, obs_shape: tuple[int, ...] | None = None
+    cfg: TrainConfig,
+    num_actions: int,
+    num_members: int | None = None,
+    obs_shape: tuple[int, ...] | None = None,
+    frame_stack: int = 1,
 ) -> core_lib.Core:
     """Wire the pure pieces that ``cfg`` describes for ``num_members`` members (default:
-    ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso); the
+    ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso) that stack
+    ``frame_stack`` frames on their last axis (stored once each by the replay); the
     exploration schedule runs per vector step."""
     actor_placement, learner_placement = placements(num_members or cfg.num_seeds)
     network = make_network(cfg.network, num_actions, obs_shape)
@@ -85,6 +90,7 @@ def build_core(
         alpha=rc.alpha,
         priority_eps=rc.priority_eps,
         sync_every=-(-cfg.loop.train_freq // cfg.num_envs),
+        frame_stack=frame_stack,
     )
     vector_steps = cfg.schedule_horizon // cfg.num_envs
     return core_lib.make_core(
@@ -226,12 +232,14 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         )
     groups = len(settings)
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed, groups=groups)
-    eval_envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1, groups=groups)
+    eval_envs = HostEnvs(
+        cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1, groups=groups, training=False
+    )
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
         # the program of the first setting serves all (they differ in Hyper values only)
-        core = build_core(with_hyper(cfg, settings[0]), envs.num_actions, num_members, envs.obs_shape)
+        core = build_core(with_hyper(cfg, settings[0]), envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)
         keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(cfg.num_seeds), groups))
         state = core.init(keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
         start, wall_before, metrics_bytes = None, 0.0, 0

@@ -1,0 +1,75 @@
+"""MinAtar Breakout-v1 and SpaceInvaders-v1 with the ``minatar`` preset: 4 seeds, 1M steps each.
+
+Each game runs ``jaxdqn train --preset minatar --env-id MinAtar/GAME`` in its own process into
+``ROOT/GAME`` (default ``runs/minatar``). The update is the cost here (batch 32 every step, about
+1.5 ms per seed-update on 2 cores), so a game takes hours: a game whose folder holds checkpoints
+but no ``summary.json`` is continued with ``jaxdqn train --resume``, and a finished one is kept,
+so the script can be stopped and started again. Then prints final eval return (mean +- std, IQM;
+epsilon 0.05, 10 episodes per seed), wall time and SPS, and saves one PNG per game.
+
+    pip install -e ".[bench,minatar]"
+    python benchmarks/minatar.py [--games Breakout-v1 SpaceInvaders-v1] [--root DIR] [--plot-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+from pathlib import Path
+
+from returns import curves_png
+
+GAMES = ("Breakout-v1", "SpaceInvaders-v1")
+
+
+def train_game(game: str, out: Path, num_seeds: int, total_steps: int) -> None:
+    """Train ``MinAtar/GAME`` into ``out``, continuing a run that was stopped."""
+    if (out / "summary.json").exists():
+        print(f"{out}: finished, kept", flush=True)
+        return
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+        cmd = ["jaxdqn", "train", "--resume", str(out)]
+    else:
+        cmd = ["jaxdqn", "train", "--preset", "minatar", "--env-id", f"MinAtar/{game}"]
+        cmd += ["--num-seeds", str(num_seeds), "--total-steps", str(total_steps), "--out", str(out)]
+    print("$", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+
+
+def plot(game: str, run: Path) -> Path:
+    summary = json.loads((run / "summary.json").read_text())
+    lines = [
+        ("training episodes", run, "episodic_return", 50_000),
+        ("evaluation (epsilon 0.05)", run, "eval_return", None),
+    ]
+    title = f"MinAtar/{game}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI"
+    return curves_png(lines, "episodic return", title, f"minatar_{game.split('-')[0].lower()}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--games", nargs="+", default=list(GAMES), choices=GAMES)
+    parser.add_argument("--root", type=Path, default=Path("runs/minatar"))
+    parser.add_argument("--num-seeds", type=int, default=4)
+    parser.add_argument("--total-steps", type=int, default=1_000_000)
+    parser.add_argument("--plot-only", action="store_true", help="re-plot finished runs")
+    args = parser.parse_args()
+    if not args.plot_only:
+        for game in args.games:
+            train_game(game, args.root / game, args.num_seeds, args.total_steps)
+    print("| game | seeds x steps | final eval return (mean +- std) | IQM | wall (s) | SPS (all seeds) |")
+    print("|---|---|---|---|---|---|")
+    for game in args.games:
+        run = args.root / game
+        s = json.loads((run / "summary.json").read_text())
+        stats = s["final_eval_return_stats"]
+        print(
+            f"| {game} | {s['num_seeds']} x {s['total_steps']:,} | {stats['mean']:.2f} +- {stats['std']:.2f} | "
+            f"{stats['iqm']:.2f} | {s['wall_s']:.0f} | {s['sps']:,.0f} |"
+        )
+        print(f"  plot: {plot(game, run)}")
+
+
+if __name__ == "__main__":
+    main()
