@@ -27,6 +27,7 @@ so no buffer is copied; shapes and dtypes are fixed at ``init``, so each entry p
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable
 from typing import NamedTuple, cast
 
@@ -186,12 +187,18 @@ def make_core(
         return jax.vmap(refresh_and_sample_one)(synced, sample_keys, env_steps, pending, hyper_vectors)
 
     def train_one(params, agent_state, batches):
-        def gradient_step(state, batch):
-            state, td, metrics = agent.update(state, batch, batch.weight)
-            return state, (td, metrics)
-
-        agent_state, (td, metrics) = jax.lax.scan(gradient_step, agent_state._replace(params=params), batches)
-        metrics = jax.tree.map(jnp.mean, metrics)
+        """``gradient_steps`` updates on ``batches [G, B, ...]``, one after the other. A Python
+        loop (unrolled when traced): under ``lax.scan`` the same update took 1.5x as long on
+        CPU (MinAtar CNN and MLP alike), and ``G`` is small and fixed."""
+        agent_state = agent_state._replace(params=params)
+        tds, step_metrics = [], []
+        for g in range(gradient_steps):
+            batch = jax.tree.map(operator.itemgetter(g), batches)
+            agent_state, td, metrics = agent.update(agent_state, batch, batch.weight)
+            tds.append(td)
+            step_metrics.append(metrics)
+        td = jnp.stack(tds)
+        metrics = jax.tree.map(lambda *values: jnp.mean(jnp.stack(values)), *step_metrics)
         metrics["td_nonfinite"] = jnp.sum(~jnp.isfinite(td))  # such errors never reach the priorities
         return agent_state, metrics, td
 
