@@ -10,6 +10,8 @@
   setting x ``--num-seeds`` seeds in one process (``jaxdqn.sweeps``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
+- ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
+  one process of a multi-host run (``jaxdqn.distributed``).
 """
 
 from __future__ import annotations
@@ -217,6 +219,24 @@ def use_two_cpu_devices() -> None:
         pass
 
 
+def join_processes(argv: list[str]) -> list[str]:
+    """Strip ``--coordinator HOST:PORT --num-processes N --process-id I`` (a multi-host run,
+    ``jaxdqn.distributed``) from ``argv`` and join the other processes; the rest of ``argv``."""
+    pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    pre.add_argument("--coordinator", default=None)
+    pre.add_argument("--num-processes", type=int, default=None)
+    pre.add_argument("--process-id", type=int, default=None)
+    known, rest = pre.parse_known_args(argv)
+    given = [known.coordinator is not None, known.num_processes is not None, known.process_id is not None]
+    if any(given) and not all(given):
+        raise ValueError("a multi-host run needs all of --coordinator HOST:PORT --num-processes N --process-id I")
+    if all(given):
+        from jaxdqn import distributed
+
+        distributed.initialize(known.coordinator, known.num_processes, known.process_id)
+    return rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     use_two_cpu_devices()
@@ -227,7 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         return fail(command, ValueError(f"unknown command {command!r}; available: {', '.join(COMMANDS)}"))
     try:
+        if command in ("train", "sweep"):
+            rest = join_processes(rest)
         return COMMANDS[command](rest)
+    except (ValueError, TypeError, argparse.ArgumentError) as error:
+        return fail(command, error)
     except SystemExit as exit_:  # argparse has printed the help, or a flag error with its message
         return int(exit_.code or 0)
 

@@ -116,13 +116,24 @@ class HostEnvs:
     numpy-vectorised env draws all its envs from one generator, so one big vector env would
     not). Observations are cast to float32 unless they are uint8 frames or bool grids
     (``host_obs_dtype``); rewards are float32, flags bool. ``training=False`` builds evaluation
-    envs (for Atari: full games, unclipped rewards).
+    envs (for Atari: full games, unclipped rewards). ``first_seed``: these are the envs of seeds
+    ``first_seed ..`` of a larger run (one process of a multi-host run), seeded as there.
     """
 
-    def __init__(self, env_id: str, num_seeds: int, num_envs: int, seed: int, groups: int = 1, training: bool = True):
+    def __init__(
+        self,
+        env_id: str,
+        num_seeds: int,
+        num_envs: int,
+        seed: int,
+        groups: int = 1,
+        training: bool = True,
+        first_seed: int = 0,
+    ):
         check_env_id(env_id)
         self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
+        self.seed_offset = first_seed * num_envs  # each env gets the seed it has in the whole run
         self.vecs = [make_vector_env(env_id, num_seeds * num_envs, training) for _ in range(groups)]
         self.frame_stack = atari.FRAME_STACK if atari.is_atari(env_id) else 1  # frames on the obs's last axis
         first = self.vecs[0]
@@ -134,7 +145,7 @@ class HostEnvs:
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset every env; ``seed`` (default: the constructor's) seeds each group alike."""
-        seed = self.seed if seed is None else seed
+        seed = (self.seed if seed is None else seed) + self.seed_offset
         return self._split(np.concatenate([vec.reset(seed=seed)[0] for vec in self.vecs]))
 
     def step(self, actions: np.ndarray):

@@ -28,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
+from jaxdqn import distributed
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
@@ -52,7 +53,7 @@ def placements(num_members: int):
     train`` splits the CPU so), the actor on the first and the learner on the second; with more
     devices, or two or more accelerators, both sharded over all devices along the member axis
     (``num_members`` must divide evenly); else the default device."""
-    devices = jax.devices()
+    devices = jax.local_devices()  # this process's, in a multi-host run
     if len(devices) < 2:
         return devices[0], devices[0]
     if devices[0].platform == "cpu" and len(devices) == 2:
@@ -131,6 +132,8 @@ def sweep(cfg: TrainConfig, settings: list[dict], *, progress: bool = True) -> T
 def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) -> TrainResult:
     """Continue the run saved in ``run_dir`` from its latest checkpoint, to its own
     ``total_steps`` or to ``total_steps`` (the schedules keep their original horizon)."""
+    if distributed.is_multi_process():
+        raise ValueError(f"resume={str(run_dir)!r}: multi-host runs write no checkpoints yet, so none can be resumed.")
     checkpoints = RunCheckpoints(run_dir, create=False)
     try:
         step = checkpoints.pick(None)
@@ -168,9 +171,20 @@ def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
     return np.repeat(np.stack(vectors), cfg.num_seeds, axis=0)
 
 
-def label_members(rows: list[dict], num_seeds: int) -> list[dict]:
-    """Sweep rows: the loop's member index ``seed`` becomes ``setting`` and ``seed`` (index)."""
-    return [{**row, "setting": row["seed"] // num_seeds, "seed": row["seed"] % num_seeds} for row in rows]
+def label_members(rows: list[dict], num_seeds: int, first_seed: int, is_sweep: bool) -> list[dict]:
+    """The loop's member index ``seed`` (of this process's ``num_seeds`` seeds from
+    ``first_seed``, setting-major) becomes the seed's index in the run and, in a sweep,
+    ``setting`` too."""
+    if not is_sweep:
+        return [{**row, "seed": first_seed + row["seed"]} for row in rows] if first_seed else rows
+    return [{**row, "setting": row["seed"] // num_seeds, "seed": first_seed + row["seed"] % num_seeds} for row in rows]
+
+
+def setting_major(per_process: np.ndarray, groups: int) -> np.ndarray:
+    """``[P, K * S_p]`` values of each process's members -> ``[K * S]`` in the run's member order
+    (setting-major over all seeds)."""
+    processes = per_process.shape[0]
+    return per_process.reshape(processes, groups, -1).transpose(1, 0, 2).reshape(-1)
 
 
 def sweep_summary(settings: list[dict], final: list[float], num_seeds: int) -> dict:
@@ -213,17 +227,24 @@ def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: Loop
 
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
     """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
-    ``settings`` makes it a sweep (see ``sweep``)."""
+    ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.distributed``)
+    this process runs its block of the seeds into ``cfg.out/process-P/`` and process 0 writes
+    the merged outputs."""
     is_sweep = settings is not None
     settings = settings if is_sweep else [{}]
     if not settings:
         raise ValueError("settings=[] is invalid: a sweep needs at least one setting.")
-    hyper_vectors = member_hyper(cfg, settings)  # validates every setting before any compute
+    first_seed, num_seeds = distributed.seed_block(cfg.num_seeds)
+    local = dataclasses.replace(cfg, num_seeds=num_seeds)  # this process's seeds
+    hyper_vectors = member_hyper(local, settings)  # validates every setting before any compute
     num_members = len(hyper_vectors)
     if cfg.tensorboard:
         tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
-    out = Path(cfg.out) if cfg.out else None
-    checkpoints = RunCheckpoints(out, cfg.checkpoint_keep) if out else None
+    run_dir = Path(cfg.out) if cfg.out else None
+    out = distributed.process_dir(run_dir) if run_dir else None
+    if out and distributed.is_multi_process() and distributed.is_main():
+        warnings.warn("multi-host runs write no checkpoints yet: this run cannot be resumed.", stacklevel=3)
+    checkpoints = RunCheckpoints(out, cfg.checkpoint_keep) if out and not distributed.is_multi_process() else None
     if checkpoints and not resuming and checkpoints.steps():
         checkpoints.close()
         raise ValueError(
@@ -231,16 +252,23 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             f"{cfg.out} (jaxdqn.resume), or choose another out."
         )
     groups = len(settings)
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, cfg.num_envs, seed=cfg.seed, groups=groups)
+    envs = HostEnvs(cfg.env_id, num_seeds, cfg.num_envs, seed=cfg.seed, groups=groups, first_seed=first_seed)
     eval_envs = HostEnvs(
-        cfg.env_id, cfg.num_seeds, cfg.loop.eval_episodes, seed=cfg.seed + 1, groups=groups, training=False
+        cfg.env_id,
+        num_seeds,
+        cfg.loop.eval_episodes,
+        seed=cfg.seed + 1,
+        groups=groups,
+        training=False,
+        first_seed=first_seed,
     )
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
         # the program of the first setting serves all (they differ in Hyper values only)
-        core = build_core(with_hyper(cfg, settings[0]), envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)
-        keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(cfg.num_seeds), groups))
+        setting = with_hyper(local, settings[0])
+        core = build_core(setting, envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)
+        keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(first_seed, first_seed + num_seeds), groups))
         state = core.init(keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
         start, wall_before, metrics_bytes = None, 0.0, 0
         if checkpoints and resuming:
@@ -263,9 +291,9 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         bar = ProgressBar(cfg.total_steps, num_members, initial=first_step) if progress else None
         started = time.perf_counter()
         steps = first_step
-        for update in training_loop(cfg, core, state, envs, eval_envs, start):
+        for update in training_loop(local, core, state, envs, eval_envs, start):
             state, steps = update.state, update.step
-            rows = label_members(update.rows, cfg.num_seeds) if is_sweep else update.rows
+            rows = label_members(update.rows, num_seeds, first_seed, is_sweep)
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
             if writer:
                 writer.write(rows)
@@ -287,24 +315,31 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         for closable in (bar, board, writer, checkpoints, envs, eval_envs):
             if closable:
                 closable.close()
-    final = [last_eval[m] for m in range(num_members)]
+    sps = (steps - first_step) * num_members / elapsed
+    totals = distributed.gather([sps, wall_before + elapsed, replay_bytes(state)])  # [P, 3], float64
+    final = setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
     summary = {
         "env_id": cfg.env_id,
         "num_seeds": cfg.num_seeds,
         "total_steps": steps,
-        "wall_s": wall_before + elapsed,
-        "sps": (steps - first_step) * num_members / elapsed,
+        "wall_s": float(totals[:, 1].max()),
+        "sps": float(totals[:, 0].sum()),
         "final_eval_return": final,
         "eval_episodes": cfg.loop.eval_episodes,
-        "replay_bytes": replay_bytes(state),
+        "replay_bytes": int(totals[:, 2].sum()),
     }
     per_setting = sweep_summary(settings, final, cfg.num_seeds) if is_sweep else None
     if per_setting:
         summary.update(per_setting)
     else:
         summary["final_eval_return_stats"] = summarize(final)
-    if out:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if run_dir and out and distributed.is_main():
+        if run_dir != out:  # a multi-host run: the merged folder beside the processes' parts
+            distributed.merge_metrics(run_dir)
+            for name in ("config.json", "sweep.json"):
+                if (out / name).exists():
+                    (run_dir / name).write_text((out / name).read_text())
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         if per_setting:
-            write_sweep_csv(out / "sweep.csv", per_setting["settings"])
+            write_sweep_csv(run_dir / "sweep.csv", per_setting["settings"])
     return TrainResult(summary=summary, state=state, config=cfg, settings=settings)

@@ -1,0 +1,98 @@
+"""Multi-host runs: processes joined by jax.distributed on this machine repeat a one-process run."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from jaxdqn import distributed
+from jaxdqn.cli import main
+from jaxdqn.training import label_members, setting_major
+
+FLAGS = [
+    "--env-id", "CartPole-v1", "--num-seeds", "2", "--num-envs", "1", "--total-steps", "3000",
+    "--replay.capacity", "2000", "--replay.batch-size", "32", "--loop.learning-starts", "500",
+    "--loop.train-freq", "4", "--loop.log-every", "500", "--loop.eval-every", "1000", "--loop.eval-episodes", "1",
+]  # fmt: skip  (2 envs per vector env: gymnasium's SyncVectorEnv, seeded env by env)
+ENV = {**os.environ, "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def jaxdqn(logs, *args: str, processes: int = 1) -> None:
+    """``jaxdqn ARGS`` as one process, or as ``processes`` processes joined on a local port;
+    their output goes to files in ``logs`` (a pipe left unread would stall a process)."""
+    cmd = [sys.executable, "-m", "jaxdqn.cli", *args]
+    join = ["--coordinator", f"127.0.0.1:{free_port()}", "--num-processes", str(processes)]
+    logs.mkdir(exist_ok=True)
+    children = []
+    for p in range(processes):
+        log = logs / f"{len(list(logs.iterdir()))}.log"
+        with open(log, "w") as file:
+            flags = [*join, "--process-id", str(p)] if processes > 1 else []
+            children.append((subprocess.Popen([*cmd, *flags], env=ENV, stdout=file, stderr=subprocess.STDOUT), log))
+    for child, log in children:
+        assert child.wait(timeout=300) == 0, log.read_text()[-3000:]
+
+
+def rows_by_seed(run_dir):
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return sorted(rows, key=lambda r: (r["seed"], r["step"], sorted(r)))
+
+
+def test_two_processes_repeat_the_one_process_run(tmp_path):
+    logs = tmp_path / "logs"
+    jaxdqn(logs, "train", *FLAGS, "--out", str(tmp_path / "one"))
+    jaxdqn(logs, "train", *FLAGS, "--out", str(tmp_path / "two"), processes=2)
+    assert sorted(p.name for p in (tmp_path / "two").glob("process-*")) == ["process-0", "process-1"]
+    assert "multi-host runs write no checkpoints yet" in (logs / "1.log").read_text()
+    assert not list((tmp_path / "two").glob("**/checkpoints"))
+
+    one, two = rows_by_seed(tmp_path / "one"), rows_by_seed(tmp_path / "two")
+    assert {r["seed"] for r in two} == {0, 1}, "rows carry the seeds' indices in the whole run"
+    assert [(r["seed"], r["step"], sorted(r)) for r in one] == [(r["seed"], r["step"], sorted(r)) for r in two]
+    for a, b in zip(one, two):
+        for key in a:
+            np.testing.assert_allclose(b[key], a[key], rtol=1e-4, atol=1e-6, err_msg=f"{key} at {a['step']}")
+    s_one = json.loads((tmp_path / "one" / "summary.json").read_text())
+    s_two = json.loads((tmp_path / "two" / "summary.json").read_text())
+    np.testing.assert_allclose(s_two["final_eval_return"], s_one["final_eval_return"])
+    assert s_two["num_seeds"] == 2 and s_two["replay_bytes"] == s_one["replay_bytes"]
+
+
+def test_seeds_must_split_evenly_over_the_processes(monkeypatch):
+    monkeypatch.setattr(jax, "process_count", lambda: 3)
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    assert distributed.seed_block(6) == (2, 2)
+    with pytest.raises(ValueError, match=r"num_seeds=4 cannot be split evenly over 3 processes"):
+        distributed.seed_block(4)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--coordinator", "127.0.0.1:1234"], "needs all of --coordinator HOST:PORT --num-processes N --process-id I"),
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "coordinator='nohost' is invalid"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "process_id=2 is invalid"),
+    ],
+)
+def test_bad_multi_host_flags_are_refused_before_joining(args, message, capsys):
+    assert main(["train", *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_members_of_all_processes_are_put_back_in_setting_major_order():
+    # 2 processes x (2 settings x 2 seeds each): process p holds seeds 2p, 2p + 1 of each setting
+    per_process = np.array([[0, 1, 4, 5], [2, 3, 6, 7]])  # the values are the run's member indices
+    np.testing.assert_array_equal(setting_major(per_process, groups=2), np.arange(8))
+    rows = label_members([{"seed": 3, "step": 1}], num_seeds=2, first_seed=2, is_sweep=True)
+    assert rows == [{"seed": 3, "setting": 1, "step": 1}]
