@@ -15,9 +15,28 @@ from jaxdqn.cli import main
 from jaxdqn.training import label_members, setting_major
 
 FLAGS = [
-    "--env-id", "CartPole-v1", "--num-seeds", "2", "--num-envs", "1", "--total-steps", "3000",
-    "--replay.capacity", "2000", "--replay.batch-size", "32", "--loop.learning-starts", "500",
-    "--loop.train-freq", "4", "--loop.log-every", "500", "--loop.eval-every", "1000", "--loop.eval-episodes", "1",
+    "--env-id",
+    "CartPole-v1",
+    "--num-seeds",
+    "2",
+    "--num-envs",
+    "1",
+    "--total-steps",
+    "3000",
+    "--replay.capacity",
+    "2000",
+    "--replay.batch-size",
+    "32",
+    "--loop.learning-starts",
+    "500",
+    "--loop.train-freq",
+    "4",
+    "--loop.log-every",
+    "500",
+    "--loop.eval-every",
+    "1000",
+    "--loop.eval-episodes",
+    "1",
 ]  # fmt: skip  (2 envs per vector env: gymnasium's SyncVectorEnv, seeded env by env)
 ENV = {**os.environ, "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
 
