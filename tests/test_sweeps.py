@@ -187,7 +187,7 @@ def test_members_that_do_not_divide_over_the_devices_are_refused(monkeypatch):
     from jaxdqn import training
 
     devices = [jax.devices()[0]] * 3
-    monkeypatch.setattr(training.jax, "devices", lambda: devices)
+    monkeypatch.setattr(training.jax, "local_devices", lambda: devices)
     with pytest.raises(ValueError, match=r"num_members=4 .* cannot be sharded evenly over 3 devices"):
         training.placements(4)
 
