@@ -6,8 +6,8 @@ its cost per call is nearly flat in the number of envs; ``SyncVectorEnv`` otherw
 reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP: the step after an episode
 end is a reset step whose action is ignored, and the core marks that row RESET so it is never
 stored as a transition (see ``jaxdqn.replay``). Atari ids get the Nature-DQN preprocessing of
-``jaxdqn.atari`` (training envs: life loss ends the episode, rewards clipped; evaluation envs:
-full games, raw score) and ``frame_stack = 4``.
+``jaxdqn.atari`` (training envs: a life loss ends the episode but not the game, rewards clipped;
+evaluation envs: full games, raw score) and ``frame_stack = 4``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from jaxdqn import atari
 
 def check_env_id(env_id: str) -> None:
     """Raise ``ValueError`` for an unregistered id, listing close registered ids. ``MinAtar/``
-    ids register the ``minatar`` package's envs first."""
+    and Atari (``ALE/``, ``*NoFrameskip*``) ids register their package's envs first."""
     if env_id.startswith("MinAtar/") and env_id not in gym.registry:
         try:
             import minatar.gym
@@ -35,7 +35,7 @@ def check_env_id(env_id: str) -> None:
                 f"env_id={env_id!r} needs the minatar package, which is not installed; pip install -e '.[minatar]'."
             ) from error
         minatar.gym.register_envs()
-    if env_id.startswith("ALE/") or "NoFrameskip" in env_id:
+    if (env_id.startswith("ALE/") or "NoFrameskip" in env_id) and env_id not in gym.registry:
         atari.register_envs(env_id)
     if env_id in gym.registry:
         return
@@ -75,6 +75,7 @@ def missing_dependency(env_id: str, error: Exception) -> ValueError:
 
 def make_env(env_id: str, training: bool = True, **kwargs) -> gym.Env:
     """One env of ``env_id`` (``kwargs`` go to ``gym.make``), preprocessed as in ``HostEnvs``."""
+    check_env_id(env_id)
     try:
         if atari.is_atari(env_id):
             return atari.preprocess(gym.make(env_id, **atari.base_kwargs(env_id), **kwargs), training)

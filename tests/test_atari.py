@@ -42,27 +42,44 @@ def test_preprocessed_frames_are_stacked_84x84_uint8_channels_last(training):
         envs.close()
 
 
-def test_training_envs_end_on_life_loss_and_clip_rewards_evaluation_envs_do_not():
+def test_training_envs_end_episodes_at_a_life_loss_and_clip_rewards_evaluation_envs_do_not():
     train_env, eval_env = make_env("ALE/Breakout-v5", training=True), make_env("ALE/Breakout-v5", training=False)
-    train_pre = next(w for w in wrappers_of(train_env) if isinstance(w, gym.wrappers.AtariPreprocessing))
-    eval_pre = next(w for w in wrappers_of(eval_env) if isinstance(w, gym.wrappers.AtariPreprocessing))
-    assert (train_pre.noop_max, train_pre.frame_skip, train_pre.screen_size) == (30, 4, (84, 84))
-    assert train_pre.terminal_on_life_loss and not eval_pre.terminal_on_life_loss
+    for env in (train_env, eval_env):
+        pre = next(w for w in wrappers_of(env) if isinstance(w, gym.wrappers.AtariPreprocessing))
+        assert (pre.noop_max, pre.frame_skip, pre.screen_size) == (30, 4, (84, 84))
+        assert not pre.terminal_on_life_loss  # it would restart the game: LifeLossEpisodes instead
     assert train_env.unwrapped.get_wrapper_attr("_frameskip") == 1  # AtariPreprocessing skips, not the ALE
+    assert any(isinstance(w, atari.LifeLossEpisodes) for w in wrappers_of(train_env))
+    assert not any(isinstance(w, atari.LifeLossEpisodes) for w in wrappers_of(eval_env))
     clip = [w for w in wrappers_of(train_env) if isinstance(w, gym.wrappers.TransformReward)]
     assert len(clip) == 1 and not any(isinstance(w, gym.wrappers.TransformReward) for w in wrappers_of(eval_env))
     assert [clip[0].func(r) for r in (7.0, 4.0, 0.0, -3.0)] == [1.0, 1.0, 0.0, -1.0]
     rng = np.random.default_rng(0)
-    for env, training in ((train_env, True), (eval_env, False)):
-        env.reset(seed=0)
-        start_lives = env.unwrapped.ale.lives()
+
+    def play_until_a_life_is_lost(env):
         for _ in range(2000):
             *_, terminated, truncated, _ = env.step(int(rng.integers(4)))
             if terminated or truncated or env.unwrapped.ale.lives() < start_lives:
+                return terminated
+        raise AssertionError("no life lost in 2000 steps")
+
+    for env, training in ((train_env, True), (eval_env, False)):
+        env.reset(seed=0)
+        start_lives = env.unwrapped.ale.lives()
+        assert play_until_a_life_is_lost(env) == training, "only the training env ends the episode"
+        assert env.unwrapped.ale.lives() == start_lives - 1
+    obs, _ = train_env.reset()
+    assert train_env.unwrapped.ale.lives() == start_lives - 1, "the training reset continues the game"
+    assert obs.shape == (84, 84, 4) and all((obs[..., k] == obs[..., 0]).all() for k in range(4))
+    for lives in range(start_lives - 1, 0, -1):  # each remaining life is an episode of its own
+        for _ in range(2000):
+            *_, terminated, truncated, _ = train_env.step(int(rng.integers(4)))
+            if terminated or truncated:
                 break
-        lives = env.unwrapped.ale.lives()
-        assert lives == start_lives - 1, "a life was lost"
-        assert terminated == training, "only the training env ends the episode on a life loss"
+        assert terminated and train_env.unwrapped.ale.lives() == lives - 1
+        train_env.reset()
+    assert train_env.unwrapped.ale.lives() == start_lives, "after the game is over the reset starts a new one"
+    for env in (train_env, eval_env):
         env.close()
 
 
