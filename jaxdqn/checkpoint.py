@@ -11,6 +11,10 @@
   written, wall time so far, and the envs' pickled state (base64) or ``null``.
 - ``config`` (JSON): the resolved ``TrainConfig``.
 
+In a multi-host run (``jaxdqn.distributed``) all processes save one checkpoint together: the
+member-axis leaves become global arrays whose member axis spans the processes, and ``meta``
+holds one entry per process; each process restores its own members and entry.
+
 Saves go through orbax's ``CheckpointManager``: written into ``STEP.orbax-checkpoint-tmp`` and
 renamed when complete, so a process killed during a save leaves the previous checkpoint as the
 latest one; only the newest ``keep`` are kept. Saves are asynchronous: the state is copied to
@@ -27,6 +31,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxdqn import distributed
 from jaxdqn.loop import LoopState
 from jaxdqn.types import TrainState
 
@@ -48,6 +53,18 @@ def to_host(tree):
     return jax.tree.map(lambda x: np.asarray(jax.random.key_data(x) if is_key(x) else x), tree)
 
 
+def savable(tree):
+    """``to_host(tree)``; in a multi-host run its member-axis leaves become global arrays over
+    all processes (``distributed.global_members``), which orbax writes block by block."""
+    host = to_host(tree)
+    return jax.tree.map(distributed.global_members, host) if distributed.is_multi_process() else host
+
+
+def local_part(tree):
+    """This process's members of a restored ``savable`` tree, as numpy."""
+    return jax.tree.map(distributed.local_members, tree)
+
+
 def like_template(saved, template):
     """``saved`` (numpy, from ``to_host``) on the devices of ``template``, keys re-typed."""
 
@@ -63,6 +80,15 @@ def without_agent(state: TrainState) -> TrainState:
     return state._replace(agent=None)  # type: ignore[arg-type]
 
 
+def own_meta(saved) -> dict:
+    """This process's entry of a saved ``meta`` (a multi-host run saves one per process; read in
+    one process, e.g. by ``jaxdqn eval``, its first)."""
+    saved = dict(saved)
+    if "processes" not in saved:
+        return saved
+    return dict(saved["processes"][jax.process_index() if distributed.is_multi_process() else 0])
+
+
 def checkpoint_dir(run_dir) -> Path:
     return Path(run_dir).absolute() / CHECKPOINTS
 
@@ -75,7 +101,10 @@ class RunCheckpoints:
         if not create and not directory.is_dir():
             raise ValueError(f"run_dir={str(run_dir)!r} has no {CHECKPOINTS}/ folder; is it a jaxdqn run with out=?")
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
-        self.manager = ocp.CheckpointManager(directory, options=options)
+        handlers: dict = {name: ocp.StandardCheckpointHandler() for name in ("agent", "train_state", "loop")}
+        handlers |= {name: ocp.JsonCheckpointHandler() for name in ("meta", "config")}
+        # the handlers are named up front so that a fresh manager can read items' metadata
+        self.manager = ocp.CheckpointManager(directory, options=options, item_handlers=handlers)
 
     def steps(self) -> list[int]:
         return list(self.manager.all_steps())
@@ -92,14 +121,18 @@ class RunCheckpoints:
         return step
 
     def save(self, step: int, state: TrainState, loop: LoopState, meta: dict, config: dict) -> None:
+        """Save ``step`` (in a multi-host run every process calls it, with its own members,
+        loop and meta)."""
         envs = meta.get("envs")
         meta = {**meta, "envs": None if envs is None else base64.b64encode(envs).decode("ascii")}
+        if distributed.is_multi_process():
+            meta = {"step": step, "processes": distributed.gather_json(meta)}
         self.manager.save(
             step,
             args=ocp.args.Composite(
-                agent=ocp.args.StandardSave(to_host(state.agent)),
-                train_state=ocp.args.StandardSave(to_host(without_agent(state))),
-                loop=ocp.args.StandardSave(loop.to_tree()),
+                agent=ocp.args.StandardSave(savable(state.agent)),
+                train_state=ocp.args.StandardSave(savable(without_agent(state))),
+                loop=ocp.args.StandardSave(savable(loop.to_tree())),
                 meta=ocp.args.JsonSave(meta),
                 config=ocp.args.JsonSave(config),
             ),
@@ -108,29 +141,46 @@ class RunCheckpoints:
     def restore(self, template: TrainState, step: int | None = None) -> Restored:
         """The run at ``step`` (default: latest); ``template`` (e.g. a fresh ``Core.init``) gives
         the tree structure, devices and key types."""
+        step = self.pick(step)
         restored = self.manager.restore(
-            self.pick(step),
+            step,
             args=ocp.args.Composite(
-                agent=ocp.args.StandardRestore(to_host(template.agent)),
-                train_state=ocp.args.StandardRestore(to_host(without_agent(template))),
-                loop=ocp.args.StandardRestore(),
+                agent=ocp.args.StandardRestore(savable(template.agent)),
+                train_state=ocp.args.StandardRestore(savable(without_agent(template))),
+                loop=ocp.args.StandardRestore(self.target(step, "loop", sharded=True)),
                 meta=ocp.args.JsonRestore(),
             ),
         )
-        meta = dict(restored.meta)
+        meta = own_meta(restored.meta)
         meta["envs"] = None if meta["envs"] is None else base64.b64decode(meta["envs"])
-        state = like_template(restored.train_state._replace(agent=restored.agent), template)
-        return Restored(state, LoopState.from_tree(restored.loop), meta)
+        rest, agent, loop = local_part(restored.train_state), local_part(restored.agent), local_part(restored.loop)
+        state = like_template(rest._replace(agent=agent), template)
+        return Restored(state, LoopState.from_tree(loop), meta)
+
+    def target(self, step: int, item: str, sharded: bool):
+        """A restore target for ``item`` from its saved metadata: numpy arrays, or with
+        ``sharded`` in a multi-host run, global arrays of the members (``savable``'s layout)."""
+        sharding = distributed.member_sharding() if sharded and distributed.is_multi_process() else None
+
+        def one(saved):
+            if sharding is not None and len(saved.shape):
+                return jax.ShapeDtypeStruct(saved.shape, saved.dtype, sharding=sharding)
+            return np.zeros(saved.shape, saved.dtype)
+
+        return jax.tree.map(one, self.manager.item_metadata(step)[item].tree)
 
     def restore_params(self, step: int | None = None) -> np.ndarray:
-        """The online parameters ``[S, P]`` alone, as numpy (for evaluation)."""
-        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(agent=ocp.args.StandardRestore()))
+        """The online parameters ``[S, P]`` of all seeds (of all processes of a multi-host
+        run), as numpy (for evaluation, in one process)."""
+        step = self.pick(step)
+        target = self.target(step, "agent", sharded=False)
+        restored = self.manager.restore(step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(target)))
         return np.asarray(restored.agent["params"])
 
     def restore_meta(self, step: int | None = None) -> dict:
-        """The ``meta`` item (env state left base64-encoded)."""
+        """The ``meta`` item of this process (env state left base64-encoded)."""
         restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-        return dict(restored.meta)
+        return own_meta(restored.meta)
 
     def restore_config(self, step: int | None = None) -> dict:
         restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))

@@ -13,18 +13,23 @@ so a multi-process run repeats the one-process run seed for seed, with one excep
 numpy-vectorised env (CartPole with 4+ envs per process) draws all its envs from one
 generator, so its episodes then depend on the split.
 
-Not yet: checkpoints. Orbax writes numpy leaves from process 0 only and refuses arrays local
-to one process, while each process's state here is its own, so a multi-host run writes no
-checkpoints (it warns) and cannot be resumed.
+Checkpoints are one orbax checkpoint of the whole run in ``OUT/checkpoints/``, written by all
+processes together: every state leaf with a member axis becomes, for the save, a global array
+whose member axis spans the processes (``global_members``; each process writes its own block),
+and the per-process meta (env state, metrics offset, wall time) is gathered into one JSON list.
+A multi-host run is resumed by the same launch with ``--resume OUT``, and ``jaxdqn eval OUT``
+reads all seeds in one process.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn.config import require, require_int
 
@@ -81,3 +86,34 @@ def merge_metrics(out: Path) -> None:
     with open(out / "metrics.jsonl", "w", encoding="utf-8") as merged:
         for part in parts:
             merged.write(part.read_text(encoding="utf-8"))
+
+
+def gather_json(value) -> list:
+    """``[P]``: the JSON-able ``value`` of every process, in process order."""
+    data = np.frombuffer(json.dumps(value).encode(), np.uint8)
+    lengths = gather([len(data)])[:, 0]
+    padded = np.zeros(int(lengths.max()), np.uint8)
+    padded[: len(data)] = data
+    return [json.loads(bytes(row[:n])) for row, n in zip(gather(padded), lengths)]
+
+
+def member_sharding() -> NamedSharding:
+    """The member axis over one device of each process, in process order."""
+    devices = [jax.local_devices(process_index=p)[0] for p in range(jax.process_count())]
+    return NamedSharding(Mesh(np.array(devices), ("processes",)), PartitionSpec("processes"))
+
+
+def global_members(value: np.ndarray):
+    """A global array of this process's block ``value [M, ...]`` of members, the blocks of all
+    processes one after the other (``[P * M, ...]``); 0-d values (counters alike in every
+    process) stay as they are."""
+    if value.ndim == 0:
+        return value
+    return jax.make_array_from_process_local_data(
+        member_sharding(), value, (value.shape[0] * jax.process_count(), *value.shape[1:])
+    )
+
+
+def local_members(value) -> np.ndarray:
+    """This process's block of a ``global_members`` array (numpy leaves as they are)."""
+    return np.array(value.addressable_data(0) if isinstance(value, jax.Array) else value)  # writable

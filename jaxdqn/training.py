@@ -132,8 +132,6 @@ def sweep(cfg: TrainConfig, settings: list[dict], *, progress: bool = True) -> T
 def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) -> TrainResult:
     """Continue the run saved in ``run_dir`` from its latest checkpoint, to its own
     ``total_steps`` or to ``total_steps`` (the schedules keep their original horizon)."""
-    if distributed.is_multi_process():
-        raise ValueError(f"resume={str(run_dir)!r}: multi-host runs write no checkpoints yet, so none can be resumed.")
     checkpoints = RunCheckpoints(run_dir, create=False)
     try:
         step = checkpoints.pick(None)
@@ -242,9 +240,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
     run_dir = Path(cfg.out) if cfg.out else None
     out = distributed.process_dir(run_dir) if run_dir else None
-    if out and distributed.is_multi_process() and distributed.is_main():
-        warnings.warn("multi-host runs write no checkpoints yet: this run cannot be resumed.", stacklevel=3)
-    checkpoints = RunCheckpoints(out, cfg.checkpoint_keep) if out and not distributed.is_multi_process() else None
+    checkpoints = RunCheckpoints(run_dir, cfg.checkpoint_keep) if run_dir else None  # of all processes
     if checkpoints and not resuming and checkpoints.steps():
         checkpoints.close()
         raise ValueError(

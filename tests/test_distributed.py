@@ -12,6 +12,7 @@ import pytest
 
 from jaxdqn import distributed
 from jaxdqn.cli import main
+from jaxdqn.evaluation import evaluate_run
 from jaxdqn.training import label_members, setting_major
 
 FLAGS = [
@@ -68,13 +69,13 @@ def rows_by_seed(run_dir):
     return sorted(rows, key=lambda r: (r["seed"], r["step"], sorted(r)))
 
 
-def test_two_processes_repeat_the_one_process_run(tmp_path):
+def test_two_processes_repeat_the_one_process_run_and_resume_together(tmp_path):
     logs = tmp_path / "logs"
     jaxdqn(logs, "train", *FLAGS, "--out", str(tmp_path / "one"))
-    jaxdqn(logs, "train", *FLAGS, "--out", str(tmp_path / "two"), processes=2)
+    first_part = ["--total-steps", "2000", "--schedule-steps", "3000"]  # the schedules of the 3000-step run
+    jaxdqn(logs, "train", *FLAGS, *first_part, "--out", str(tmp_path / "two"), processes=2)
     assert sorted(p.name for p in (tmp_path / "two").glob("process-*")) == ["process-0", "process-1"]
-    assert "multi-host runs write no checkpoints yet" in (logs / "1.log").read_text()
-    assert not list((tmp_path / "two").glob("**/checkpoints"))
+    jaxdqn(logs, "train", "--resume", str(tmp_path / "two"), "--total-steps", "3000", processes=2)
 
     one, two = rows_by_seed(tmp_path / "one"), rows_by_seed(tmp_path / "two")
     assert {r["seed"] for r in two} == {0, 1}, "rows carry the seeds' indices in the whole run"
@@ -86,6 +87,9 @@ def test_two_processes_repeat_the_one_process_run(tmp_path):
     s_two = json.loads((tmp_path / "two" / "summary.json").read_text())
     np.testing.assert_allclose(s_two["final_eval_return"], s_one["final_eval_return"])
     assert s_two["num_seeds"] == 2 and s_two["replay_bytes"] == s_one["replay_bytes"]
+    # one checkpoint of the whole run, which one process evaluates seed by seed
+    evaluated = [evaluate_run(tmp_path / run, episodes=2, seed=3)["returns"] for run in ("one", "two")]
+    np.testing.assert_allclose(evaluated[1], evaluated[0])
 
 
 def test_seeds_must_split_evenly_over_the_processes(monkeypatch):
