@@ -2,10 +2,11 @@
 
 Every process runs a contiguous block of the seeds (with every setting of a sweep) on its own
 local devices and envs, so the member axis is split across processes as it is sharded across
-the devices of one process; members never communicate, so a process needs no global arrays,
-only JAX's multi-controller runtime for its identity and the final gather. Each process
-writes its part of the run into ``OUT/process-P/`` (config and metrics, with global seed
-indices); at the end process 0 gathers the final eval returns and throughput (``multihost_utils.process_allgather``) and
+the devices of one process. Members never communicate, so training needs no global arrays:
+JAX's multi-controller runtime gives each process its identity, and global arrays appear only
+in checkpoints and the final gather. Each process writes its part of the run into
+``OUT/process-P/`` (config and metrics, with global seed indices); at the end process 0
+gathers the final eval returns and throughput (``multihost_utils.process_allgather``) and
 writes ``OUT/summary.json`` (plus ``sweep.csv``) and ``OUT/metrics.jsonl``, all rows merged.
 
 Seed ``i`` gets the key of seed ``i`` and its envs the seeds they have in a one-process run,
