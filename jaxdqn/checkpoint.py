@@ -174,8 +174,15 @@ class RunCheckpoints:
         run), as numpy (for evaluation, in one process)."""
         step = self.pick(step)
         target = self.target(step, "agent", sharded=False)
-        restored = self.manager.restore(step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(target)))
-        return np.asarray(restored.agent["params"])
+        restored = self.manager.restore(
+            step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())
+        )
+        params = np.asarray(restored.agent["params"])  # process by process in a multi-host run
+        processes = restored.meta.get("processes")
+        if processes is None:
+            return params
+        groups = len(processes[0].get("settings") or [{}])
+        return distributed.setting_major(params.reshape(len(processes), -1, *params.shape[1:]), groups)
 
     def restore_meta(self, step: int | None = None) -> dict:
         """The ``meta`` item of this process (env state left base64-encoded)."""

@@ -81,6 +81,13 @@ def gather(values) -> np.ndarray:
     return np.asarray(multihost_utils.process_allgather(local))
 
 
+def setting_major(per_process: np.ndarray, groups: int) -> np.ndarray:
+    """``[P, K * S_p, ...]`` values of each process's members (setting-major within a process)
+    -> ``[K * S, ...]`` in the run's member order (setting-major over all ``S = P * S_p`` seeds)."""
+    processes, rest = per_process.shape[0], per_process.shape[2:]
+    return per_process.reshape(processes, groups, -1, *rest).swapaxes(0, 1).reshape(-1, *rest)
+
+
 def merge_metrics(out: Path) -> None:
     """``out/metrics.jsonl``: the rows of every process's ``metrics.jsonl``, process by process."""
     parts = sorted(out.glob("process-*/metrics.jsonl"), key=lambda p: int(p.parent.name.split("-")[1]))

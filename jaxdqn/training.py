@@ -178,13 +178,6 @@ def label_members(rows: list[dict], num_seeds: int, first_seed: int, is_sweep: b
     return [{**row, "setting": row["seed"] // num_seeds, "seed": first_seed + row["seed"] % num_seeds} for row in rows]
 
 
-def setting_major(per_process: np.ndarray, groups: int) -> np.ndarray:
-    """``[P, K * S_p]`` values of each process's members -> ``[K * S]`` in the run's member order
-    (setting-major over all seeds)."""
-    processes = per_process.shape[0]
-    return per_process.reshape(processes, groups, -1).transpose(1, 0, 2).reshape(-1)
-
-
 def sweep_summary(settings: list[dict], final: list[float], num_seeds: int) -> dict:
     """``members`` (params, setting, seed, final eval return) and per-setting statistics."""
     members = [
@@ -313,7 +306,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
                 closable.close()
     sps = (steps - first_step) * num_members / elapsed
     totals = distributed.gather([sps, wall_before + elapsed, replay_bytes(state)])  # [P, 3], float64
-    final = setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
+    final = distributed.setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
     summary = {
         "env_id": cfg.env_id,
         "num_seeds": cfg.num_seeds,

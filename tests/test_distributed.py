@@ -13,7 +13,7 @@ import pytest
 from jaxdqn import distributed
 from jaxdqn.cli import main
 from jaxdqn.evaluation import evaluate_run
-from jaxdqn.training import label_members, setting_major
+from jaxdqn.training import label_members
 
 FLAGS = [
     "--env-id",
@@ -116,6 +116,8 @@ def test_bad_multi_host_flags_are_refused_before_joining(args, message, capsys):
 def test_members_of_all_processes_are_put_back_in_setting_major_order():
     # 2 processes x (2 settings x 2 seeds each): process p holds seeds 2p, 2p + 1 of each setting
     per_process = np.array([[0, 1, 4, 5], [2, 3, 6, 7]])  # the values are the run's member indices
-    np.testing.assert_array_equal(setting_major(per_process, groups=2), np.arange(8))
+    np.testing.assert_array_equal(distributed.setting_major(per_process, groups=2), np.arange(8))
+    params = np.stack([per_process * 10, per_process * 10 + 1], axis=-1)  # [P, K * S_p, 2]
+    np.testing.assert_array_equal(distributed.setting_major(params, groups=2)[:, 0], np.arange(8) * 10)
     rows = label_members([{"seed": 3, "step": 1}], num_seeds=2, first_seed=2, is_sweep=True)
     assert rows == [{"seed": 3, "setting": 1, "step": 1}]
