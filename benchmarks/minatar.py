@@ -5,7 +5,8 @@ Each game runs ``jaxdqn train --preset minatar --env-id MinAtar/GAME`` in its ow
 1.5 ms per seed-update on 2 cores), so a game takes hours: a game whose folder holds checkpoints
 but no ``summary.json`` is continued with ``jaxdqn train --resume``, and a finished one is kept,
 so the script can be stopped and started again. Then prints final eval return (mean +- std, IQM;
-epsilon 0.05, 10 episodes per seed), wall time and SPS, and saves one PNG per game.
+epsilon 0.05, 10 episodes per seed), wall time and SPS, and saves one PNG per game;
+``--plot-only`` reports unfinished runs too, from their latest evaluation.
 
     pip install -e ".[bench,minatar]"
     python benchmarks/minatar.py [--games Breakout-v1 SpaceInvaders-v1] [--root DIR] [--plot-only]
@@ -19,6 +20,9 @@ import subprocess
 from pathlib import Path
 
 from returns import curves_png
+
+from jaxdqn.metrics import iqm
+from jaxdqn.plots import load_curves
 
 GAMES = ("Breakout-v1", "SpaceInvaders-v1")
 
@@ -37,14 +41,31 @@ def train_game(game: str, out: Path, num_seeds: int, total_steps: int) -> None:
     subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
 
 
-def plot(game: str, run: Path) -> Path:
-    summary = json.loads((run / "summary.json").read_text())
+def plot(game: str, run: Path, num_seeds: int) -> Path:
     lines = [
         ("training episodes", run, "episodic_return", 50_000),
         ("evaluation (epsilon 0.05)", run, "eval_return", None),
     ]
-    title = f"MinAtar/{game}: {summary['num_seeds']} seeds, mean and 95% bootstrap CI"
+    title = f"MinAtar/{game}: {num_seeds} seeds, mean and 95% bootstrap CI"
     return curves_png(lines, "episodic return", title, f"minatar_{game.split('-')[0].lower()}")
+
+
+def table_row(game: str, run: Path) -> str:
+    """The game's row: from ``summary.json`` when finished, else (``running``) from the latest
+    evaluation in its metrics."""
+    if (run / "summary.json").exists():
+        s = json.loads((run / "summary.json").read_text())
+        stats = s["final_eval_return_stats"]
+        return (
+            f"| {game} | {s['num_seeds']} x {s['total_steps']:,} | {stats['mean']:.2f} +- {stats['std']:.2f} | "
+            f"{stats['iqm']:.2f} | {s['wall_s']:.0f} | {s['sps']:,.0f} |"
+        )
+    steps, values = load_curves(run, "eval_return")
+    last = values[:, -1]
+    return (
+        f"| {game} (running) | {values.shape[0]} x {steps[-1]:,} so far | {last.mean():.2f} +- {last.std():.2f} | "
+        f"{iqm(last):.2f} | - | - |"
+    )
 
 
 def main() -> None:
@@ -53,7 +74,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("runs/minatar"))
     parser.add_argument("--num-seeds", type=int, default=4)
     parser.add_argument("--total-steps", type=int, default=1_000_000)
-    parser.add_argument("--plot-only", action="store_true", help="re-plot finished runs")
+    parser.add_argument("--plot-only", action="store_true", help="report and plot the runs as they are")
     args = parser.parse_args()
     if not args.plot_only:
         for game in args.games:
@@ -62,13 +83,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for game in args.games:
         run = args.root / game
-        s = json.loads((run / "summary.json").read_text())
-        stats = s["final_eval_return_stats"]
-        print(
-            f"| {game} | {s['num_seeds']} x {s['total_steps']:,} | {stats['mean']:.2f} +- {stats['std']:.2f} | "
-            f"{stats['iqm']:.2f} | {s['wall_s']:.0f} | {s['sps']:,.0f} |"
-        )
-        print(f"  plot: {plot(game, run)}")
+        print(table_row(game, run))
+        print(f"  plot: {plot(game, run, args.num_seeds)}")
 
 
 if __name__ == "__main__":
