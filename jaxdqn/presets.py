@@ -53,43 +53,64 @@ PRESETS: dict[str, TrainConfig] = {
         loop=LoopConfig(learning_starts=10_000, train_freq=4, log_every=10_000, eval_every=50_000),
     ),
 }
-# The MinAtar paper's DQN (Young & Tian 2019): batch 32, buffer 100k, target copy every 1000
-# updates, an update every step after 5000, epsilon 1 -> 0.1 over the first 100k steps (the
-# schedule runs over 5M steps, so the decay stays 100k whatever --total-steps), RMSProp 2.5e-4
-# (squared-gradient momentum 0.95, min squared gradient 0.01), Huber loss, gamma 0.99.
-PRESETS["minatar"] = TrainConfig(
+
+
+def paper_dqn(
+    *, decay_steps: int, target_update_period: int, learning_starts: int, train_freq: int, eval_every: int, **top
+) -> TrainConfig:
+    """The DQN papers' recipe shared by ``minatar`` and ``atari``: RMSProp 2.5e-4 (squared-gradient
+    momentum 0.95, min squared gradient 0.01), Huber loss, batch 32, gamma 0.99, epsilon 1 -> 0.1
+    over the first ``decay_steps`` of a schedule of ``top["schedule_steps"]`` (so the decay stays
+    whatever --total-steps), evaluation at epsilon 0.05; ``top``: the other ``TrainConfig`` fields
+    (env, seeds, steps, network, replay)."""
+    return TrainConfig(
+        optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
+        agent=AgentConfig(loss="huber", target_update_period=target_update_period),
+        explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=decay_steps / top["schedule_steps"]),
+        loop=LoopConfig(
+            learning_starts=learning_starts,
+            train_freq=train_freq,
+            log_every=50_000,
+            eval_every=eval_every,
+            eval_episodes=10,
+            eval_epsilon=0.05,
+        ),
+        **top,
+    )
+
+
+# The MinAtar paper's DQN (Young & Tian 2019): its CNN, buffer 100k, target copy every 1000
+# updates, an update every step after 5000, epsilon decay over the first 100k steps.
+PRESETS["minatar"] = paper_dqn(
     env_id="MinAtar/Breakout-v1",
     num_seeds=4,
     total_steps=5_000_000,
     schedule_steps=5_000_000,
     network=NetworkConfig(torso="minatar"),
-    optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
-    agent=AgentConfig(loss="huber", target_update_period=1000),
     replay=ReplayConfig(capacity=100_000, batch_size=32, gamma=0.99),
-    explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=100_000 / 5_000_000),
-    loop=LoopConfig(
-        learning_starts=5_000, train_freq=1, log_every=50_000, eval_every=100_000, eval_episodes=10, eval_epsilon=0.05
-    ),
+    decay_steps=100_000,
+    target_update_period=1000,
+    learning_starts=5_000,
+    train_freq=1,
+    eval_every=100_000,
 )
-# The Nature DQN (Mnih et al. 2015) on Atari, with jaxdqn.atari's preprocessing: buffer 1M (each
-# frame stored once), replay start 50k, an update every 4 steps, target copy every 10k updates
-# (Nature counts C in parameter updates), epsilon 1 -> 0.1 over the first 1M steps (of a 10M-step
-# schedule, so the decay stays 1M whatever --total-steps), RMSProp as above, batch 32, Huber
-# (Nature's error clipping), gamma 0.99; evaluation at epsilon 0.05 on full, unclipped games.
-PRESETS["atari"] = TrainConfig(
+# The Nature DQN (Mnih et al. 2015) on Atari, with jaxdqn.atari's preprocessing: the Nature CNN,
+# buffer 1M (each frame stored once), replay start 50k, an update every 4 steps, target copy every
+# 10k updates (Nature counts C in parameter updates), epsilon decay over the first 1M steps;
+# evaluation on full, unclipped games.
+PRESETS["atari"] = paper_dqn(
     env_id="ALE/Pong-v5",
     num_seeds=1,
     total_steps=10_000_000,
     schedule_steps=10_000_000,
     checkpoint_every=500_000,
     network=NetworkConfig(torso="nature"),
-    optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
-    agent=AgentConfig(loss="huber", target_update_period=10_000),
     replay=ReplayConfig(capacity=1_000_000, batch_size=32, gamma=0.99),
-    explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=1_000_000 / 10_000_000),
-    loop=LoopConfig(
-        learning_starts=50_000, train_freq=4, log_every=50_000, eval_every=250_000, eval_episodes=10, eval_epsilon=0.05
-    ),
+    decay_steps=1_000_000,
+    target_update_period=10_000,
+    learning_starts=50_000,
+    train_freq=4,
+    eval_every=250_000,
 )
 # Double + Dueling + n-step + prioritised replay: the uniform presets above with PER switched on
 # (Schaul et al.'s proportional variant, alpha 0.6, beta 0.4 -> 1), so each pair compares PER alone.
