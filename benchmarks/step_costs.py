@@ -1,8 +1,10 @@
-"""Per-call cost of the step cycle's entry points on a preset's shapes (default ``cartpole``).
+"""Per-call cost of the step cycle's entry points on a preset's env shapes (default ``cartpole``).
 
-Prints, for S seeds: ``act_step`` with its actions fetched (the one round trip per env step),
-``train_step`` (for ``cartpole``: batch 128, MLP 120-84), and the floor of this machine: a trivial jitted call
-whose result is fetched, measured in the same run (the peer the ratios are taken against).
+Prints, for S seeds: acting with its actions in hand, on the host in numpy (MLP networks,
+``jaxdqn.host_acting``) and with the jitted ``act`` on device; ``train_step`` (the staged rows of
+one training period written, a batch sampled, one update) waited for; and the floor of this
+machine: a trivial jitted call whose result is fetched, measured in the same run (the peer the
+ratios are taken against). The observations are real ones from the preset's env.
 
     python benchmarks/step_costs.py [--preset cartpole] [--seeds 1 8 16] [--calls 2000]
 """
@@ -17,7 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdqn import policy
 from jaxdqn.core import seed_keys
+from jaxdqn.envs import HostEnvs
+from jaxdqn.loop import RowStage
 from jaxdqn.presets import get_preset
 from jaxdqn.training import build_core
 
@@ -30,23 +35,41 @@ def per_call_us(fn, calls: int) -> float:
     return (time.perf_counter() - start) / calls * 1e6
 
 
-def step_calls(core, num_seeds: int):
-    """``act()`` (one ``act_step`` with its actions fetched) and ``train()`` (one ``train_step``,
-    waited for), sharing one CartPole-shaped training state."""
-    holder = {"state": core.init(seed_keys(0, num_seeds), np.zeros(4, np.float32))}
-    obs = np.random.default_rng(0).normal(size=(num_seeds, 1, 4)).astype(np.float32)
-    reward = np.ones((num_seeds, 1), np.float32)
-    flags = np.zeros((num_seeds, 1), bool)
+def step_calls(cfg, num_seeds: int):
+    """``host_act()`` (``None`` for networks that act on device), ``device_act()`` and
+    ``train()``, sharing one training state whose replay holds rows to sample."""
+    envs = HostEnvs(cfg.env_id, num_seeds, 1, seed=0)
+    obs = envs.reset()
+    core = build_core(cfg, envs.num_actions, num_seeds, envs.obs_shape, envs.frame_stack)
+    holder = {"state": core.init(seed_keys(0, num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))}
+    holder["state"], noise, epsilon = core.exploration(holder["state"], 0)
+    noise, epsilon = np.asarray(noise)[:, 0], np.asarray(epsilon)[:, 0]
+    period = cfg.loop.train_freq
+    stage = RowStage(num_seeds, period, 1, envs.obs_shape, envs.obs_dtype)
+    actions, zeros = np.zeros((num_seeds, 1), np.int32), np.zeros((num_seeds, 1), bool)
+    for _ in range(period):
+        stage.put(obs, actions, zeros.astype(np.float32), zeros, zeros, zeros)
+    staged = stage.take()
+    for _ in range(max(1, 200 // period)):  # rows to sample from
+        holder["state"] = core.add_rows(holder["state"], *staged)
+    envs.close()
 
-    def act():
-        holder["state"], actions = core.act_step(holder["state"], obs, reward, flags, flags)
-        np.asarray(actions)
+    def device_act():
+        np.asarray(core.act(holder["state"], obs, noise, epsilon))
 
     def train():
-        holder["state"], metrics = core.train_step(holder["state"])
+        holder["state"], metrics = core.train_step(holder["state"], *staged, 0)
         jax.block_until_ready(metrics)
 
-    return act, train
+    if core.host_q is None:
+        return None, device_act, train
+    host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype))
+    host_q.bind(np.asarray(holder["state"].acting_params))
+
+    def host_act():
+        policy.epsilon_greedy(host_q(obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
+
+    return host_act, device_act, train
 
 
 def main() -> None:
@@ -63,20 +86,17 @@ def main() -> None:
         f"machine: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].device_kind}, jax {jax.__version__}"
     )
     print(f"floor (trivial jitted call, result fetched): {floor:.1f} us")
-    header = ("S", 4), ("act_step us", 12), ("x floor", 8), ("train_step us", 14), ("per seed us", 12)
-    print(" ".join(f"{name:>{width}}" for name, width in header), f"{'seed-steps/s bound':>19}")
+    header = ("S", 4), ("host act us", 12), ("device act us", 14), ("x floor", 8), ("train_step us", 14)
+    print(" ".join(f"{name:>{width}}" for name, width in header), f"{'per seed us':>12}")
     cfg = get_preset(args.preset)
     for num_seeds in args.seeds:
-        act, train = step_calls(build_core(cfg, num_actions=2), num_seeds)
-        for _ in range(200):  # rows to sample from
-            act()
-        act_us = per_call_us(act, args.calls)
-        train_us = per_call_us(train, max(50, args.calls // 10))
-        # one env step per act_step plus a tenth of an update (train_freq 10), envs excluded
-        bound = num_seeds / ((act_us + train_us / cfg.loop.train_freq) * 1e-6)
+        host_act, device_act, train = step_calls(cfg, num_seeds)
+        host_us = f"{per_call_us(host_act, args.calls):.1f}" if host_act else "-"
+        device_us = per_call_us(device_act, args.calls)
+        train_us = per_call_us(train, max(20, args.calls // 10))
         print(
-            f"{num_seeds:>4} {act_us:>12.1f} {act_us / floor:>8.1f} {train_us:>14.1f} "
-            f"{train_us / num_seeds:>12.1f} {bound:>19,.0f}"
+            f"{num_seeds:>4} {host_us:>12} {device_us:>14.1f} {device_us / floor:>8.1f} {train_us:>14.1f} "
+            f"{train_us / num_seeds:>12.1f}"
         )
 
 

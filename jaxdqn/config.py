@@ -198,6 +198,9 @@ class LoopConfig:
     """Evaluation episodes per seed (run in parallel envs)."""
     eval_epsilon: float = 0.0
     """Epsilon of the evaluation policy (0: greedy)."""
+    host_acting: bool = True
+    """MLP networks act in numpy on the host (no jitted call per env step; ``jaxdqn.host_acting``);
+    False: every network acts with a jitted call on device."""
 
     def __post_init__(self):
         require_int("learning_starts", self.learning_starts, 0)

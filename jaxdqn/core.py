@@ -1,18 +1,20 @@
 """The only module that jits: per-seed pure functions vmapped over a leading seed axis ``S``.
 
-Step cycle (one host<->device round trip per env step, the actions): ``act_step`` writes the
-pending row of step t-1 (now that its reward and flags are known), acts on the observation of
-step t and returns the actions; every ``train_freq`` steps ``train_step`` samples a batch
-(a quick read of the replay) and dispatches the update, and the host goes on stepping the envs.
-Acting uses the parameters from before the latest update (``TrainState.acting_params``, one
-update old), so the update and acting never wait for each other; with an ``actor_placement`` and
-a ``learner_placement`` on two devices (two CPU devices on a 2-core machine) the update then runs
-on one core while the host and ``act_step`` use the other. A placement may also be a
-``NamedSharding`` of the member axis over a mesh of devices: every state leaf then lives sharded
-across them and the jitted calls run SPMD, with the same per-member results. Exploration noise
-comes from a block of uniforms that ``refill_noise`` redraws every ``noise_block`` steps, because
-a per-step program that contains device RNG costs several times more than one that only reads an
-array.
+Step cycle (``jaxdqn.loop``): the host acts, steps the envs and stages each completed replay row
+in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
+in one program, dispatched asynchronously while the host goes on stepping. So the only device
+work per env step is acting itself, and MLP networks act in numpy (``jaxdqn.host_acting``): no
+jitted call at all per env step, where a jitted act with its replay writes cost 70-100 us. Other
+networks act with ``act`` on the actor device. Either way acting uses
+``TrainState.acting_params``, the parameters from before the latest update (one update old), so
+acting never waits for the update in flight; with an ``actor_placement`` and a
+``learner_placement`` on two devices (two CPU devices on a 2-core machine) the update then runs
+on one core while the host acts on the other. A placement may also be a ``NamedSharding`` of
+the member axis over a mesh of devices: every state leaf then lives sharded across them and the
+jitted calls run SPMD, with the same per-member results. Exploration randomness comes in blocks:
+``exploration`` draws the uniforms and epsilons of the next ``noise_block`` steps in one call,
+because a per-step program that contains device RNG costs several times more than one that only
+reads an array.
 
 With prioritised replay, ``train_step`` first syncs the priorities with the rows added since the
 last call and writes the previous update's TD errors into them, then samples: the order of the
@@ -20,26 +22,28 @@ textbook algorithm (sample, update, refresh, sample), with the refresh moved to 
 next call so that dispatching it never waits for the update. Rows added in between enter at the
 max priority from before that refresh.
 
-Entry points take only the leaves they need and donate what they replace (replay and actor into
-``act_step``; the learner state but its parameters, which acting still reads, into the update),
-so no buffer is copied; shapes and dtypes are fixed at ``init``, so each entry point compiles once.
+Entry points take only the leaves they need and donate what they replace (the replay, and the
+learner state but its parameters, which acting still reads), so no buffer is copied; shapes and
+dtypes are fixed at ``init``, and the count of staged rows is an array, so each entry point
+compiles once.
 """
 
 from __future__ import annotations
 
+import functools
 import operator
 from collections.abc import Callable
 from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdqn import policy
 from jaxdqn.agent import Agent
+from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.replay import Replay
-from jaxdqn.types import ActorState, Hyper, TDErrors, TrainState
-
-ACTOR_FIELDS = ("replay", "actor", "noise_key", "sample_key", "pending_td", "hyper", "acting_params")
+from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
 
 
 def seed_keys(seed: int, num_seeds: int, first: int = 0) -> jax.Array:
@@ -59,24 +63,31 @@ class Core(NamedTuple):
 
     - ``init(keys [S], example_obs [*obs_shape], hyper=None) -> TrainState``; ``hyper [S, K]``
       gives every member its own packed ``Hyper`` (default: ``make_core``'s for all)
-    - ``act_step(state, obs [S,E,...], reward [S,E], terminated [S,E], truncated [S,E])
-      -> (state, actions [S,E] int32)``; reward and flags are those of the previous step
-      (zeros/False at the first call). Call ``refill_noise`` first whenever the env step
-      ``t > 0`` is a multiple of ``noise_block``.
-    - ``refill_noise(state) -> state``
-    - ``train_step(state) -> (state, metrics {name: [S]})``: refreshes the priorities from the
-      previous update (prioritised replay), samples ``gradient_steps`` batches, dispatches the
-      update, and moves the pre-update parameters to ``acting_params``
+    - ``exploration(state, env_step) -> (state, noise [S, K, E, 2], epsilon [S, K])``: the
+      uniforms (explore?, which action) and each member's epsilon for the ``K = noise_block``
+      vector steps from ``env_step`` on
+    - ``act(state, obs [S,E,...], noise [S,E,2], epsilon [S]) -> actions [S,E] int32``: epsilon-greedy
+      on the acting parameters (on device; MLP networks can act on the host with ``host_q``)
+    - ``add_rows(state, rows: Rows [S, F, E, ...], num_rows) -> state``: writes the first
+      ``num_rows`` staged steps into the replay
+    - ``train_step(state, rows, num_rows, env_step) -> (state, metrics {name: [S]})``: writes the
+      staged rows, refreshes the priorities from the previous update (prioritised replay),
+      samples ``gradient_steps`` batches and dispatches the update; the pre-update parameters
+      become ``acting_params``. ``env_step`` (vector steps acted) drives the beta schedule.
+    - ``mark_newest_reset(state) -> state``: every env's newest row becomes a RESET row
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
-    - ``epsilon(state) -> [S]`` each member's exploration epsilon now
+    - ``host_q``: a ``HostQ`` factory ``(example_obs) -> HostQ`` when the network can act on the
+      host in numpy, else ``None``
     """
 
     init: Callable
-    act_step: Callable
-    refill_noise: Callable
+    exploration: Callable
+    act: Callable
+    add_rows: Callable
     train_step: Callable
+    mark_newest_reset: Callable
     greedy_actions: Callable
-    epsilon: Callable
+    host_q: Callable | None
     noise_block: int
 
 
@@ -91,6 +102,7 @@ def make_core(
     gradient_steps: int = 1,
     noise_block: int = 256,
     beta_fn: Callable | None = None,
+    host_acting: bool = True,
     actor_placement: jax.Device | jax.sharding.Sharding | None = None,
     learner_placement: jax.Device | jax.sharding.Sharding | None = None,
 ) -> Core:
@@ -98,29 +110,19 @@ def make_core(
 
     ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` and ``beta_fn(env_step,
     beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
-    each member's ``Hyper``; ``hyper`` is the default for every member.
+    each member's ``Hyper``; ``hyper`` is the default for every member. ``host_acting`` offers
+    ``Core.host_q`` where the network supports it (``jaxdqn.host_acting.supports``).
 
-    ``actor_placement`` holds replay and acting; ``learner_placement`` holds the agent and runs
-    the update (a device, or a sharding of the leading member axis; both default to JAX's
-    default device).
+    ``actor_placement`` holds the acting parameters, the noise key and the packed ``Hyper``;
+    ``learner_placement`` holds the agent and the replay and runs the update (a device, or a
+    sharding of the leading member axis; both default to JAX's default device).
     """
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
 
-    def draw_noise(key):
-        return jax.random.uniform(key, (noise_block, num_envs, 2))
-
     def init_one(key, example_obs, hyper_vector) -> TrainState:
-        h = Hyper.unpack(hyper_vector)
-        agent_key, noise_key, first_block_key, sample_key = jax.random.split(key, 4)
-        actor = ActorState(
-            obs=jnp.zeros((num_envs, *example_obs.shape), example_obs.dtype),
-            action=jnp.zeros((num_envs,), jnp.int32),
-            reset=jnp.ones((num_envs,), bool),  # the first pending row is a placeholder
-            noise=draw_noise(first_block_key),
-            step=jnp.zeros((), jnp.int32),
-        )
-        agent_state = agent.init(agent_key, example_obs, h)
+        agent_key, noise_key, sample_key = jax.random.split(key, 3)
+        agent_state = agent.init(agent_key, example_obs, Hyper.unpack(hyper_vector))
         # NaN TD errors leave their rows alone, so the first refresh is a no-op
         pending_td = (
             TDErrors(
@@ -133,29 +135,22 @@ def make_core(
         return TrainState(
             agent=agent_state,
             replay=replay.init(example_obs),
-            actor=actor,
             noise_key=noise_key,
             sample_key=sample_key,
             pending_td=pending_td,
             hyper=hyper_vector,
-            acting_params=agent.params_tree(agent_state.params, actor.obs),
+            acting_params=agent_state.params,
         )
 
-    def epsilon_one(step, hyper_vector):
+    def exploration_one(noise_key, env_step, hyper_vector):
         h = Hyper.unpack(hyper_vector)
-        return epsilon_fn(step, h.start_e, h.end_e, h.exploration_fraction)
-
-    def act_one(params, actor: ActorState, replay_state, hyper_vector, obs, reward, terminated, truncated):
-        replay_state = replay.add(replay_state, actor.obs, actor.action, reward, terminated, truncated, actor.reset)
-        u = actor.noise[actor.step % noise_block]
-        epsilon = epsilon_one(actor.step, hyper_vector)
-        actions = policy.epsilon_greedy(agent.network.apply(params, obs), epsilon, u[:, 0], u[:, 1])
-        actor = actor._replace(obs=obs, action=actions, reset=terminated | truncated, step=actor.step + 1)
-        return actor, replay_state, actions
-
-    def refill_one(noise_key):
         key, block_key = jax.random.split(noise_key)
-        return draw_noise(block_key), key
+        noise = jax.random.uniform(block_key, (noise_block, num_envs, 2))
+        epsilon = epsilon_fn(env_step + jnp.arange(noise_block), h.start_e, h.end_e, h.exploration_fraction)
+        return key, noise, epsilon.astype(jnp.float32)
+
+    def act_one(params, obs, noise, epsilon):
+        return policy.epsilon_greedy(agent.q_values(params, obs), epsilon, noise[:, 0], noise[:, 1])
 
     def sample_one(replay_state, sample_key, env_step, hyper_vector):
         """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
@@ -168,11 +163,6 @@ def make_core(
     update_priorities = cast(Callable, replay.update_priorities)  # both set when prioritised
     sync, sync_fits = cast(Callable, replay.sync), cast(Callable, replay.sync_fits)
 
-    def refresh_and_sample_one(replay_state, sample_key, env_step, pending: TDErrors, hyper_vector):
-        alpha = Hyper.unpack(hyper_vector).alpha
-        replay_state = update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
-        return (replay_state, *sample_one(replay_state, sample_key, env_step, hyper_vector))
-
     def sync_all_seeds(replay_states):
         """One ``lax.cond`` for all seeds (a per-seed one under vmap would run both paths)."""
         return jax.lax.cond(
@@ -182,9 +172,9 @@ def make_core(
             replay_states,
         )
 
-    def prioritized_sample(replay_states, sample_keys, env_steps, pending: TDErrors, hyper_vectors):
-        synced = sync_all_seeds(replay_states)
-        return jax.vmap(refresh_and_sample_one)(synced, sample_keys, env_steps, pending, hyper_vectors)
+    def refresh_one(replay_state, pending: TDErrors, hyper_vector):
+        alpha = Hyper.unpack(hyper_vector).alpha
+        return update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
 
     def train_one(params, agent_state, batches):
         """``gradient_steps`` updates on ``batches [G, B, ...]``, one after the other. A Python
@@ -202,55 +192,63 @@ def make_core(
         metrics["td_nonfinite"] = jnp.sum(~jnp.isfinite(td))  # such errors never reach the priorities
         return agent_state, metrics, td
 
+    extend_all = jax.vmap(replay.extend, in_axes=(0, 0, None))
+
+    def learn(params, agent_state, replay_states, sample_keys, pending, rows, num_rows, env_step):
+        """Write the staged rows, refresh the priorities (prioritised), sample, update: one
+        program, so one dispatch per update. ``agent_state`` comes without its parameters
+        (donated; acting still reads ``params``)."""
+        replay_states = extend_all(replay_states, rows, num_rows)
+        hyper_vectors = agent_state.hyper
+        if replay.prioritized:
+            replay_states = jax.vmap(refresh_one)(sync_all_seeds(replay_states), pending, hyper_vectors)
+        batches, sample_keys = jax.vmap(sample_one, in_axes=(0, 0, None, 0))(
+            replay_states, sample_keys, env_step, hyper_vectors
+        )
+        agent_state, metrics, td = jax.vmap(train_one)(params, agent_state, batches)
+        pending = TDErrors(index=batches.index, td=td) if replay.prioritized else None
+        return agent_state, replay_states, sample_keys, pending, metrics
+
     init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None, 0)))
-    act_jit = jax.jit(jax.vmap(act_one), donate_argnums=(1, 2))
-    refill_jit = jax.jit(jax.vmap(refill_one))
-    if replay.prioritized:
-        sample_jit = jax.jit(prioritized_sample, donate_argnums=(0, 1, 3))
-    else:
-        sample_jit = jax.jit(jax.vmap(sample_one), donate_argnums=1)
-    train_jit = jax.jit(jax.vmap(train_one), donate_argnums=1)
-    params_tree_jit = jax.jit(jax.vmap(agent.params_tree))
-    epsilon_jit = jax.jit(jax.vmap(epsilon_one))
+    exploration_jit = jax.jit(jax.vmap(exploration_one, in_axes=(0, None, 0)), donate_argnums=0)
+    act_jit = jax.jit(jax.vmap(act_one))
+    add_rows_jit = jax.jit(extend_all, donate_argnums=0)
+    learn_jit = jax.jit(learn, donate_argnums=(1, 2, 3, 4))
+    mark_jit = jax.jit(jax.vmap(replay.mark_newest_reset), donate_argnums=0)
     greedy_jit = jax.jit(jax.vmap(lambda p, o: jnp.argmax(agent.q_values(p, o), axis=-1).astype(jnp.int32)))
 
     def init(keys, example_obs, hyper_vectors=None) -> TrainState:
         if hyper_vectors is None:
             hyper_vectors = jnp.tile(hyper.pack(), (keys.shape[0], 1))
         state = init_jit(keys, jnp.asarray(example_obs), jnp.asarray(hyper_vectors, jnp.float32))
-        return state._replace(
-            agent=jax.device_put(state.agent, learner_placement),
-            **jax.device_put({k: getattr(state, k) for k in ACTOR_FIELDS}, actor_placement),
-        )
+        learner = {k: getattr(state, k) for k in ("agent", "replay", "sample_key", "pending_td")}
+        actor = {k: getattr(state, k) for k in ("noise_key", "hyper", "acting_params")}
+        return state._replace(**jax.device_put(learner, learner_placement), **jax.device_put(actor, actor_placement))
 
-    def act_step(state: TrainState, obs, reward, terminated, truncated):
-        actor, replay_state, actions = act_jit(
-            state.acting_params, state.actor, state.replay, state.hyper, obs, reward, terminated, truncated
-        )
-        return state._replace(actor=actor, replay=replay_state), actions
+    def exploration(state: TrainState, env_step):
+        noise_key, noise, epsilon = exploration_jit(state.noise_key, np.int32(env_step), state.hyper)
+        return state._replace(noise_key=noise_key), noise, epsilon
 
-    def refill_noise(state: TrainState) -> TrainState:
-        noise, noise_key = refill_jit(state.noise_key)
-        return state._replace(actor=state.actor._replace(noise=noise), noise_key=noise_key)
+    def act(state: TrainState, obs, noise, epsilon):
+        return act_jit(state.acting_params, obs, noise, epsilon)
 
-    def to_device(tree, device):
-        # device_put costs ~18 us per leaf even onto the device a leaf is already on
-        return tree if actor_placement == learner_placement else jax.device_put(tree, device)
+    def add_rows(state: TrainState, rows: Rows, num_rows):
+        return state._replace(replay=add_rows_jit(state.replay, rows, np.int32(num_rows)))
 
-    def train_step(state: TrainState):
-        replay_state = state.replay
-        if replay.prioritized:
-            pending = state.pending_td._replace(td=to_device(state.pending_td.td, actor_placement))
-            replay_state, batches, sample_key = sample_jit(
-                replay_state, state.sample_key, state.actor.step, pending, state.hyper
-            )
-        else:
-            batches, sample_key = sample_jit(replay_state, state.sample_key, state.actor.step, state.hyper)
+    def train_step(state: TrainState, rows: Rows, num_rows, env_step):
         params = state.agent.params  # acting goes on with these while the update runs
-        acting_params = params_tree_jit(to_device(params, actor_placement), state.actor.obs)
         without_params = state.agent._replace(params=None)  # type: ignore[arg-type]  # donated without them
-        agent_state, metrics, td = train_jit(params, without_params, to_device(batches, learner_placement))
-        pending_td = TDErrors(index=batches.index, td=td) if replay.prioritized else None
+        agent_state, replay_state, sample_key, pending_td, metrics = learn_jit(
+            params,
+            without_params,
+            state.replay,
+            state.sample_key,
+            state.pending_td,
+            rows,
+            np.int32(num_rows),
+            np.int32(env_step),
+        )
+        acting_params = params if actor_placement == learner_placement else jax.device_put(params, actor_placement)
         return state._replace(
             agent=agent_state,
             replay=replay_state,
@@ -261,10 +259,12 @@ def make_core(
 
     return Core(
         init=init,
-        act_step=act_step,
-        refill_noise=refill_noise,
+        exploration=exploration,
+        act=act,
+        add_rows=add_rows,
         train_step=train_step,
+        mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
         greedy_actions=greedy_jit,
-        epsilon=lambda state: epsilon_jit(state.actor.step, state.hyper),
+        host_q=functools.partial(HostQ, agent.network) if host_acting and supports(agent.network) else None,
         noise_block=noise_block,
     )

@@ -1,8 +1,13 @@
 """The host training loop as a generator over S seeds x E envs.
 
-Per vector step: ``act_step`` (writes the previous row, returns actions: the only round trip),
-then the update is dispatched asynchronously when due, then the envs step on the host while XLA
-computes. Training metrics stay on device and are fetched every ``log_every`` steps; episode
+Per vector step: act (in numpy on a host copy of the acting parameters for MLP networks, else
+one jitted ``act`` whose actions are the only round trip), dispatch the update asynchronously
+when due, step the envs on the host while XLA computes, and stage the step's completed replay
+row in numpy (``RowStage``). The staged rows reach the device inside the next ``train_step``
+(or one ``add_rows`` when the stage fills up before learning starts, and before a checkpoint),
+so writing the replay costs one call per update instead of one per step; when the rows are
+written changes no result, since sampling only ever follows a write of all staged rows.
+Training metrics stay on device and are fetched every ``log_every`` steps; episode
 statistics are kept in numpy. The generator yields a ``Progress`` at every log or evaluation,
 so callers decide what to print or write; at a checkpoint period it also hands over the
 ``LoopState`` (iteration, pending outcome, running episodes, counters) to save.
@@ -17,10 +22,11 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from jaxdqn import policy
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.envs import HostEnvs
-from jaxdqn.types import TrainState
+from jaxdqn.types import Rows, TrainState
 
 
 class NonFiniteError(FloatingPointError):
@@ -35,12 +41,11 @@ class LoopState:
     iteration: int  # vector steps done
     num_evals: int  # evaluations done (each one seeds its eval envs anew)
     obs: np.ndarray  # [S, E, ...] the observation to act on next
-    reward: np.ndarray  # [S, E] float32 outcome of the previous step, whose row is still pending
-    terminated: np.ndarray  # [S, E] bool
-    truncated: np.ndarray  # [S, E] bool
     episode_return: np.ndarray  # [S, E] float64 return of the running episodes so far
     episode_length: np.ndarray  # [S, E] int64
     resetting: np.ndarray  # [S, E] bool: the next step is a NEXT_STEP reset step
+    noise: np.ndarray | None  # [S, K, E, 2] float32 exploration uniforms of the current block
+    epsilon: np.ndarray | None  # [S, K] float32 epsilons of the current block
     metrics: dict | None  # the latest update's metrics {name: [S]} (device arrays until fetched)
 
     @classmethod
@@ -51,12 +56,11 @@ class LoopState:
             iteration=iteration,
             num_evals=num_evals,
             obs=obs,
-            reward=np.zeros(shape, np.float32),
-            terminated=np.zeros(shape, bool),
-            truncated=np.zeros(shape, bool),
             episode_return=np.zeros(shape),
             episode_length=np.zeros(shape, np.int64),
             resetting=np.zeros(shape, bool),
+            noise=None,
+            epsilon=None,
             metrics=None,
         )
 
@@ -68,6 +72,53 @@ class LoopState:
     @classmethod
     def from_tree(cls, tree: dict) -> LoopState:
         return cls(**{**tree, "iteration": int(tree["iteration"]), "num_evals": int(tree["num_evals"])})
+
+
+class RowStage:
+    """Completed replay rows of up to ``capacity`` vector steps, in numpy, until they are written.
+
+    ``put`` copies one step's row in; ``take`` hands over the arrays and the count and starts
+    fresh ones, so a write still reading the old arrays (JAX may read host memory without a
+    copy, after the call has returned) never sees them change.
+    """
+
+    def __init__(self, num_members: int, capacity: int, num_envs: int, obs_shape: tuple, obs_dtype):
+        self.shapes = (num_members, capacity, num_envs)
+        self.obs_spec = (tuple(obs_shape), np.dtype(obs_dtype))
+        self.rows = self.fresh()
+        self.count = 0
+
+    def fresh(self) -> Rows:
+        shape, (obs_shape, obs_dtype) = self.shapes, self.obs_spec
+        return Rows(
+            obs=np.empty((*shape, *obs_shape), obs_dtype),
+            action=np.empty(shape, np.int32),
+            reward=np.empty(shape, np.float32),
+            terminated=np.empty(shape, bool),
+            truncated=np.empty(shape, bool),
+            reset=np.empty(shape, bool),
+        )
+
+    @property
+    def full(self) -> bool:
+        return self.count == self.shapes[1]
+
+    def put(self, obs, action, reward, terminated, truncated, reset) -> None:
+        """One vector step's row, each ``[S, E, ...]``."""
+        for field, value in zip(self.rows, (obs, action, reward, terminated, truncated, reset), strict=True):
+            field[:, self.count] = value
+        self.count += 1
+
+    def take(self) -> tuple[Rows, int]:
+        rows, count = self.rows, self.count
+        self.rows, self.count = self.fresh(), 0
+        return rows, count
+
+
+def stage_capacity(train_freq: int, num_envs: int) -> int:
+    """Vector steps a stage holds: one more than the most that fall between two updates, so
+    while learning the stage is written by ``train_step`` alone."""
+    return -(-train_freq // num_envs) + 1
 
 
 class Progress(NamedTuple):
@@ -146,25 +197,41 @@ def training_loop(
             for s, r in enumerate(returns)
         ]
 
+    stage = RowStage(num_members, stage_capacity(loop.train_freq, num_envs), num_envs, envs.obs_shape, envs.obs_dtype)
+    host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype)) if core.host_q else None
+    if host_q:
+        host_q.bind(np.asarray(state.acting_params))
+
     for it in range(host.iteration, last + 1):
         before, step = it * num_envs, (it + 1) * num_envs
-        if it > 0 and it % core.noise_block == 0:
-            state = core.refill_noise(state)
-        state, actions = core.act_step(state, host.obs, host.reward, host.terminated, host.truncated)
-        actions = np.asarray(actions)
+        k = it % core.noise_block
+        if k == 0 or host.noise is None or host.epsilon is None:
+            state, noise, epsilon = core.exploration(state, it - k)
+            host.noise, host.epsilon = np.asarray(noise), np.asarray(epsilon)
+        noise, epsilon = host.noise[:, k], host.epsilon[:, k]
+        if host_q is None:
+            actions = np.asarray(core.act(state, host.obs, noise, epsilon))
+        else:
+            actions = policy.epsilon_greedy(host_q(host.obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
         if step > loop.learning_starts:
-            for _ in range(crossings(max(before, loop.learning_starts), step, loop.train_freq)):
-                state, host.metrics = core.train_step(state)  # dispatched; the envs step meanwhile
-        host.obs, host.reward, host.terminated, host.truncated = envs.step(actions)
-        host.iteration = it + 1
-        if np.issubdtype(host.obs.dtype, np.floating):  # uint8 frames and bool grids are finite
-            check_finite("observation", host.obs, step)
-        check_finite("reward", host.reward, step)
+            updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
+            for _ in range(updates):  # dispatched; the envs step meanwhile
+                state, host.metrics = core.train_step(state, *stage.take(), it + 1)
+            if updates and host_q:
+                host_q.bind(np.asarray(state.acting_params))  # ready: the previous update's result
+        obs, reward, terminated, truncated = envs.step(actions)
+        if np.issubdtype(obs.dtype, np.floating):  # uint8 frames and bool grids are finite
+            check_finite("observation", obs, step)
+        check_finite("reward", reward, step)
+        stage.put(host.obs, actions, reward, terminated, truncated, host.resetting)
+        if stage.full:
+            state = core.add_rows(state, *stage.take())
+        host.obs, host.iteration = obs, it + 1
 
         live = ~host.resetting
-        host.episode_return += np.where(live, host.reward, 0.0)
+        host.episode_return += np.where(live, reward, 0.0)
         host.episode_length += live
-        host.resetting = host.terminated | host.truncated
+        host.resetting = terminated | truncated
         if host.resetting.any():
             for s, e in zip(*np.nonzero(host.resetting)):
                 rows.append(
@@ -181,12 +248,13 @@ def training_loop(
         log_now = crossings(before, step, loop.log_every) > 0
         eval_now = final or (loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0)
         checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
+        if checkpoint_now and stage.count:  # a checkpoint holds every row so far
+            state = core.add_rows(state, *stage.take())
         if log_now and host.metrics is not None:
             fetched = jax.tree.map(np.asarray, host.metrics)
             for name in ("loss", "q_mean"):
                 check_finite(f"training {name}", fetched[name], step)
             check_td_errors(fetched["td_nonfinite"], step)
-            epsilon = np.asarray(core.epsilon(state))
             rows += [
                 {"step": step, "seed": s, "epsilon": float(epsilon[s]), **{k: float(v[s]) for k, v in fetched.items()}}
                 for s in range(num_members)

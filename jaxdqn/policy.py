@@ -12,16 +12,18 @@ import jax.numpy as jnp
 import optax
 
 
-def epsilon_greedy(q, epsilon, u_explore, u_action):
+def epsilon_greedy(q, epsilon, u_explore, u_action, xp=jnp):
     """Greedy action w.p. ``1 - epsilon``, else uniform over the A actions.
 
-    Shapes: ``q [N, A]``, ``epsilon []``, ``u_explore [N]``, ``u_action [N]`` (uniforms in
-    [0, 1)) ``-> [N] int32``. The random action is ``floor(u_action * A)``.
+    Shapes: ``q [..., N, A]``, ``epsilon`` broadcastable to ``[..., N]``, ``u_explore [..., N]``,
+    ``u_action [..., N]`` (uniforms in [0, 1)) ``-> [..., N] int32``. The random action is
+    ``floor(u_action * A)``. ``xp`` is the array namespace: ``jax.numpy`` inside jitted code,
+    ``numpy`` for the host's acting path (the same float32 arithmetic, so the same actions).
     """
     num_actions = q.shape[-1]
-    greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
-    random = jnp.minimum((u_action * num_actions).astype(jnp.int32), num_actions - 1)
-    return jnp.where(u_explore < epsilon, random, greedy)
+    greedy = xp.argmax(q, axis=-1).astype(xp.int32)
+    random = xp.minimum((u_action * num_actions).astype(xp.int32), num_actions - 1)
+    return xp.where(u_explore < epsilon, random, greedy)
 
 
 def beta_schedule(total_steps: int):

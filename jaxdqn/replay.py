@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdqn import sum_tree
-from jaxdqn.types import Batch, ReplayState
+from jaxdqn.types import Batch, ReplayState, Rows
 
 TERMINATED = 1
 TRUNCATED = 2
@@ -65,7 +65,11 @@ class Replay(NamedTuple):
 
     - ``init(example_obs [*obs_shape]) -> ReplayState`` (with ``frame_stack=K > 1`` the storage
       holds one frame per row, ``[C, E, *obs_shape[:-1]]``)
-    - ``add(state, obs [E, ...], action [E], reward [E], terminated [E], truncated [E], reset [E])``
+    - ``extend(state, rows: Rows [F, E, ...], num_rows) -> state``: write the first ``num_rows``
+      staged steps (one program for every count)
+    - ``add(state, obs [E, ...], action [E], reward [E], terminated [E], truncated [E], reset [E])``:
+      one step
+    - ``mark_newest_reset(state) -> state``: the newest row of each env becomes a RESET row
     - ``sample(state, key, batch_size, beta=1.0, gamma=None) -> Batch`` (``batch_size`` is
       static; ``beta`` is the importance exponent of prioritised sampling; ``gamma`` may be
       traced, default: the one the replay was built with)
@@ -79,7 +83,9 @@ class Replay(NamedTuple):
     """
 
     init: Callable
+    extend: Callable
     add: Callable
+    mark_newest_reset: Callable
     sample: Callable
     sync: Callable | None
     sync_fits: Callable | None
@@ -137,21 +143,40 @@ def make_replay(
             synced=jnp.zeros((), jnp.int32) if prioritized else None,
         )
 
-    def add(state: ReplayState, obs, action, reward, terminated, truncated, reset) -> ReplayState:
-        slot = state.count % capacity
+    def extend(state: ReplayState, rows: Rows, num_rows) -> ReplayState:
+        """Write the first ``num_rows`` (may be traced) of ``rows [F, E, ...]`` after the newest
+        row, one scatter per field; rows ``f >= num_rows`` aim past the ring and are dropped, so
+        one program serves every count. Needs ``F <= capacity``."""
+        num_staged = rows.action.shape[0]
+        if num_staged > capacity:
+            raise ValueError(f"rows of {num_staged} steps cannot be written at once into capacity={capacity}.")
+        f = jnp.arange(num_staged)
+        slots = jnp.where(f < num_rows, (state.count + f) % capacity, capacity)
         flags = (
-            terminated.astype(jnp.uint8) * TERMINATED
-            + truncated.astype(jnp.uint8) * TRUNCATED
-            + reset.astype(jnp.uint8) * RESET
+            rows.terminated.astype(jnp.uint8) * TERMINATED
+            + rows.truncated.astype(jnp.uint8) * TRUNCATED
+            + rows.reset.astype(jnp.uint8) * RESET
         )
-        frame = obs[..., -1] if history else obs
+        frames = rows.obs[..., -1] if history else rows.obs
         return state._replace(
-            obs=state.obs.at[slot].set(frame.astype(state.obs.dtype)),
-            action=state.action.at[slot].set(action.astype(jnp.int32)),
-            reward=state.reward.at[slot].set(reward.astype(jnp.float32)),
-            flags=state.flags.at[slot].set(flags),
-            count=state.count + 1,
+            obs=state.obs.at[slots].set(frames.astype(state.obs.dtype), mode="drop"),
+            action=state.action.at[slots].set(rows.action.astype(jnp.int32), mode="drop"),
+            reward=state.reward.at[slots].set(rows.reward.astype(jnp.float32), mode="drop"),
+            flags=state.flags.at[slots].set(flags, mode="drop"),
+            count=state.count + jnp.asarray(num_rows, jnp.int32),
         )
+
+    def add(state: ReplayState, obs, action, reward, terminated, truncated, reset) -> ReplayState:
+        """One row per env (``[E, ...]`` each): ``extend`` with a single step."""
+        row = Rows(obs, action, reward, terminated, truncated, reset)
+        return extend(state, Rows(*(jnp.asarray(x)[None] for x in row)), 1)
+
+    def mark_newest_reset(state: ReplayState) -> ReplayState:
+        """Make the newest row of every env a RESET row (no transition starts there, and windows
+        stop before it): for a step whose successor was lost (envs restarted on resume)."""
+        newest = (state.count - 1) % capacity
+        marked = state.flags.at[newest].set(state.flags[newest] | RESET)
+        return state._replace(flags=jnp.where(state.count > 0, marked, state.flags))
 
     def successors(state: ReplayState, slot):
         """Rows written after each slot in ``slot`` (its ring distance to the newest row)."""
@@ -313,7 +338,9 @@ def make_replay(
 
     return Replay(
         init=init,
+        extend=extend,
         add=add,
+        mark_newest_reset=mark_newest_reset,
         sample=sample,
         sync=sync if prioritized else None,
         sync_fits=sync_fits if prioritized else None,

@@ -103,6 +103,7 @@ def build_core(
         hyper=hyper_of(cfg),
         beta_fn=beta_schedule(vector_steps) if rc.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
+        host_acting=cfg.loop.host_acting,
         actor_placement=actor_placement,
         learner_placement=learner_placement,
     )
@@ -201,9 +202,10 @@ def write_sweep_csv(path: Path, per_setting: list[dict]) -> None:
             writer.writerow([row["setting"], *(row["params"][n] for n in names), row["mean"], row["std"], row["iqm"]])
 
 
-def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: LoopState):
-    """Fresh episodes for a run restored without env state: each env's pending row is marked
-    RESET (its outcome is lost) and the envs reset with a seed drawn from the run seed and step."""
+def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: TrainState, loop: LoopState):
+    """Fresh episodes for a run restored without env state: each env's newest replay row is
+    marked RESET (its successor is lost) and the envs reset with a seed drawn from the run seed
+    and step."""
     warnings.warn(
         f"env_id={cfg.env_id!r}: the checkpoint holds no env state (these envs cannot be pickled), so the "
         "resumed run restarts their episodes; the interrupted episodes are not logged.",
@@ -211,9 +213,8 @@ def restart_envs(cfg: TrainConfig, envs: HostEnvs, state: TrainState, loop: Loop
     )
     seed = int(np.random.SeedSequence([cfg.seed, loop.iteration]).generate_state(1)[0])
     fresh = LoopState.begin(envs.reset(seed=seed), loop.iteration, loop.num_evals)
-    fresh.metrics = loop.metrics
-    reset = jax.device_put(np.ones(state.actor.reset.shape, bool), state.actor.reset.sharding)
-    return state._replace(actor=state.actor._replace(reset=reset)), fresh
+    fresh.metrics, fresh.noise, fresh.epsilon = loop.metrics, loop.noise, loop.epsilon
+    return core.mark_newest_reset(state), fresh
 
 
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
@@ -264,7 +265,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             restored = checkpoints.restore(state)
             state, start = restored.state, restored.loop
             if restored.meta["envs"] is None:
-                state, start = restart_envs(cfg, envs, state, start)
+                state, start = restart_envs(cfg, core, envs, state, start)
             else:
                 envs.set_state(restored.meta["envs"])
             wall_before, metrics_bytes = restored.meta["wall_s"], restored.meta["metrics_bytes"]

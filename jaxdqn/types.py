@@ -93,18 +93,20 @@ class ReplayState(NamedTuple):
     synced: Any = None  # [] int32 array, or None (uniform): ``count`` at the last priority sync
 
 
-class ActorState(NamedTuple):
-    """Acting state of one seed: the pending row and a block of exploration noise.
+class Rows(NamedTuple):
+    """Complete replay rows of ``F`` vector steps, staged on the host between two writes.
 
-    The row of step t is complete only when step t+1 reports its reward and flags, so it waits
-    here and the call of step t+1 writes it.
+    Row ``f`` holds the observation acted on at that step, the action, the reward and flags the
+    env answered with, and whether the step was a gymnasium NEXT_STEP reset step (its action was
+    ignored). Leaves are ``[F, E, ...]`` per seed (``[S, F, E, ...]`` in ``jaxdqn.core``).
     """
 
-    obs: jax.Array  # [E, *obs_shape] observation of the pending row
-    action: jax.Array  # [E] int32 action of the pending row
-    reset: jax.Array  # [E] bool, pending row is a reset step (not a transition)
-    noise: jax.Array  # [K, E, 2] float32 uniforms for the next K steps
-    step: jax.Array  # [] int32, env steps acted
+    obs: Any  # [F, E, *obs_shape] obs dtype
+    action: Any  # [F, E] int32
+    reward: Any  # [F, E] float32
+    terminated: Any  # [F, E] bool
+    truncated: Any  # [F, E] bool
+    reset: Any  # [F, E] bool
 
 
 class TDErrors(NamedTuple):
@@ -117,19 +119,18 @@ class TDErrors(NamedTuple):
 class TrainState(NamedTuple):
     """Everything one seed's training needs on device.
 
-    ``noise_key`` draws the actor's noise blocks; it stays out of ``ActorState`` so the per-step
-    call carries no typed key (each one returned costs a host-side wrapper, ~20 us measured).
-    ``acting_params`` lags ``agent.params`` by one update so that acting never waits for it.
+    Acting lives on the host side of the step cycle (``jaxdqn.loop``): its exploration noise and
+    epsilons come in blocks from ``noise_key``, and its replay rows are staged there and written
+    in bulk. ``acting_params`` lags ``agent.params`` by one update so that acting never waits for
+    the update.
     """
 
     agent: AgentState
     replay: ReplayState
-    actor: ActorState
-    noise_key: jax.Array  # [] typed PRNG key
+    noise_key: jax.Array  # [] typed PRNG key of the exploration noise blocks
     sample_key: jax.Array  # [] typed PRNG key of replay sampling
     pending_td: Any  # TDErrors or None: prioritised replay: the latest update's TD errors, written into
     # the priorities by the next train_step (so acting never waits for the update), else None
-    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed (read by acting and the replay;
+    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed (read by the exploration schedule;
     # ``agent.hyper`` is the learner's copy)
-    acting_params: Any  # flax pytree of agent.params from before the latest update (acting reads it
-    # as a tree: slicing the flat vector inside the per-step call cost ~20 us, once per update it is free)
+    acting_params: jax.Array  # [P] float32 ``agent.params`` from before the latest update

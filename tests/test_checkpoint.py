@@ -54,12 +54,11 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
         iteration=150,
         num_evals=3,
         obs=rng.normal(size=(2, 2, 1)).astype(np.float32),
-        reward=rng.normal(size=(2, 2)).astype(np.float32),
-        terminated=np.array([[True, False], [False, False]]),
-        truncated=np.array([[False, False], [False, True]]),
         episode_return=rng.normal(size=(2, 2)),
         episode_length=np.array([[1, 2], [3, 4]]),
         resetting=np.array([[False, True], [False, False]]),
+        noise=rng.uniform(size=(2, 256, 2, 2)).astype(np.float32),
+        epsilon=rng.uniform(size=(2, 256)).astype(np.float32),
         metrics={"loss": np.array([0.5, 0.25], np.float32), "td_nonfinite": np.array([0, 1], np.int32)},
     )
     meta = {"step": 300, "metrics_bytes": 1234, "wall_s": 1.5, "envs": bytes(range(256))}
@@ -84,7 +83,7 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(restored.state.replay.priorities.nodes, state.replay.priorities.nodes)
     assert np.asarray(state.replay.priorities.nodes).any() and float(state.replay.max_priority[0]) > 0
     assert restored.loop.iteration == 150 and restored.loop.num_evals == 3
-    for field in ("obs", "reward", "terminated", "truncated", "episode_return", "episode_length", "resetting"):
+    for field in ("obs", "episode_return", "episode_length", "resetting", "noise", "epsilon"):
         got, want = getattr(restored.loop, field), getattr(loop, field)
         assert got.dtype == want.dtype
         np.testing.assert_array_equal(got, want)
@@ -179,8 +178,9 @@ def test_envs_that_cannot_be_pickled_restart_their_episodes(tmp_path):
     with pytest.warns(UserWarning, match="restarts their episodes"):
         result = resume(tmp_path, total_steps=300, progress=False)
     replay = result.state.replay
-    # the row of the step each env was in when the run stopped (vector step 100) is RESET
-    assert np.all(np.asarray(replay.flags[:, 100]) & RESET)
+    # the row of the last step before the stop (vector step 99) lost its successor: it is RESET,
+    # and the next row starts a fresh episode
+    assert np.all(np.asarray(replay.flags[:, 99]) & RESET) and np.all(np.asarray(replay.obs[:, 100]) == 0)
     assert envs_for_tests.check_counting_rows(replay, cfg.replay.capacity) > 100
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert max(r["step"] for r in rows) == 300

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from jaxdqn import core as core_lib
-from jaxdqn import sum_tree
+from jaxdqn import policy, sum_tree
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.loop import RowStage
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import RESET, make_replay
@@ -79,42 +80,66 @@ def host_stream(seeds, steps):
         yield t, obs, np.stack([d[1] for d in draws]).astype(np.float32), end[0], end[1] & ~end[0]
 
 
-def run(core, keys, steps=60, train_from=20, seeds=None):
-    """The host step cycle; returns final state, actions [T,S,E] and the metrics of each update."""
+STAGE = 4  # vector steps staged between writes
+
+
+def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
+    """The host step cycle of ``jaxdqn.loop`` on a fake env; returns the final state (every row
+    written), actions [T,S,E] and the metrics of each update. ``host``: act with ``core.host_q``."""
     num_seeds = keys.shape[0]
     state = core.init(keys, np.zeros(OBS_DIM, np.float32))
-    reward = np.zeros((num_seeds, NUM_ENVS), np.float32)
-    term = trunc = np.zeros((num_seeds, NUM_ENVS), bool)
+    stage = RowStage(num_seeds, STAGE, NUM_ENVS, (OBS_DIM,), np.float32)
+    host_q = core.host_q(np.zeros(OBS_DIM, np.float32)) if host else None
+    resetting = np.zeros((num_seeds, NUM_ENVS), bool)
     actions, metrics = [], []
-    for t, obs, next_reward, next_term, next_trunc in host_stream(seeds or range(num_seeds), steps):
-        if t > 0 and t % core.noise_block == 0:
-            state = core.refill_noise(state)
-        state, a = core.act_step(state, obs, reward, term, trunc)
-        actions.append(np.asarray(a))
+    for t, obs, reward, term, trunc in host_stream(seeds or range(num_seeds), steps):
+        k = t % core.noise_block
+        if k == 0:
+            state, noise, epsilon = core.exploration(state, t)
+            noise, epsilon = np.asarray(noise), np.asarray(epsilon)
+        if host_q:
+            host_q.bind(np.asarray(state.acting_params))
+            a = policy.epsilon_greedy(host_q(obs), epsilon[:, k, None], *np.moveaxis(noise[:, k], -1, 0), xp=np)
+        else:
+            a = np.asarray(core.act(state, obs, noise[:, k], epsilon[:, k]))
+        actions.append(a)
         if t >= train_from and t % 2 == 0:
-            state, m = core.train_step(state)
+            state, m = core.train_step(state, *stage.take(), t + 1)
             metrics.append(jax.tree.map(np.asarray, m))
-        # the "env" answers the actions with the stream's next reward and flags
-        reward, term, trunc = next_reward, next_term, next_trunc
-    return state, np.stack(actions), metrics
+        # the "env" answers the actions with the stream's reward and flags of this step
+        stage.put(obs, a, reward, term, trunc, resetting)
+        if stage.full:
+            state = core.add_rows(state, *stage.take())
+        resetting = term | trunc
+    return core.add_rows(state, *stage.take()), np.stack(actions), metrics
 
 
-def test_rows_written_by_act_step_follow_the_env():
+def no_rows(num_seeds):
+    return RowStage(num_seeds, STAGE, NUM_ENVS, (OBS_DIM,), np.float32).take()
+
+
+def test_staged_rows_follow_the_env():
     core = build()
-    keys = core_lib.seed_keys(0, 1)
-    state, actions, _ = run(core, keys, steps=20, train_from=100)
+    state, actions, _ = run(core, core_lib.seed_keys(0, 1), steps=20, train_from=100)
     stream = list(host_stream([0], 20))
     replay = state.replay
-    assert int(replay.count[0]) == 20  # a placeholder row + rows of steps 0..18 (19 is pending)
-    assert np.all(np.asarray(replay.flags[0, 0]) & RESET)  # the placeholder is never a transition
-    for t in range(19):
-        slot = t + 1
-        _, obs, _, _, _ = stream[t]
-        np.testing.assert_array_equal(replay.obs[0, slot], obs[0])
-        np.testing.assert_array_equal(replay.action[0, slot], actions[t, 0])
-        np.testing.assert_array_equal(replay.reward[0, slot], stream[t][2][0])  # answer to action t
+    assert int(replay.count[0]) == 20
+    for t in range(20):
+        _, obs, reward, _, _ = stream[t]
+        np.testing.assert_array_equal(replay.obs[0, t], obs[0])
+        np.testing.assert_array_equal(replay.action[0, t], actions[t, 0])
+        np.testing.assert_array_equal(replay.reward[0, t], reward[0])  # answer to action t
         ended_before = stream[t - 1][3][0] | stream[t - 1][4][0] if t > 0 else np.zeros(NUM_ENVS, bool)
-        np.testing.assert_array_equal((np.asarray(replay.flags[0, slot]) & RESET) > 0, ended_before)
+        np.testing.assert_array_equal((np.asarray(replay.flags[0, t]) & RESET) > 0, ended_before)
+
+
+def test_mark_newest_reset_marks_only_the_newest_row_of_every_env():
+    core = build()
+    state, _, _ = run(core, core_lib.seed_keys(0, 2), steps=10, train_from=100)
+    before = np.asarray(state.replay.flags)
+    after = np.asarray(core.mark_newest_reset(state).replay.flags)
+    assert np.all(after[:, 9] & RESET)
+    np.testing.assert_array_equal(after[:, :9], before[:, :9])
 
 
 @pytest.mark.parametrize("prioritized", [False, True])
@@ -129,18 +154,28 @@ def test_vmapped_seed_equals_seed_run_alone_and_seeds_differ(prioritized):
     assert not np.array_equal(actions[:, 0], actions[:, 1])
 
 
-ENTRY_POINTS = ("act_one", "train_one", "sample_one", "prioritized_sample", "refill_one", "init_one")
+def test_host_acting_takes_the_device_actions():
+    core = build()
+    assert core.host_q is not None  # an MLP with a dueling head
+    keys = core_lib.seed_keys(5, 3)
+    device, actions_device, metrics_device = run(core, keys)
+    host, actions_host, metrics_host = run(core, keys, host=True)
+    np.testing.assert_array_equal(actions_host, actions_device)
+    np.testing.assert_array_equal(host.agent.params, device.agent.params)
+    assert len(metrics_host) == len(metrics_device) > 0
+
+
+ENTRY_POINTS = ("act_one", "learn", "extend", "exploration_one", "init_one")
 
 
 @pytest.mark.parametrize("prioritized", [False, True])
 def test_entry_points_compile_once(caplog, prioritized):
     core = build(gradient_steps=2, prioritized=prioritized)
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
-        run(core, core_lib.seed_keys(0, 2), steps=40)  # many calls of every entry point
+        run(core, core_lib.seed_keys(0, 2), steps=40, train_from=10)  # many calls of every entry point
     compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     counts = {name: sum(f"Compiling {name}" in m or f"jit({name})" in m for m in compiles) for name in ENTRY_POINTS}
-    sample = "prioritized_sample" if prioritized else "sample_one"
-    assert counts["act_one"] == counts["train_one"] == counts[sample] == counts["refill_one"] == 1, counts
+    assert counts["act_one"] == counts["learn"] == counts["extend"] == counts["exploration_one"] == 1, counts
     assert max(counts.values()) == 1, counts
 
 
@@ -161,14 +196,18 @@ def test_train_step_learns_and_reports_per_seed_metrics():
     assert np.all(np.isfinite(metrics[-1]["loss"]))
 
 
-def test_refill_noise_draws_new_block():
+def test_exploration_draws_a_new_block_with_the_schedules_epsilons():
     core = build()
     state = core.init(core_lib.seed_keys(0, 2), np.zeros(OBS_DIM, np.float32))
-    before = np.asarray(state.actor.noise)
-    state = core.refill_noise(state)
-    after = np.asarray(state.actor.noise)
-    assert after.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(before, after)
-    assert after.min() >= 0.0 and after.max() < 1.0
+    state, first, epsilon = core.exploration(state, 0)
+    state, second, later = core.exploration(state, 16)
+    first, second = np.asarray(first), np.asarray(second)
+    assert first.shape == second.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(first, second)
+    assert min(first.min(), second.min()) >= 0.0 and max(first.max(), second.max()) < 1.0
+    schedule = epsilon_schedule("linear", 60)
+    expected = [float(schedule(t, 1.0, 0.1, 0.5)) for t in range(32)]
+    np.testing.assert_allclose(np.concatenate([epsilon[0], later[0]]), expected, rtol=1e-6)
+    np.testing.assert_array_equal(epsilon[0], epsilon[1])  # one setting: the same schedule
 
 
 @pytest.mark.parametrize("prioritized", [False, True])
@@ -178,7 +217,8 @@ def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
     one, actions_one, metrics_one = run(build(prioritized=prioritized), keys)
     two_core = build(actor_placement=jax.devices()[0], learner_placement=jax.devices()[1], prioritized=prioritized)
     two, actions_two, metrics_two = run(two_core, keys)
-    assert two.agent.params.devices() == {jax.devices()[1]} and two.replay.obs.devices() == {jax.devices()[0]}
+    assert two.agent.params.devices() == two.replay.obs.devices() == {jax.devices()[1]}
+    assert two.acting_params.devices() == {jax.devices()[0]}
     np.testing.assert_array_equal(actions_one, actions_two)
     np.testing.assert_allclose(one.agent.params, two.agent.params, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(metrics_one[-1]["loss"], metrics_two[-1]["loss"], rtol=1e-6)
@@ -186,19 +226,14 @@ def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
 
 def test_acting_uses_the_parameters_from_before_the_latest_update():
     core = build()
-    state = core.init(core_lib.seed_keys(0, 1), np.zeros(OBS_DIM, np.float32))
-    zeros = np.zeros((1, NUM_ENVS), np.float32), np.zeros((1, NUM_ENVS), bool), np.zeros((1, NUM_ENVS), bool)
-    for t in range(12):
-        state, _ = core.act_step(state, np.full((1, NUM_ENVS, OBS_DIM), t, np.float32), *zeros)
-    flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
-    as_tree = jax.vmap(make_test_agent().params_tree)
+    state, _, _ = run(core, core_lib.seed_keys(0, 1), steps=12, train_from=100)
     before = np.asarray(state.agent.params)
-    state, _ = core.train_step(state)
-    np.testing.assert_array_equal(flat(state.acting_params), flat(as_tree(before, state.actor.obs)))
+    state, _ = core.train_step(state, *no_rows(1), 12)
+    np.testing.assert_array_equal(state.acting_params, before)
     after_first = np.asarray(state.agent.params)
     assert not np.array_equal(after_first, before)
-    state, _ = core.train_step(state)
-    np.testing.assert_array_equal(flat(state.acting_params), flat(as_tree(after_first, state.actor.obs)))
+    state, _ = core.train_step(state, *no_rows(1), 12)
+    np.testing.assert_array_equal(state.acting_params, after_first)
 
 
 def leaf_values(state, seed):
@@ -211,7 +246,7 @@ def test_train_step_writes_the_previous_updates_td_errors_into_the_priorities():
     state, _, _ = run(core, core_lib.seed_keys(2, 2), steps=40, train_from=20)
     pending = jax.tree.map(np.asarray, state.pending_td)
     assert np.isfinite(pending.td).all() and pending.td.shape == (2, 2, BATCH)
-    state, _ = core.train_step(state)  # no rows were added: the sync changes nothing
+    state, _ = core.train_step(state, *no_rows(2), 40)  # no rows were added: the sync changes nothing
     for seed in range(2):
         expected = leaf_values(state, seed)
         index, td = pending.index[seed].ravel(), pending.td[seed].ravel()
@@ -227,9 +262,9 @@ def test_nan_td_errors_are_counted_and_never_reach_the_priorities():
     state, _, _ = run(core, core_lib.seed_keys(3, 2), steps=30, train_from=20)
     params = state.agent.params.at[1].set(jnp.nan)  # seed 1 breaks; seed 0 is untouched
     state = state._replace(agent=state.agent._replace(params=params))
-    state, metrics = core.train_step(state)
+    state, metrics = core.train_step(state, *no_rows(2), 30)
     assert metrics["td_nonfinite"].tolist() == [0, BATCH]
     before = leaf_values(state, 1)
-    state, _ = core.train_step(state)  # writes the NaN errors of seed 1: they are skipped
+    state, _ = core.train_step(state, *no_rows(2), 30)  # writes the NaN errors of seed 1: they are skipped
     np.testing.assert_array_equal(leaf_values(state, 1), before)
     assert np.isfinite(leaf_values(state, 0)).all() and np.isfinite(np.asarray(state.replay.max_priority)).all()

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "jaxdqn"
-PURE_CORE = ["config", "types", "networks", "targets", "policy", "sum_tree", "replay", "agent", "core"]
+PURE_CORE = ["config", "types", "networks", "targets", "policy", "sum_tree", "replay", "agent", "host_acting", "core"]
 HOST_PACKAGES = ["gymnasium", "orbax", "matplotlib"]
 
 BLOCKER = """

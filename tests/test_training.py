@@ -22,9 +22,9 @@ def test_reset_steps_are_never_stored_as_transitions(capacity, prioritized):
     cfg = small(replay=ReplayConfig(capacity=capacity, batch_size=16, prioritized=prioritized))
     replay = train(cfg, progress=False).state.replay
     assert envs_for_tests.check_counting_rows(replay, capacity) > 100
-    # the first row (placeholder) is flagged RESET when nothing has overwritten it
-    if int(replay.count[0]) <= capacity:
-        assert np.all(np.asarray(replay.flags[:, 0]) & RESET)
+    assert int(replay.count[0]) == cfg.total_steps // cfg.num_envs  # one row per step, all written
+    if int(replay.count[0]) <= capacity:  # the first row is the first step of an episode
+        assert not np.any(np.asarray(replay.flags[:, 0]) & RESET) and np.all(np.asarray(replay.obs[:, 0]) == 0)
 
 
 def test_cli_smoke_writes_the_output_contract(tmp_path, capsys):

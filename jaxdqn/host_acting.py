@@ -1,0 +1,102 @@
+"""Q-values of MLP networks on the host, in numpy: the acting path of the step cycle for vectors.
+
+At batch 1 a jitted call of the 120-84 MLP costs ~45 us on this CPU (XLA's per-kernel latency,
+~12-15 us per tiny layer) plus ~25-40 us to fetch its result, while the same three numpy matmuls
+take ~7 us with no round trip at all. So for ``QNetwork(MLP, QHead | DuelingHead)`` the loop acts
+in numpy on a host copy of the acting parameters, made once per update (they are one update old,
+so copying them never waits for the update in flight); other networks (CNNs) act on device.
+
+``HostQ(network, example_obs)`` reads the layout of the flat ``[P]`` parameter vector
+(``jax.flatten_util.ravel_pytree`` order, as ``jaxdqn.agent`` stores it) once; ``bind(params
+[S, P])`` slices every member's layers out of it, and ``__call__(obs [S, N, *obs_shape])`` returns
+``Q [S, N, A]`` float32, equal to ``network.apply`` up to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import flax.linen as nn
+import jax
+import numpy as np
+
+from jaxdqn.networks import MLP, DuelingHead, QHead, QNetwork
+
+
+def _gelu(x):
+    """``flax.linen.gelu`` (tanh approximation)."""
+    return 0.5 * x * (1.0 + np.tanh(np.float32(math.sqrt(2.0 / math.pi)) * (x + np.float32(0.044715) * x**3)))
+
+
+ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "relu": lambda x: np.maximum(x, np.float32(0.0)),
+    "tanh": np.tanh,
+    "gelu": _gelu,
+    "silu": lambda x: x / (np.float32(1.0) + np.exp(-x)),
+    "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, np.float32(0.0)))),
+}
+
+
+def supports(network) -> bool:
+    """Whether ``HostQ`` can evaluate ``network``: an MLP torso with a known activation and a
+    linear or dueling head."""
+    return (
+        isinstance(network, QNetwork)
+        and isinstance(network.torso, MLP)
+        and network.torso.activation in ACTIVATIONS
+        and isinstance(network.head, QHead | DuelingHead)
+    )
+
+
+class HostQ:
+    """Numpy ``Q(obs)`` for the members' acting parameters; see the module docstring."""
+
+    def __init__(self, network: nn.Module, example_obs: np.ndarray):
+        if not supports(network):
+            parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
+            raise ValueError(
+                f"network with {parts}: host acting needs an MLP torso (activation one of {sorted(ACTIVATIONS)}) "
+                "with a QHead or DuelingHead; other networks act on device."
+            )
+        shapes = jax.eval_shape(
+            network.init, jax.random.key(0), jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype)
+        )
+        self.layout: dict[tuple[str, ...], tuple[int, tuple[int, ...]]] = {}  # path -> (offset, shape)
+        offset = 0
+        for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
+            self.layout[tuple(key.key for key in path)] = (offset, leaf.shape)
+            offset += math.prod(leaf.shape)
+        self.num_params = offset
+        self.depth = len(network.torso.hidden_sizes)
+        self.activation = ACTIVATIONS[network.torso.activation]
+        self.dueling = isinstance(network.head, DuelingHead)
+        self.layers: dict[tuple[str, ...], np.ndarray] = {}
+
+    def bind(self, params: np.ndarray) -> None:
+        """Act with ``params [S, P]`` from now on (each layer copied out contiguous)."""
+        if params.ndim != 2 or params.shape[1] != self.num_params:
+            raise ValueError(f"params of shape {params.shape} do not match [S, {self.num_params}].")
+        num_members = params.shape[0]
+        self.layers = {  # kernels [S, in, out]; biases [S, 1, out], broadcast over the batch
+            path: np.ascontiguousarray(params[:, offset : offset + math.prod(shape)]).reshape(
+                num_members, *(shape if len(shape) > 1 else (1, *shape))
+            )
+            for path, (offset, shape) in self.layout.items()
+        }
+
+    def dense(self, x, *path: str):
+        return np.matmul(x, self.layers[("params", *path, "kernel")]) + self.layers[("params", *path, "bias")]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32 (inputs scaled as
+        ``jaxdqn.networks.scale_inputs`` does)."""
+        x = obs.reshape(*obs.shape[:2], -1).astype(np.float32)
+        if obs.dtype == np.uint8:
+            x /= np.float32(255.0)
+        for i in range(self.depth):
+            x = self.activation(self.dense(x, "torso", f"Dense_{i}"))
+        if not self.dueling:
+            return self.dense(x, "head", "Dense_0")
+        advantage = self.dense(x, "head", "advantage")
+        return self.dense(x, "head", "value") + advantage - advantage.mean(axis=-1, keepdims=True)

@@ -1,0 +1,70 @@
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from envs_for_tests import counting_config
+from jax.flatten_util import ravel_pytree
+
+from jaxdqn.config import ExplorationConfig, NetworkConfig
+from jaxdqn.host_acting import HostQ, supports
+from jaxdqn.networks import make_network
+from jaxdqn.training import train
+
+
+def members(network, obs, num_members):
+    """Flat parameters ``[S, P]`` of ``num_members`` inits and the flax trees they unravel to."""
+    flats, trees = [], []
+    for s in range(num_members):
+        tree = network.init(jax.random.key(s), obs[0])
+        flats.append(np.asarray(ravel_pytree(tree)[0]))
+        trees.append(tree)
+    return np.stack(flats), trees
+
+
+@pytest.mark.parametrize("dueling", [False, True], ids=["q-head", "dueling"])
+@pytest.mark.parametrize("activation", ["relu", "tanh", "gelu", "silu", "elu"])
+def test_host_q_equals_the_flax_network(activation, dueling):
+    network = make_network(NetworkConfig(hidden_sizes=(32, 16), activation=activation, dueling=dueling), 3)
+    obs = np.random.default_rng(0).normal(size=(4, 5, 6)).astype(np.float32)  # [S, N, D]
+    flat, trees = members(network, obs, 4)
+    host_q = HostQ(network, obs[0, 0])
+    host_q.bind(flat)
+    q = host_q(obs)
+    expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
+    assert q.shape == (4, 5, 3) and q.dtype == np.float32
+    np.testing.assert_allclose(q, expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.bool_])
+def test_host_q_scales_compact_inputs_as_the_network_does(dtype):
+    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    obs = np.random.default_rng(1).integers(0, 256 if dtype == np.uint8 else 2, size=(2, 3, 5)).astype(dtype)
+    flat, trees = members(network, obs, 2)
+    host_q = HostQ(network, obs[0, 0])
+    host_q.bind(flat)
+    expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
+    np.testing.assert_allclose(host_q(obs), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_cnn_networks_act_on_device_and_host_q_says_why():
+    network = make_network(NetworkConfig(), 4, obs_shape=(10, 10, 4))
+    assert not supports(network) and supports(make_network(NetworkConfig(), 4))
+    with pytest.raises(ValueError, match="host acting needs an MLP torso"):
+        HostQ(network, np.zeros((10, 10, 4), bool))
+
+
+def test_bind_rejects_parameters_of_another_network():
+    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    host_q = HostQ(network, np.zeros(3, np.float32))
+    with pytest.raises(ValueError, match=r"params of shape \(2, 5\) do not match \[S, 50\]"):
+        host_q.bind(np.zeros((2, 5), np.float32))
+
+
+def test_training_acts_the_same_on_the_host_and_on_device():
+    cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3))
+    on_host = train(cfg, progress=False)
+    on_device = train(dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, host_acting=False)), progress=False)
+    np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
+    np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
+    assert on_host.summary["final_eval_return"] == on_device.summary["final_eval_return"]
