@@ -1,5 +1,6 @@
 import dataclasses
 
+import envs_for_tests
 import jax
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ from jaxdqn.config import ExplorationConfig, NetworkConfig
 from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.networks import make_network
 from jaxdqn.training import train
+
+envs_for_tests.register()
 
 
 def members(network, obs, num_members):
