@@ -119,6 +119,7 @@ def make_core(
     """
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
+    on_host = host_acting and supports(agent.network)
 
     def init_one(key, example_obs, hyper_vector) -> TrainState:
         agent_key, noise_key, sample_key = jax.random.split(key, 3)
@@ -248,7 +249,10 @@ def make_core(
             np.int32(num_rows),
             np.int32(env_step),
         )
-        acting_params = params if actor_placement == learner_placement else jax.device_put(params, actor_placement)
+        # the host reads them where they are; device acting wants them on the actor's device
+        acting_params = (
+            params if on_host or actor_placement == learner_placement else jax.device_put(params, actor_placement)
+        )
         return state._replace(
             agent=agent_state,
             replay=replay_state,
@@ -265,6 +269,6 @@ def make_core(
         train_step=train_step,
         mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
         greedy_actions=greedy_jit,
-        host_q=functools.partial(HostQ, agent.network) if host_acting and supports(agent.network) else None,
+        host_q=functools.partial(HostQ, agent.network) if on_host else None,
         noise_block=noise_block,
     )

@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
-from jaxdqn import distributed
+from jaxdqn import distributed, host_acting
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
@@ -48,17 +48,27 @@ class TrainResult(NamedTuple):
     settings: list  # the sweep's settings (dicts of Hyper field -> value); [{}] for a plain run
 
 
-def placements(num_members: int):
-    """Where the actor and learner states live: on one CPU with two JAX devices (``jaxdqn
-    train`` splits the CPU so), the actor on the first and the learner on the second; with more
-    devices, or two or more accelerators, both sharded over all devices along the member axis
-    (``num_members`` must divide evenly); else the default device."""
+# Sharding the members over the two CPU devices runs their update on both cores: per update of
+# the cartpole preset, S = 8: 2.9 -> 1.8 ms, S = 16: 4.7 -> 3.0 ms, S = 64: 17.4 -> 11.0 ms; at
+# S = 4 it was slower (1.2 -> 1.8 ms), the update being too small to pay for the split.
+SHARD_MIN_MEMBERS = 8
+
+
+def placements(num_members: int, acts_on_host: bool = False):
+    """Where the actor and learner states live. On one CPU split into two JAX devices (``jaxdqn
+    train`` splits it so): with host acting and an even ``num_members >= SHARD_MIN_MEMBERS``, the
+    members sharded over both devices (the host needs no device to act, so the update gets both
+    cores); otherwise the actor on the first and the learner on the second, so that device acting
+    never queues behind the update. With more devices, or two or more accelerators, both sharded
+    over all devices along the member axis (``num_members`` must divide evenly); else the default
+    device."""
     devices = jax.local_devices()  # this process's, in a multi-host run
     if len(devices) < 2:
         return devices[0], devices[0]
     if devices[0].platform == "cpu" and len(devices) == 2:
-        return devices[0], devices[1]
-    if num_members % len(devices):
+        if not (acts_on_host and num_members % 2 == 0 and num_members >= SHARD_MIN_MEMBERS):
+            return devices[0], devices[1]
+    elif num_members % len(devices):
         raise ValueError(
             f"num_members={num_members} (settings x num_seeds) cannot be sharded evenly over {len(devices)} devices; "
             f"use a multiple of {len(devices)} members."
@@ -78,8 +88,9 @@ def build_core(
     ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso) that stack
     ``frame_stack`` frames on their last axis (stored once each by the replay); the
     exploration schedule runs per vector step."""
-    actor_placement, learner_placement = placements(num_members or cfg.num_seeds)
     network = make_network(cfg.network, num_actions, obs_shape)
+    acts_on_host = cfg.loop.host_acting and host_acting.supports(network)
+    actor_placement, learner_placement = placements(num_members or cfg.num_seeds, acts_on_host)
     agent = make_agent(cfg.agent, network, make_optimizer(cfg.optim))
     rc = cfg.replay
     replay = make_replay(

@@ -71,3 +71,29 @@ def test_training_acts_the_same_on_the_host_and_on_device():
     np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
     np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
     assert on_host.summary["final_eval_return"] == on_device.summary["final_eval_return"]
+
+
+def test_host_acting_shards_enough_members_over_the_two_cpu_devices():
+    import jax
+
+    from jaxdqn import training
+
+    split = (jax.devices()[0], jax.devices()[1])
+    assert training.placements(8, acts_on_host=False) == split  # device acting: actor and learner apart
+    assert training.placements(6, acts_on_host=True) == split  # too small an update to split
+    assert training.placements(9, acts_on_host=True) == split  # cannot be halved
+    actor, learner = training.placements(8, acts_on_host=True)
+    assert actor == learner and set(learner.device_set) == set(jax.devices()[:2])
+
+
+def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
+    from jaxdqn import training
+
+    cfg = counting_config(num_seeds=8, explore=ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3))
+    sharded = train(cfg, progress=False)
+    assert len(sharded.state.agent.params.sharding.device_set) == 2
+    monkeypatch.setattr(training, "SHARD_MIN_MEMBERS", 10**6)
+    single = train(cfg, progress=False)
+    assert len(single.state.agent.params.sharding.device_set) == 1
+    np.testing.assert_array_equal(sharded.state.replay.action, single.state.replay.action)
+    np.testing.assert_allclose(sharded.state.agent.params, single.state.agent.params, rtol=1e-6, atol=1e-7)
