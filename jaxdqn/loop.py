@@ -26,6 +26,7 @@ from jaxdqn import policy
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.envs import HostEnvs
+from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
 
@@ -90,14 +91,7 @@ class RowStage:
 
     def fresh(self) -> Rows:
         shape, (obs_shape, obs_dtype) = self.shapes, self.obs_spec
-        return Rows(
-            obs=np.empty((*shape, *obs_shape), obs_dtype),
-            action=np.empty(shape, np.int32),
-            reward=np.empty(shape, np.float32),
-            terminated=np.empty(shape, bool),
-            truncated=np.empty(shape, bool),
-            reset=np.empty(shape, bool),
-        )
+        return Rows(obs=np.empty((*shape, *obs_shape), obs_dtype), info=np.empty((*shape, 3), np.float32))
 
     @property
     def full(self) -> bool:
@@ -105,8 +99,8 @@ class RowStage:
 
     def put(self, obs, action, reward, terminated, truncated, reset) -> None:
         """One vector step's row, each ``[S, E, ...]``."""
-        for field, value in zip(self.rows, (obs, action, reward, terminated, truncated, reset), strict=True):
-            field[:, self.count] = value
+        self.rows.obs[:, self.count] = obs
+        self.rows.info[:, self.count] = pack_info(action, reward, terminated, truncated, reset)
         self.count += 1
 
     def take(self) -> tuple[Rows, int]:

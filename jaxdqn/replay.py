@@ -50,6 +50,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdqn import sum_tree
 from jaxdqn.types import Batch, ReplayState, Rows
@@ -58,6 +59,18 @@ TERMINATED = 1
 TRUNCATED = 2
 RESET = 4
 CANDIDATES = 8  # draws per sample; all 8 land on RESET rows with probability p**8
+
+
+def pack_info(action, reward, terminated, truncated, reset, xp=np):
+    """``Rows.info [..., 3]`` float32 from ``[...]`` arrays: the action, the reward and the flag
+    bits ``TERMINATED | TRUNCATED | RESET`` (whole numbers below 2**24, so exact in float32).
+    ``xp``: ``numpy`` on the host (the loop's stage), ``jax.numpy`` in jitted code."""
+    flags = (
+        xp.asarray(terminated).astype(xp.int32) * TERMINATED
+        + xp.asarray(truncated).astype(xp.int32) * TRUNCATED
+        + xp.asarray(reset).astype(xp.int32) * RESET
+    )
+    return xp.stack([xp.asarray(action), xp.asarray(reward), flags], axis=-1).astype(xp.float32)
 
 
 class Replay(NamedTuple):
@@ -147,29 +160,24 @@ def make_replay(
         """Write the first ``num_rows`` (may be traced) of ``rows [F, E, ...]`` after the newest
         row, one scatter per field; rows ``f >= num_rows`` aim past the ring and are dropped, so
         one program serves every count. Needs ``F <= capacity``."""
-        num_staged = rows.action.shape[0]
+        num_staged = rows.info.shape[0]
         if num_staged > capacity:
             raise ValueError(f"rows of {num_staged} steps cannot be written at once into capacity={capacity}.")
         f = jnp.arange(num_staged)
         slots = jnp.where(f < num_rows, (state.count + f) % capacity, capacity)
-        flags = (
-            rows.terminated.astype(jnp.uint8) * TERMINATED
-            + rows.truncated.astype(jnp.uint8) * TRUNCATED
-            + rows.reset.astype(jnp.uint8) * RESET
-        )
         frames = rows.obs[..., -1] if history else rows.obs
         return state._replace(
             obs=state.obs.at[slots].set(frames.astype(state.obs.dtype), mode="drop"),
-            action=state.action.at[slots].set(rows.action.astype(jnp.int32), mode="drop"),
-            reward=state.reward.at[slots].set(rows.reward.astype(jnp.float32), mode="drop"),
-            flags=state.flags.at[slots].set(flags, mode="drop"),
+            action=state.action.at[slots].set(rows.info[..., 0].astype(jnp.int32), mode="drop"),
+            reward=state.reward.at[slots].set(rows.info[..., 1], mode="drop"),
+            flags=state.flags.at[slots].set(rows.info[..., 2].astype(jnp.uint8), mode="drop"),
             count=state.count + jnp.asarray(num_rows, jnp.int32),
         )
 
     def add(state: ReplayState, obs, action, reward, terminated, truncated, reset) -> ReplayState:
         """One row per env (``[E, ...]`` each): ``extend`` with a single step."""
-        row = Rows(obs, action, reward, terminated, truncated, reset)
-        return extend(state, Rows(*(jnp.asarray(x)[None] for x in row)), 1)
+        info = pack_info(action, reward, terminated, truncated, reset, xp=jnp)
+        return extend(state, Rows(jnp.asarray(obs)[None], info[None]), 1)
 
     def mark_newest_reset(state: ReplayState) -> ReplayState:
         """Make the newest row of every env a RESET row (no transition starts there, and windows

@@ -96,17 +96,16 @@ class ReplayState(NamedTuple):
 class Rows(NamedTuple):
     """Complete replay rows of ``F`` vector steps, staged on the host between two writes.
 
-    Row ``f`` holds the observation acted on at that step, the action, the reward and flags the
-    env answered with, and whether the step was a gymnasium NEXT_STEP reset step (its action was
-    ignored). Leaves are ``[F, E, ...]`` per seed (``[S, F, E, ...]`` in ``jaxdqn.core``).
+    Row ``f`` holds the observation acted on at that step and, packed into one float32 array
+    (``jaxdqn.replay.pack_info``), the action, the reward the env answered with and the flags
+    (TERMINATED, TRUNCATED, and RESET for a gymnasium NEXT_STEP reset step, whose action was
+    ignored). Two arrays instead of six, because every array passed into a jitted call costs
+    host time (~2 us, ~50 us when it is split over two devices). Leaves are ``[F, E, ...]`` per
+    seed (``[S, F, E, ...]`` in ``jaxdqn.core``).
     """
 
     obs: Any  # [F, E, *obs_shape] obs dtype
-    action: Any  # [F, E] int32
-    reward: Any  # [F, E] float32
-    terminated: Any  # [F, E] bool
-    truncated: Any  # [F, E] bool
-    reset: Any  # [F, E] bool
+    info: Any  # [F, E, 3] float32: action, reward, flags (exact: small integers)
 
 
 class TDErrors(NamedTuple):

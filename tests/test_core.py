@@ -39,7 +39,7 @@ def make_test_agent(double=True):
     )
 
 
-def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=False, capacity=32, **devices):
+def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=False, capacity=32, **options):
     agent = make_test_agent(double)
     replay = make_replay(
         capacity=capacity,
@@ -61,7 +61,7 @@ def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=F
         gradient_steps=gradient_steps,
         noise_block=noise_block,
         beta_fn=beta_schedule(60) if prioritized else None,
-        **devices,
+        **options,
     )
 
 
@@ -215,7 +215,12 @@ def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
     assert len(jax.devices()) >= 2, "conftest sets jax_num_cpu_devices=2"
     keys = core_lib.seed_keys(4, 2)
     one, actions_one, metrics_one = run(build(prioritized=prioritized), keys)
-    two_core = build(actor_placement=jax.devices()[0], learner_placement=jax.devices()[1], prioritized=prioritized)
+    two_core = build(
+        actor_placement=jax.devices()[0],
+        learner_placement=jax.devices()[1],
+        prioritized=prioritized,
+        host_acting=False,  # device acting: the acting parameters follow the actor
+    )
     two, actions_two, metrics_two = run(two_core, keys)
     assert two.agent.params.devices() == two.replay.obs.devices() == {jax.devices()[1]}
     assert two.acting_params.devices() == {jax.devices()[0]}
