@@ -70,14 +70,10 @@ class Core(NamedTuple):
       on the acting parameters (on device; MLP networks can act on the host with ``host_q``)
     - ``add_rows(state, rows: Rows [S, F, E, ...], num_rows) -> state``: writes the first
       ``num_rows`` staged steps into the replay
-    - ``hand_over(state) -> state``: the current parameters become ``acting_params`` (on the
-      actor's device for device acting); call it before each ``train_step``, so that acting
-      goes on with the parameters from before the update
     - ``train_step(state, rows, num_rows, env_step) -> (state, metrics {name: [S]})``: writes the
       staged rows, refreshes the priorities from the previous update (prioritised replay),
-      samples ``gradient_steps`` batches and dispatches the update, leaving ``acting_params``
-      as they are. ``env_step`` (vector steps acted) drives the beta schedule. It donates the
-      state but ``acting_params``, so a caller may go on acting on the state it passed in.
+      samples ``gradient_steps`` batches and dispatches the update; the pre-update parameters
+      become ``acting_params``. ``env_step`` (vector steps acted) drives the beta schedule.
     - ``mark_newest_reset(state) -> state``: every env's newest row becomes a RESET row
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``
     - ``host_q``: a ``HostQ`` factory ``(example_obs) -> HostQ`` when the network can act on the
@@ -89,7 +85,6 @@ class Core(NamedTuple):
     act: Callable
     add_rows: Callable
     train_step: Callable
-    hand_over: Callable
     mark_newest_reset: Callable
     greedy_actions: Callable
     host_q: Callable | None
@@ -254,15 +249,17 @@ def make_core(
             np.int32(num_rows),
             np.int32(env_step),
         )
-        return state._replace(
-            agent=agent_state, replay=replay_state, sample_key=sample_key, pending_td=pending_td
-        ), metrics
-
-    def hand_over(state: TrainState) -> TrainState:
         # the host reads them where they are; device acting wants them on the actor's device
-        params = state.agent.params
-        same = on_host or actor_placement == learner_placement
-        return state._replace(acting_params=params if same else jax.device_put(params, actor_placement))
+        acting_params = (
+            params if on_host or actor_placement == learner_placement else jax.device_put(params, actor_placement)
+        )
+        return state._replace(
+            agent=agent_state,
+            replay=replay_state,
+            sample_key=sample_key,
+            pending_td=pending_td,
+            acting_params=acting_params,
+        ), metrics
 
     return Core(
         init=init,
@@ -270,7 +267,6 @@ def make_core(
         act=act,
         add_rows=add_rows,
         train_step=train_step,
-        hand_over=hand_over,
         mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
         greedy_actions=greedy_jit,
         host_q=functools.partial(HostQ, agent.network) if on_host else None,

@@ -1,13 +1,9 @@
 """The host training loop as a generator over S seeds x E envs.
 
 Per vector step: act (in numpy on a host copy of the acting parameters for MLP networks, else
-one jitted ``act`` whose actions are the only round trip), hand the update to the learner
-thread when due, step the envs on the host while XLA computes, and stage the step's completed
-replay row in numpy (``RowStage``). The learner thread only dispatches ``train_step``: XLA's CPU
-dispatch of the update program held the calling thread for a third or more of the update's
-compute, time the host now spends stepping envs. The host takes the thread's result before it
-reads the state for anything but acting (``settle``), so every run computes exactly what a
-single-threaded loop computes. The staged rows reach the device inside the next ``train_step``
+one jitted ``act`` whose actions are the only round trip), dispatch the update asynchronously
+when due, step the envs on the host while XLA computes, and stage the step's completed replay
+row in numpy (``RowStage``). The staged rows reach the device inside the next ``train_step``
 (or one ``add_rows`` when the stage fills up before learning starts, and before a checkpoint),
 so writing the replay costs one call per update instead of one per step; when the rows are
 written changes no result, since sampling only ever follows a write of all staged rows.
@@ -21,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -200,89 +195,66 @@ def training_loop(
     host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype)) if core.host_q else None
     if host_q:
         host_q.bind(np.asarray(state.acting_params))
-    learner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxdqn-learner")
-    in_flight: Future | None = None
 
-    def settle() -> None:
-        """Take over the state from the update in flight (if any): it must be done before
-        anything but acting reads the state."""
-        nonlocal state, in_flight
-        if in_flight is not None:
-            state, host.metrics = in_flight.result()
-            in_flight = None
+    for it in range(host.iteration, last + 1):
+        before, step = it * num_envs, (it + 1) * num_envs
+        k = it % core.noise_block
+        if k == 0 or host.noise is None or host.epsilon is None:
+            state, noise, epsilon = core.exploration(state, it - k)
+            host.noise, host.epsilon = np.asarray(noise), np.asarray(epsilon)
+        noise, epsilon = host.noise[:, k], host.epsilon[:, k]
+        if host_q is None:
+            actions = np.asarray(core.act(state, host.obs, noise, epsilon))
+        else:
+            actions = policy.epsilon_greedy(host_q(host.obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
+        if step > loop.learning_starts:
+            updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
+            for _ in range(updates):  # dispatched; the envs step meanwhile
+                state, host.metrics = core.train_step(state, *stage.take(), it + 1)
+            if updates and host_q:
+                host_q.bind(np.asarray(state.acting_params))  # ready: the previous update's result
+        obs, reward, terminated, truncated = envs.step(actions)
+        if np.issubdtype(obs.dtype, np.floating):  # uint8 frames and bool grids are finite
+            check_finite("observation", obs, step)
+        check_finite("reward", reward, step)
+        stage.put(host.obs, actions, reward, terminated, truncated, host.resetting)
+        if stage.full:
+            state = core.add_rows(state, *stage.take())
+        host.obs, host.iteration = obs, it + 1
 
-    try:
-        for it in range(host.iteration, last + 1):
-            before, step = it * num_envs, (it + 1) * num_envs
-            k = it % core.noise_block
-            if k == 0 or host.noise is None or host.epsilon is None:
-                settle()
-                state, noise, epsilon = core.exploration(state, it - k)
-                host.noise, host.epsilon = np.asarray(noise), np.asarray(epsilon)
-            noise, epsilon = host.noise[:, k], host.epsilon[:, k]
-            if host_q is None:
-                actions = np.asarray(core.act(state, host.obs, noise, epsilon))
-            else:
-                actions = policy.epsilon_greedy(host_q(host.obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
-            if step > loop.learning_starts:
-                for _ in range(crossings(max(before, loop.learning_starts), step, loop.train_freq)):
-                    settle()
-                    state = core.hand_over(state)
-                    in_flight = learner.submit(core.train_step, state, *stage.take(), it + 1)
-                    if host_q:
-                        host_q.bind(np.asarray(state.acting_params))
-            obs, reward, terminated, truncated = envs.step(actions)  # while the learner thread dispatches
-            if np.issubdtype(obs.dtype, np.floating):  # uint8 frames and bool grids are finite
-                check_finite("observation", obs, step)
-            check_finite("reward", reward, step)
-            stage.put(host.obs, actions, reward, terminated, truncated, host.resetting)
-            if stage.full:
-                settle()
-                state = core.add_rows(state, *stage.take())
-            host.obs, host.iteration = obs, it + 1
-
-            live = ~host.resetting
-            host.episode_return += np.where(live, reward, 0.0)
-            host.episode_length += live
-            host.resetting = terminated | truncated
-            if host.resetting.any():
-                for s, e in zip(*np.nonzero(host.resetting)):
-                    rows.append(
-                        {
-                            "step": step,
-                            "seed": int(s),
-                            "episodic_return": float(host.episode_return[s, e]),
-                            "episodic_length": int(host.episode_length[s, e]),
-                        }
-                    )
-                host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
-
-            final = it == last
-            log_now = crossings(before, step, loop.log_every) > 0
-            eval_now = final or (loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0)
-            checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
-            if log_now or eval_now or checkpoint_now:
-                settle()
-            if checkpoint_now and stage.count:  # a checkpoint holds every row so far
-                state = core.add_rows(state, *stage.take())
-            if log_now and host.metrics is not None:
-                fetched = jax.tree.map(np.asarray, host.metrics)
-                for name in ("loss", "q_mean"):
-                    check_finite(f"training {name}", fetched[name], step)
-                check_td_errors(fetched["td_nonfinite"], step)
-                rows += [
+        live = ~host.resetting
+        host.episode_return += np.where(live, reward, 0.0)
+        host.episode_length += live
+        host.resetting = terminated | truncated
+        if host.resetting.any():
+            for s, e in zip(*np.nonzero(host.resetting)):
+                rows.append(
                     {
                         "step": step,
-                        "seed": s,
-                        "epsilon": float(epsilon[s]),
-                        **{k: float(v[s]) for k, v in fetched.items()},
+                        "seed": int(s),
+                        "episodic_return": float(host.episode_return[s, e]),
+                        "episodic_length": int(host.episode_length[s, e]),
                     }
-                    for s in range(num_members)
-                ]
-            if eval_now:
-                rows += eval_rows(step)
-            if log_now or eval_now or checkpoint_now:
-                yield Progress(step, rows, state, host if checkpoint_now else None)
-                rows = []
-    finally:
-        learner.shutdown(wait=True)
+                )
+            host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
+
+        final = it == last
+        log_now = crossings(before, step, loop.log_every) > 0
+        eval_now = final or (loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0)
+        checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
+        if checkpoint_now and stage.count:  # a checkpoint holds every row so far
+            state = core.add_rows(state, *stage.take())
+        if log_now and host.metrics is not None:
+            fetched = jax.tree.map(np.asarray, host.metrics)
+            for name in ("loss", "q_mean"):
+                check_finite(f"training {name}", fetched[name], step)
+            check_td_errors(fetched["td_nonfinite"], step)
+            rows += [
+                {"step": step, "seed": s, "epsilon": float(epsilon[s]), **{k: float(v[s]) for k, v in fetched.items()}}
+                for s in range(num_members)
+            ]
+        if eval_now:
+            rows += eval_rows(step)
+        if log_now or eval_now or checkpoint_now:
+            yield Progress(step, rows, state, host if checkpoint_now else None)
+            rows = []

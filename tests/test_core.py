@@ -104,7 +104,7 @@ def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
             a = np.asarray(core.act(state, obs, noise[:, k], epsilon[:, k]))
         actions.append(a)
         if t >= train_from and t % 2 == 0:
-            state, m = core.train_step(core.hand_over(state), *stage.take(), t + 1)
+            state, m = core.train_step(state, *stage.take(), t + 1)
             metrics.append(jax.tree.map(np.asarray, m))
         # the "env" answers the actions with the stream's reward and flags of this step
         stage.put(obs, a, reward, term, trunc, resetting)
@@ -229,19 +229,16 @@ def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
     np.testing.assert_allclose(metrics_one[-1]["loss"], metrics_two[-1]["loss"], rtol=1e-6)
 
 
-def test_acting_uses_the_parameters_handed_over_before_the_latest_update():
+def test_acting_uses_the_parameters_from_before_the_latest_update():
     core = build()
     state, _, _ = run(core, core_lib.seed_keys(0, 1), steps=12, train_from=100)
     before = np.asarray(state.agent.params)
-    state, _ = core.train_step(core.hand_over(state), *no_rows(1), 12)
+    state, _ = core.train_step(state, *no_rows(1), 12)
     np.testing.assert_array_equal(state.acting_params, before)
     after_first = np.asarray(state.agent.params)
     assert not np.array_equal(after_first, before)
-    state, _ = core.train_step(state, *no_rows(1), 12)  # no hand-over: acting keeps its parameters
-    np.testing.assert_array_equal(state.acting_params, before)
-    after_second = np.asarray(state.agent.params)
-    state, _ = core.train_step(core.hand_over(state), *no_rows(1), 12)
-    np.testing.assert_array_equal(state.acting_params, after_second)
+    state, _ = core.train_step(state, *no_rows(1), 12)
+    np.testing.assert_array_equal(state.acting_params, after_first)
 
 
 def leaf_values(state, seed):
