@@ -24,6 +24,7 @@ host memory first, so the training loop may donate its device buffers at once.
 from __future__ import annotations
 
 import base64
+import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
@@ -105,6 +106,7 @@ class RunCheckpoints:
         handlers |= {name: ocp.JsonCheckpointHandler() for name in ("meta", "config")}
         # the handlers are named up front so that a fresh manager can read items' metadata
         self.manager = ocp.CheckpointManager(directory, options=options, item_handlers=handlers)
+        self.directory = directory
 
     def steps(self) -> list[int]:
         return list(self.manager.all_steps())
@@ -142,6 +144,7 @@ class RunCheckpoints:
         """The run at ``step`` (default: latest); ``template`` (e.g. a fresh ``Core.init``) gives
         the tree structure, devices and key types."""
         step = self.pick(step)
+        self.check_layout(step)
         restored = self.manager.restore(
             step,
             args=ocp.args.Composite(
@@ -156,6 +159,22 @@ class RunCheckpoints:
         rest, agent, loop = local_part(restored.train_state), local_part(restored.agent), local_part(restored.loop)
         state = like_template(rest._replace(agent=agent), template)
         return Restored(state, LoopState.from_tree(loop), meta)
+
+    def check_layout(self, step: int) -> None:
+        """Raise ``ValueError`` if checkpoint ``step`` holds a training or loop state of other
+        fields than this version of jaxdqn has (a checkpoint of another version)."""
+        saved = self.manager.item_metadata(step)
+        expected = {
+            "train_state": set(TrainState._fields),  # the agent's field is saved empty
+            "loop": {field.name for field in dataclasses.fields(LoopState)},
+        }
+        for item, names in expected.items():
+            found = set(saved[item].tree)
+            if found != names:
+                raise ValueError(
+                    f"checkpoint {step} in {self.directory} holds a {item} with fields {sorted(found)}, but this "
+                    f"version of jaxdqn has {sorted(names)}: written by another version; resume it with that one."
+                )
 
     def target(self, step: int, item: str, sharded: bool):
         """A restore target for ``item`` from its saved metadata: numpy arrays, or with

@@ -204,3 +204,26 @@ def test_resume_errors_name_the_problem(tmp_path, capsys):
         resume(tmp_path)
     assert cli.main(["train", "--resume", str(tmp_path), "--num-seeds", "3"]) == 2
     assert "only --total-steps may be added (got --num-seeds 3)" in capsys.readouterr().err
+
+
+def test_a_checkpoint_of_another_layout_is_refused_naming_the_fields(tmp_path, monkeypatch):
+    from jaxdqn import checkpoint
+
+    result = train(counting_config(out=str(tmp_path)), progress=False)
+
+    @dataclasses.dataclass
+    class OtherLoopState:  # as if the loop state had other fields in this version
+        iteration: int
+        pending_row: int
+
+    monkeypatch.setattr(checkpoint, "LoopState", OtherLoopState)
+    reader = RunCheckpoints(tmp_path, create=False)
+    try:
+        with pytest.raises(
+            ValueError,
+            match=r"checkpoint 300 .* holds a loop with fields \[.*'resetting'.*\], but this "
+            r"version of jaxdqn has \['iteration', 'pending_row'\]: written by another version",
+        ):
+            reader.restore(result.state)
+    finally:
+        reader.close()
