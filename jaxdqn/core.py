@@ -45,6 +45,10 @@ from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.replay import Replay
 from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
 
+# For programs that run once (``init``): unoptimised code generation compiles the 120-84 MLP's
+# init for 16 seeds in 0.48 s instead of 1.66 s here, out of a few seconds of compilation per run.
+ONE_SHOT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
 
 def seed_keys(seed: int, num_seeds: int, first: int = 0) -> jax.Array:
     """``[num_seeds]`` typed keys; key ``s`` is ``fold_in(key(seed), first + s)``, so seed ``s``
@@ -113,8 +117,8 @@ def make_core(
     each member's ``Hyper``; ``hyper`` is the default for every member. ``host_acting`` offers
     ``Core.host_q`` where the network supports it (``jaxdqn.host_acting.supports``).
 
-    ``actor_placement`` holds the acting parameters, the noise key and the packed ``Hyper``;
-    ``learner_placement`` holds the agent and the replay and runs the update (a device, or a
+    ``actor_placement`` holds the noise key, the packed ``Hyper`` and, for device acting, the
+    acting parameters; ``learner_placement`` holds the agent and the replay and runs the update (a device, or a
     sharding of the leading member axis; both default to JAX's default device).
     """
     actor_placement = actor_placement or jax.devices()[0]
@@ -210,7 +214,18 @@ def make_core(
         pending = TDErrors(index=batches.index, td=td) if replay.prioritized else None
         return agent_state, replay_states, sample_keys, pending, metrics
 
-    init_jit = jax.jit(jax.vmap(init_one, in_axes=(0, None, 0)))
+    learner_sharding = (
+        learner_placement
+        if isinstance(learner_placement, jax.sharding.Sharding)
+        else jax.sharding.SingleDeviceSharding(learner_placement)
+    )
+    # made where the learner lives (sharded members are made in place); ``init`` moves the
+    # actor's small parts when its placement differs
+    init_jit = jax.jit(
+        jax.vmap(init_one, in_axes=(0, None, 0)),
+        out_shardings=learner_sharding,
+        compiler_options=ONE_SHOT_COMPILER_OPTIONS,
+    )
     exploration_jit = jax.jit(jax.vmap(exploration_one, in_axes=(0, None, 0)), donate_argnums=0)
     act_jit = jax.jit(jax.vmap(act_one))
     add_rows_jit = jax.jit(extend_all, donate_argnums=0)
@@ -222,9 +237,10 @@ def make_core(
         if hyper_vectors is None:
             hyper_vectors = jnp.tile(hyper.pack(), (keys.shape[0], 1))
         state = init_jit(keys, jnp.asarray(example_obs), jnp.asarray(hyper_vectors, jnp.float32))
-        learner = {k: getattr(state, k) for k in ("agent", "replay", "sample_key", "pending_td")}
-        actor = {k: getattr(state, k) for k in ("noise_key", "hyper", "acting_params")}
-        return state._replace(**jax.device_put(learner, learner_placement), **jax.device_put(actor, actor_placement))
+        if actor_placement == learner_placement:
+            return state
+        actor_fields = ("noise_key", "hyper") if on_host else ("noise_key", "hyper", "acting_params")
+        return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
         noise_key, noise, epsilon = exploration_jit(state.noise_key, np.int32(env_step), state.hyper)
