@@ -109,10 +109,11 @@ class RowStage:
         return rows, count
 
 
-def stage_capacity(train_freq: int, num_envs: int) -> int:
+def stage_capacity(train_freq: int, num_envs: int, replay_capacity: int) -> int:
     """Vector steps a stage holds: one more than the most that fall between two updates, so
-    while learning the stage is written by ``train_step`` alone."""
-    return -(-train_freq // num_envs) + 1
+    while learning the stage is written by ``train_step`` alone; at most the replay's capacity,
+    which one write cannot exceed (a smaller stage is written whenever it fills up)."""
+    return min(-(-train_freq // num_envs) + 1, replay_capacity)
 
 
 class Progress(NamedTuple):
@@ -191,7 +192,8 @@ def training_loop(
             for s, r in enumerate(returns)
         ]
 
-    stage = RowStage(num_members, stage_capacity(loop.train_freq, num_envs), num_envs, envs.obs_shape, envs.obs_dtype)
+    capacity = stage_capacity(loop.train_freq, num_envs, cfg.replay.capacity)
+    stage = RowStage(num_members, capacity, num_envs, envs.obs_shape, envs.obs_dtype)
     host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype)) if core.host_q else None
     if host_q:
         host_q.bind(np.asarray(state.acting_params))

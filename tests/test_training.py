@@ -225,3 +225,15 @@ def test_replay_bytes_follow_the_storage_formula():
     per = train(small(replay=ReplayConfig(capacity=100, batch_size=16, prioritized=True)), progress=False).summary
     tree = sum_tree.init(100 * 2).nodes.nbytes  # float32 nodes of the 16-ary tree over 200 leaves
     assert per["replay_bytes"] == uniform["replay_bytes"] + 2 * (tree + 4 + 4)  # + max priority, synced count
+
+
+def test_a_replay_smaller_than_a_training_period_is_written_as_its_stage_fills():
+    cfg = small(
+        num_envs=1,
+        total_steps=200,
+        replay=ReplayConfig(capacity=4, batch_size=4),
+        loop=LoopConfig(learning_starts=16, train_freq=10, log_every=100, eval_every=0, eval_episodes=1),
+    )
+    state = train(cfg, progress=False).state
+    assert int(state.replay.count[0]) == 200  # every step written, in writes of at most 4 rows
+    assert int(state.agent.step[0]) == 200 // 10 - 16 // 10  # updates at steps 20, 30, ..., 200
