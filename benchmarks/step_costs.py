@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import policy
 from jaxdqn.core import seed_keys
 from jaxdqn.envs import HostEnvs
 from jaxdqn.loop import RowStage
@@ -67,7 +66,7 @@ def step_calls(cfg, num_seeds: int):
     host_q.bind(np.asarray(holder["state"].acting_params))
 
     def host_act():
-        policy.epsilon_greedy(host_q(obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
+        host_q.act(obs, noise, epsilon)
 
     return host_act, device_act, train
 

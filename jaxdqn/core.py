@@ -285,6 +285,6 @@ def make_core(
         train_step=train_step,
         mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
         greedy_actions=greedy_jit,
-        host_q=functools.partial(HostQ, agent.network) if on_host else None,
+        host_q=functools.partial(HostQ, agent.network, agent.params_tree) if on_host else None,
         noise_block=noise_block,
     )

@@ -6,10 +6,11 @@ take ~7 us with no round trip at all. So for ``QNetwork(MLP, QHead | DuelingHead
 in numpy on a host copy of the acting parameters, made once per update (they are one update old,
 so copying them never waits for the update in flight); other networks (CNNs) act on device.
 
-``HostQ(network, example_obs)`` reads the layout of the flat ``[P]`` parameter vector
-(``jax.flatten_util.ravel_pytree`` order, as ``jaxdqn.agent`` stores it) once; ``bind(params
-[S, P])`` slices every member's layers out of it, and ``__call__(obs [S, N, *obs_shape])`` returns
-``Q [S, N, A]`` float32, equal to ``network.apply`` up to float32 rounding.
+``HostQ(network, params_tree, example_obs)`` reads where each layer sits in the flat ``[P]``
+parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``) applied to
+the positions ``0 .. P-1``; ``bind(params [S, P])`` slices every member's layers out of it,
+``__call__(obs [S, N, *obs_shape])`` returns ``Q [S, N, A]`` float32, equal to ``network.apply``
+up to float32 rounding, and ``act`` picks epsilon-greedy actions from it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
+from jaxdqn import policy
 from jaxdqn.networks import MLP, DuelingHead, QHead, QNetwork
 
 
@@ -52,7 +54,7 @@ def supports(network) -> bool:
 class HostQ:
     """Numpy ``Q(obs)`` for the members' acting parameters; see the module docstring."""
 
-    def __init__(self, network: nn.Module, example_obs: np.ndarray):
+    def __init__(self, network: nn.Module, params_tree: Callable, example_obs: np.ndarray):
         if not supports(network):
             parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
             raise ValueError(
@@ -62,12 +64,12 @@ class HostQ:
         shapes = jax.eval_shape(
             network.init, jax.random.key(0), jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype)
         )
-        self.layout: dict[tuple[str, ...], tuple[int, tuple[int, ...]]] = {}  # path -> (offset, shape)
-        offset = 0
-        for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
-            self.layout[tuple(key.key for key in path)] = (offset, leaf.shape)
-            offset += math.prod(leaf.shape)
-        self.num_params = offset
+        self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
+        positions = params_tree(np.arange(self.num_params, dtype=np.float32), example_obs[None])  # exact below 2**24
+        self.layout: dict[tuple[str, ...], tuple[int, tuple[int, ...]]] = {  # path -> (offset, shape)
+            tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
+        }
         self.depth = len(network.torso.hidden_sizes)
         self.activation = ACTIVATIONS[network.torso.activation]
         self.dueling = isinstance(network.head, DuelingHead)
@@ -100,3 +102,8 @@ class HostQ:
             return self.dense(x, "head", "Dense_0")
         advantage = self.dense(x, "head", "advantage")
         return self.dense(x, "head", "value") + advantage - advantage.mean(axis=-1, keepdims=True)
+
+    def act(self, obs: np.ndarray, noise: np.ndarray, epsilon: np.ndarray) -> np.ndarray:
+        """Epsilon-greedy actions ``[S, N]`` int32 for ``obs [S, N, ...]`` with the uniforms
+        ``noise [S, N, 2]`` and each member's ``epsilon [S]`` (``policy.epsilon_greedy``)."""
+        return policy.epsilon_greedy(self(obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)

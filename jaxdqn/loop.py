@@ -22,7 +22,6 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from jaxdqn import policy
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.envs import HostEnvs
@@ -208,7 +207,7 @@ def training_loop(
         if host_q is None:
             actions = np.asarray(core.act(state, host.obs, noise, epsilon))
         else:
-            actions = policy.epsilon_greedy(host_q(host.obs), epsilon[:, None], noise[..., 0], noise[..., 1], xp=np)
+            actions = host_q.act(host.obs, noise, epsilon)
         if step > loop.learning_starts:
             updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
             for _ in range(updates):  # dispatched; the envs step meanwhile

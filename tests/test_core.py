@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxdqn import core as core_lib
-from jaxdqn import policy, sum_tree
+from jaxdqn import sum_tree
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.loop import RowStage
@@ -99,7 +99,7 @@ def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
             noise, epsilon = np.asarray(noise), np.asarray(epsilon)
         if host_q:
             host_q.bind(np.asarray(state.acting_params))
-            a = policy.epsilon_greedy(host_q(obs), epsilon[:, k, None], *np.moveaxis(noise[:, k], -1, 0), xp=np)
+            a = host_q.act(obs, noise[:, k], epsilon[:, k])
         else:
             a = np.asarray(core.act(state, obs, noise[:, k], epsilon[:, k]))
         actions.append(a)

@@ -7,12 +7,19 @@ import pytest
 from envs_for_tests import counting_config
 from jax.flatten_util import ravel_pytree
 
-from jaxdqn.config import ExplorationConfig, NetworkConfig
+from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.networks import make_network
 from jaxdqn.training import train
 
 envs_for_tests.register()
+
+
+def host_q_of(network, example_obs):
+    """``HostQ`` with the parameter layout of the agent built on ``network``."""
+    agent = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
+    return HostQ(network, agent.params_tree, example_obs)
 
 
 def members(network, obs, num_members):
@@ -31,7 +38,7 @@ def test_host_q_equals_the_flax_network(activation, dueling):
     network = make_network(NetworkConfig(hidden_sizes=(32, 16), activation=activation, dueling=dueling), 3)
     obs = np.random.default_rng(0).normal(size=(4, 5, 6)).astype(np.float32)  # [S, N, D]
     flat, trees = members(network, obs, 4)
-    host_q = HostQ(network, obs[0, 0])
+    host_q = host_q_of(network, obs[0, 0])
     host_q.bind(flat)
     q = host_q(obs)
     expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
@@ -44,7 +51,7 @@ def test_host_q_scales_compact_inputs_as_the_network_does(dtype):
     network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
     obs = np.random.default_rng(1).integers(0, 256 if dtype == np.uint8 else 2, size=(2, 3, 5)).astype(dtype)
     flat, trees = members(network, obs, 2)
-    host_q = HostQ(network, obs[0, 0])
+    host_q = host_q_of(network, obs[0, 0])
     host_q.bind(flat)
     expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
     np.testing.assert_allclose(host_q(obs), expected, rtol=1e-5, atol=1e-6)
@@ -54,12 +61,12 @@ def test_cnn_networks_act_on_device_and_host_q_says_why():
     network = make_network(NetworkConfig(), 4, obs_shape=(10, 10, 4))
     assert not supports(network) and supports(make_network(NetworkConfig(), 4))
     with pytest.raises(ValueError, match="host acting needs an MLP torso"):
-        HostQ(network, np.zeros((10, 10, 4), bool))
+        host_q_of(network, np.zeros((10, 10, 4), bool))
 
 
 def test_bind_rejects_parameters_of_another_network():
     network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
-    host_q = HostQ(network, np.zeros(3, np.float32))
+    host_q = host_q_of(network, np.zeros(3, np.float32))
     with pytest.raises(ValueError, match=r"params of shape \(2, 5\) do not match \[S, 50\]"):
         host_q.bind(np.zeros((2, 5), np.float32))
 
