@@ -124,6 +124,8 @@ def make_core(
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
     on_host = host_acting and supports(agent.network)
+    # the host reads acting parameters where they are; device acting wants them on its device
+    moves_acting_params = not on_host and actor_placement != learner_placement
 
     def init_one(key, example_obs, hyper_vector) -> TrainState:
         agent_key, noise_key, sample_key = jax.random.split(key, 3)
@@ -239,7 +241,7 @@ def make_core(
         state = init_jit(keys, jnp.asarray(example_obs), jnp.asarray(hyper_vectors, jnp.float32))
         if actor_placement == learner_placement:
             return state
-        actor_fields = ("noise_key", "hyper") if on_host else ("noise_key", "hyper", "acting_params")
+        actor_fields = ("noise_key", "hyper", "acting_params") if moves_acting_params else ("noise_key", "hyper")
         return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
@@ -265,10 +267,7 @@ def make_core(
             np.int32(num_rows),
             np.int32(env_step),
         )
-        # the host reads them where they are; device acting wants them on the actor's device
-        acting_params = (
-            params if on_host or actor_placement == learner_placement else jax.device_put(params, actor_placement)
-        )
+        acting_params = jax.device_put(params, actor_placement) if moves_acting_params else params
         return state._replace(
             agent=agent_state,
             replay=replay_state,
