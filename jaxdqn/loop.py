@@ -77,34 +77,40 @@ class LoopState:
 class RowStage:
     """Completed replay rows of up to ``capacity`` vector steps, in numpy, until they are written.
 
-    ``put`` copies one step's row in; ``take`` hands over the arrays and the count and starts
-    fresh ones, so a write still reading the old arrays (JAX may read host memory without a
-    copy, after the call has returned) never sees them change.
+    ``put`` copies one step's row in (plain slice assignments, as this runs every env step);
+    ``take`` packs the action, reward and flags of the staged steps into ``Rows.info`` once,
+    hands the rows over with their count and starts a fresh observation array, so a write still
+    reading the old one (JAX may read host memory without a copy, after the call has returned)
+    never sees it change.
     """
 
     def __init__(self, num_members: int, capacity: int, num_envs: int, obs_shape: tuple, obs_dtype):
-        self.shapes = (num_members, capacity, num_envs)
-        self.obs_spec = (tuple(obs_shape), np.dtype(obs_dtype))
-        self.rows = self.fresh()
+        shape = (num_members, capacity, num_envs)
+        self.capacity = capacity
+        self.new_obs = lambda: np.empty((*shape, *obs_shape), obs_dtype)
+        self.obs = self.new_obs()
+        self.action, self.reward = np.zeros(shape, np.int32), np.zeros(shape, np.float32)
+        self.terminated, self.truncated, self.reset = (np.zeros(shape, bool) for _ in range(3))
         self.count = 0
-
-    def fresh(self) -> Rows:
-        shape, (obs_shape, obs_dtype) = self.shapes, self.obs_spec
-        return Rows(obs=np.empty((*shape, *obs_shape), obs_dtype), info=np.empty((*shape, 3), np.float32))
 
     @property
     def full(self) -> bool:
-        return self.count == self.shapes[1]
+        return self.count == self.capacity
 
     def put(self, obs, action, reward, terminated, truncated, reset) -> None:
         """One vector step's row, each ``[S, E, ...]``."""
-        self.rows.obs[:, self.count] = obs
-        self.rows.info[:, self.count] = pack_info(action, reward, terminated, truncated, reset)
+        for staged, value in zip(
+            (self.obs, self.action, self.reward, self.terminated, self.truncated, self.reset),
+            (obs, action, reward, terminated, truncated, reset),
+            strict=True,
+        ):
+            staged[:, self.count] = value
         self.count += 1
 
     def take(self) -> tuple[Rows, int]:
-        rows, count = self.rows, self.count
-        self.rows, self.count = self.fresh(), 0
+        info = pack_info(self.action, self.reward, self.terminated, self.truncated, self.reset)
+        rows, count = Rows(self.obs, info), self.count
+        self.obs, self.count = self.new_obs(), 0
         return rows, count
 
 
