@@ -56,14 +56,22 @@ PRESETS: dict[str, TrainConfig] = {
 
 
 def paper_dqn(
-    *, decay_steps: int, target_update_period: int, learning_starts: int, train_freq: int, eval_every: int, **top
+    *,
+    capacity: int,
+    decay_steps: int,
+    target_update_period: int,
+    learning_starts: int,
+    train_freq: int,
+    eval_every: int,
+    **top,
 ) -> TrainConfig:
     """The DQN papers' recipe shared by ``minatar`` and ``atari``: RMSProp 2.5e-4 (squared-gradient
     momentum 0.95, min squared gradient 0.01), Huber loss, batch 32, gamma 0.99, epsilon 1 -> 0.1
     over the first ``decay_steps`` of a schedule of ``top["schedule_steps"]`` (so the decay stays
-    whatever --total-steps), evaluation at epsilon 0.05; ``top``: the other ``TrainConfig`` fields
-    (env, seeds, steps, network, replay)."""
+    whatever --total-steps), evaluation at epsilon 0.05, a replay of ``capacity`` rows; ``top``:
+    the other ``TrainConfig`` fields (env, seeds, steps, network)."""
     return TrainConfig(
+        replay=ReplayConfig(capacity=capacity, batch_size=32, gamma=0.99),
         optim=OptimizerConfig(name="rmsprop", learning_rate=2.5e-4, rmsprop_decay=0.95),
         agent=AgentConfig(loss="huber", target_update_period=target_update_period),
         explore=ExplorationConfig(start_e=1.0, end_e=0.1, exploration_fraction=decay_steps / top["schedule_steps"]),
@@ -87,7 +95,7 @@ PRESETS["minatar"] = paper_dqn(
     total_steps=5_000_000,
     schedule_steps=5_000_000,
     network=NetworkConfig(torso="minatar"),
-    replay=ReplayConfig(capacity=100_000, batch_size=32, gamma=0.99),
+    capacity=100_000,
     decay_steps=100_000,
     target_update_period=1000,
     learning_starts=5_000,
@@ -105,7 +113,7 @@ PRESETS["atari"] = paper_dqn(
     schedule_steps=10_000_000,
     checkpoint_every=500_000,
     network=NetworkConfig(torso="nature"),
-    replay=ReplayConfig(capacity=1_000_000, batch_size=32, gamma=0.99),
+    capacity=1_000_000,
     decay_steps=1_000_000,
     target_update_period=10_000,
     learning_starts=50_000,
