@@ -14,6 +14,7 @@ shows ``add + sync`` per 16 rows. The ratio column is flashbax time / jaxdqn tim
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import time
 
@@ -72,11 +73,21 @@ def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
         holder["state"] = update(holder["state"], batch.index, td)
         return holder["state"].max_priority
 
+    @functools.partial(jax.jit, donate_argnums=0)
+    def update_then_sample(state, index, key):
+        state = replay.update_priorities(state, index, td)
+        return state, replay.sample(state, key, BATCH, 0.5)
+
+    def fused_step():
+        holder["state"], drawn = update_then_sample(holder["state"], batch.index, key)
+        return drawn.index
+
     return {
         "add": best_us(add_step, calls),
         "add + sync": best_us(add_sync_step, calls),
         "sample": best_us(lambda: sample(holder["state"], key), calls),
         "update": best_us(update_step, calls),
+        "update, then sample (one program)": best_us(fused_step, calls),
     }
 
 
@@ -113,10 +124,20 @@ def flashbax_costs(capacity: int, calls: int) -> dict[str, float]:
         holder["state"] = update(holder["state"], indices, priorities)
         return holder["state"].current_index
 
+    @functools.partial(jax.jit, donate_argnums=0)
+    def update_then_sample(state, indices, key):
+        state = buffer.set_priorities(state, indices, priorities)
+        return state, buffer.sample(state, key)
+
+    def fused_step():
+        holder["state"], drawn = update_then_sample(holder["state"], indices, key)
+        return drawn.indices
+
     return {
         "add": best_us(add_step, calls),
         "sample": best_us(lambda: sample(holder["state"], key), calls),
         "update": best_us(update_step, calls),
+        "update, then sample (one program)": best_us(fused_step, calls),
     }
 
 
@@ -134,7 +155,7 @@ def main() -> None:
         theirs = flashbax_costs(2**exponent, args.calls)
         ours["sample + update"] = ours["sample"] + ours["update"]
         theirs["sample + update"] = theirs["sample"] + theirs["update"]
-        for op in ("add", "add + sync", "sample", "update", "sample + update"):
+        for op in ("add", "add + sync", "sample", "update", "sample + update", "update, then sample (one program)"):
             peer = theirs.get("add" if op == "add + sync" else op)
             print(f"| 2^{exponent} | {op} | {ours[op]:.1f} | {peer:.1f} | {peer / ours[op]:.2f}x |", flush=True)
 

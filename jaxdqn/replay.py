@@ -271,8 +271,7 @@ def make_replay(
         return transitions(state, slots[pick, first], envs[pick, first], ok[pick, first], gamma)
 
     def sample_prioritized(state: ReplayState, key, batch_size: int, beta, gamma) -> Batch:
-        index = sum_tree.sample(state.priorities, key, batch_size)
-        priority = sum_tree.get(state.priorities, index)
+        index, priority = sum_tree.sample_with_priorities(state.priorities, key, batch_size)
         # (N P(i))**-beta / max_j (N P(j))**-beta == (p_i / min_j p_j)**-beta: N and the total
         # cancel, so no pass over the buffer counts the valid rows. An empty tree gives weight 0.
         smallest = jnp.min(jnp.where(priority > 0, priority, jnp.inf))

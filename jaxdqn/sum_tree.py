@@ -13,6 +13,12 @@ total is a fresh float32 sum of the current leaves and does not drift however ma
 so a zero-priority or never-written leaf is never returned, not even for a draw at the very top
 of the range where float rounding would otherwise run past the last child.
 
+On CPU, ``set`` and ``find`` (so ``sample``) run as one kernel call each (``jaxdqn.sum_tree_kernels``: the
+same descent and the same in-place update, compiled with numba), because XLA:CPU pays ~3-6 us per
+dependent kernel and the jnp versions chain one or two per level; elsewhere (GPU, TPU) the jnp
+versions ``set_jnp`` and ``find_jnp`` run. ``jax.lax.platform_dependent`` picks at lowering time, so
+one traced program serves either.
+
 Shapes are for one tree; ``jax.vmap`` batches trees (e.g. one per seed) with no change.
 """
 
@@ -89,6 +95,23 @@ def get(tree: SumTree, indices: ArrayLike) -> jax.Array:
 
 
 def set(tree: SumTree, indices: ArrayLike, values: ArrayLike) -> SumTree:  # noqa: A001 - the sum-tree vocabulary
+    """``set_jnp``'s update; on CPU one in-place kernel call whose recomputed parents may round
+    differently from ``set_jnp``'s (float32 sums in another order)."""
+    indices, values = jnp.asarray(indices, jnp.int32), jnp.asarray(values, jnp.float32)
+
+    def on_cpu(nodes, indices, values):
+        from jaxdqn.sum_tree_kernels import set_leaves
+
+        return set_leaves(nodes, indices, values, tree.capacity, tree.branching)
+
+    def portable(nodes, indices, values):
+        return set_jnp(SumTree(nodes, tree.capacity, tree.branching), indices, values).nodes
+
+    nodes = jax.lax.platform_dependent(tree.nodes, indices, values, cpu=on_cpu, default=portable)
+    return SumTree(nodes, tree.capacity, tree.branching)
+
+
+def set_jnp(tree: SumTree, indices: ArrayLike, values: ArrayLike) -> SumTree:
     """Set ``priority[indices[k]] = values[k]`` for ``indices [K]`` int, ``values [K] >= 0``.
 
     Duplicate rule: when an index appears more than once, its last occurrence in ``indices``
@@ -137,10 +160,33 @@ def rebuild(tree: SumTree, leaves: ArrayLike) -> SumTree:
 
 
 def find(tree: SumTree, targets: ArrayLike) -> jax.Array:
-    """``[B]`` int32 items ``i`` with ``prefix(i) <= targets[b] < prefix(i) + priority(i)``.
+    """``[B]`` int32 items ``i`` with ``prefix(i) <= targets[b] < prefix(i) + priority(i)``: the
+    inverse CDF of the priorities for ``targets [B]`` in ``[0, total)`` (see ``find_jnp``); on
+    CPU one kernel call returning the same items."""
+    return find_with_priorities(tree, targets)[0]
 
-    The inverse CDF of the priorities for ``targets [B]`` in ``[0, total)``, one descent per
-    target. At each node the children's running sums are sequential float adds, so a zero-mass
+
+def find_with_priorities(tree: SumTree, targets: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """``find``'s items ``[B]`` int32 and their priorities ``[B]`` float32 (on CPU, from the
+    same kernel call)."""
+    targets = jnp.asarray(targets, jnp.float32)
+
+    def on_cpu(nodes, targets):
+        from jaxdqn.sum_tree_kernels import find_leaves
+
+        return find_leaves(nodes, targets, tree.capacity, tree.branching)
+
+    def portable(nodes, targets):
+        items = find_jnp(SumTree(nodes, tree.capacity, tree.branching), targets)
+        return items, nodes[items]
+
+    return jax.lax.platform_dependent(tree.nodes, targets, cpu=on_cpu, default=portable)
+
+
+def find_jnp(tree: SumTree, targets: ArrayLike) -> jax.Array:
+    """``find`` in jnp, one descent per target.
+
+    At each node the children's running sums are sequential float adds, so a zero-mass
     child repeats its left neighbour's sum exactly and the first child whose running sum exceeds
     the target always has positive mass. A target at or above the total (rounding) gives the
     last item of positive priority. The tree must hold a positive total.
@@ -176,6 +222,12 @@ def sample(tree: SumTree, key: jax.Array, batch_size: int) -> jax.Array:
     """``[batch_size]`` int32 items drawn stratified: draw ``k`` is ``find((k + u_k) * total /
     batch_size)`` with ``u_k ~ U[0, 1)``, so each of the ``batch_size`` equal segments of the
     total gets one draw and item ``i`` is drawn with probability ``priority(i) / total`` overall.
+    The items come out in ascending order.
     """
+    return sample_with_priorities(tree, key, batch_size)[0]
+
+
+def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
+    """``sample``'s items ``[batch_size]`` int32 and their priorities ``[batch_size]`` float32."""
     u = jax.random.uniform(key, (batch_size,))
-    return find(tree, (jnp.arange(batch_size) + u) * (total(tree) / batch_size))
+    return find_with_priorities(tree, (jnp.arange(batch_size) + u) * (total(tree) / batch_size))

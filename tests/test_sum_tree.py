@@ -63,7 +63,12 @@ def test_sampling_frequencies_match_exact_probabilities(branching):
     assert chi2 < stats.chi2.ppf(0.999, df=len(live) - 1)
 
 
-def test_zero_leaves_are_never_found_even_at_the_top_of_the_range():
+FINDS = [sum_tree.find, sum_tree.find_jnp]  # on CPU: the kernel, and the portable jnp descent
+SETS = [sum_tree.set, sum_tree.set_jnp]
+
+
+@pytest.mark.parametrize("find", FINDS)
+def test_zero_leaves_are_never_found_even_at_the_top_of_the_range(find):
     leaves = np.array([0, 2, 0, 0, 1, 0, 3, 0, 0, 0], np.float32)
     for branching in (2, 3, 16):
         tree = tree_with(10, leaves, branching)
@@ -71,7 +76,7 @@ def test_zero_leaves_are_never_found_even_at_the_top_of_the_range():
         targets = jnp.array(
             [0.0, 1.999, 2.0, 2.5, 3.0, 5.999, total, np.nextafter(total, np.inf), total * 2], jnp.float32
         )
-        found = np.asarray(sum_tree.find(tree, targets)).tolist()
+        found = np.asarray(find(tree, targets)).tolist()
         assert found == [1, 1, 4, 4, 6, 6, 6, 6, 6]
 
 
@@ -81,12 +86,13 @@ def test_empty_leading_leaves_are_skipped():
     assert set(found.tolist()) == {37, 39}
 
 
-def test_batched_set_equals_sequential_writes_with_last_occurrence_winning():
+@pytest.mark.parametrize("set_leaves", SETS)
+def test_batched_set_equals_sequential_writes_with_last_occurrence_winning(set_leaves):
     rng = np.random.default_rng(1)
     capacity = 300
     tree = tree_with(capacity, rng.uniform(size=capacity))
     reference = np.asarray(sum_tree.get(tree, jnp.arange(capacity)), np.float64)
-    set_jit = jax.jit(sum_tree.set)
+    set_jit = jax.jit(set_leaves)
     for _ in range(20):
         indices = rng.integers(0, 20, 64)  # many duplicates
         values = rng.uniform(size=64).astype(np.float32)
@@ -98,7 +104,8 @@ def test_batched_set_equals_sequential_writes_with_last_occurrence_winning():
     np.testing.assert_allclose(float(sum_tree.total(tree)), reference.sum(), rtol=1e-6)
 
 
-def test_no_root_drift_after_a_million_random_updates():
+@pytest.mark.parametrize("set_leaves", SETS)
+def test_no_root_drift_after_a_million_random_updates(set_leaves):
     capacity, batch, rounds = 4096, 1000, 1000
     rng = np.random.default_rng(2)
     indices = rng.integers(0, capacity, (rounds, batch)).astype(np.int32)
@@ -106,7 +113,7 @@ def test_no_root_drift_after_a_million_random_updates():
 
     @jax.jit
     def run(tree, indices, values):
-        return jax.lax.fori_loop(0, rounds, lambda r, t: sum_tree.set(t, indices[r], values[r]), tree)
+        return jax.lax.fori_loop(0, rounds, lambda r, t: set_leaves(t, indices[r], values[r]), tree)
 
     tree = run(sum_tree.init(capacity), indices, values)
     leaves = np.zeros(capacity)
@@ -141,11 +148,65 @@ def test_init_rejects_bad_arguments(capacity, branching):
         sum_tree.init(capacity, branching)
 
 
-def test_out_of_range_indices_skip_their_entries():
+@pytest.mark.parametrize("set_leaves", SETS)
+def test_out_of_range_indices_skip_their_entries(set_leaves):
     tree = tree_with(20, np.ones(20))
-    tree = sum_tree.set(tree, jnp.array([-1, 3, 20, 3, 10**6]), jnp.array([9.0, 2.0, 9.0, 5.0, 9.0]))
+    tree = set_leaves(tree, jnp.array([-1, 3, 20, 3, 10**6]), jnp.array([9.0, 2.0, 9.0, 5.0, 9.0]))
     expected = np.ones(20)
     expected[3] = 5.0
     np.testing.assert_array_equal(np.asarray(sum_tree.get(tree, jnp.arange(20))), expected)
     assert float(sum_tree.total(tree)) == expected.sum()
     check_parents(tree)
+
+
+@pytest.mark.parametrize("capacity, branching", [(1, 16), (3, 2), (1000, 16), (2**20, 16), (777, 5)])
+def test_cpu_kernels_agree_with_the_jnp_versions(capacity, branching):
+    rng = np.random.default_rng(capacity)
+    tree = sum_tree.init(capacity, branching)
+    indices = rng.integers(-2, capacity + 2, 3000).astype(np.int32)  # duplicates and skipped entries
+    values = (rng.uniform(size=3000) * (rng.uniform(size=3000) > 0.3)).astype(np.float32)  # zeros too
+    by_kernel, by_jnp = sum_tree.set(tree, indices, values), sum_tree.set_jnp(tree, indices, values)
+    leaf_count = tree.levels[0][1]
+    np.testing.assert_array_equal(np.asarray(by_kernel.nodes[:leaf_count]), np.asarray(by_jnp.nodes[:leaf_count]))
+    np.testing.assert_allclose(np.asarray(by_kernel.nodes), np.asarray(by_jnp.nodes), rtol=1e-6)
+    total = float(sum_tree.total(by_kernel))
+    if total == 0:
+        return
+    targets = jnp.asarray(np.r_[rng.uniform(0, total, 4096), 0.0, total, total * 1.5], jnp.float32)
+    items, priorities = sum_tree.find_with_priorities(by_kernel, targets)
+    np.testing.assert_array_equal(np.asarray(items), np.asarray(sum_tree.find_jnp(by_kernel, targets)))
+    np.testing.assert_array_equal(np.asarray(priorities), np.asarray(sum_tree.get(by_kernel, items)))
+    assert (np.asarray(priorities) > 0).all()
+
+
+def test_kernels_run_on_cpu_under_vmap_and_update_in_place():
+    trees = jax.vmap(lambda _: sum_tree.init(100))(jnp.arange(4))
+    indices = jnp.arange(8).reshape(4, 2) * 10
+    values = jnp.arange(1.0, 9.0).reshape(4, 2)
+    set_jit = jax.jit(jax.vmap(sum_tree.set), donate_argnums=0)
+    assert "jaxdqn_sum_tree_set" in set_jit.lower(trees, indices, values).as_text()
+    pointer = trees.nodes.unsafe_buffer_pointer()
+    trees = set_jit(trees, indices, values)
+    assert trees.nodes.unsafe_buffer_pointer() == pointer  # the tree was updated where it lay
+    np.testing.assert_array_equal(np.asarray(jax.vmap(sum_tree.total)(trees)), [3.0, 7.0, 11.0, 15.0])
+    targets = jnp.array([0.5, 5.0])  # the same targets for every tree (5.0 >= tree 0's total)
+    find_jit = jax.jit(jax.vmap(sum_tree.find, in_axes=(0, None)))
+    assert "jaxdqn_sum_tree_find" in find_jit.lower(trees, targets).as_text()
+    np.testing.assert_array_equal(np.asarray(find_jit(trees, targets)), [[0, 10], [20, 30], [40, 50], [60, 60]])
+
+
+def test_kernels_accept_trees_sharded_over_devices():
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:2]), ("members",))
+    sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members"))
+    trees = jax.device_put(jax.vmap(lambda _: sum_tree.init(100))(jnp.arange(4)), sharded)
+    indices = jax.device_put(jnp.arange(8).reshape(4, 2) * 10, sharded)
+    values = jax.device_put(jnp.arange(1.0, 9.0).reshape(4, 2), sharded)
+    trees = jax.jit(jax.vmap(sum_tree.set))(trees, indices, values)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(sum_tree.total)(trees)), [3.0, 7.0, 11.0, 15.0])
+
+
+def test_kernel_wrappers_reject_nodes_of_the_wrong_length():
+    from jaxdqn.sum_tree_kernels import set_leaves
+
+    with pytest.raises(ValueError, match=r"nodes of shape \(4, 112\) do not fit .*capacity=100.*need \[\.\.\., 128\]"):
+        set_leaves(jnp.zeros((4, 112)), jnp.zeros((4, 2), jnp.int32), jnp.zeros((4, 2)), 100, 16)

@@ -1,0 +1,155 @@
+"""XLA FFI handlers written in Python: numba-compiled C functions that read XLA's call frame.
+
+A handler is a ``@numba.cfunc(HANDLER)`` function taking the ``XLA_FFI_CallFrame*`` of one call
+and returning a null ``XLA_FFI_Error*``. It begins with ``if answer_metadata(frame): return
+ok()`` and then reads its buffers with ``arg_f32`` / ``arg_i32`` / ``ret_f32`` / ... and its
+single array attribute with ``attr_i64``; ``register`` makes it an FFI target for the CPU, which
+``jax.ffi.ffi_call`` then calls as one operation inside any jitted program.
+
+Why numba instead of a C++ extension: the kernels then compile on the user's machine at first
+use (and are cached on disk), so installing jaxdqn needs no compiler and no platform wheels.
+The frame layout is the C API's (``jax.ffi.include_dir()``/xla/ffi/api/c_api.h, 64-bit), whose
+structs only grow at their ends; a handler reports the runtime's own API version when XLA asks,
+so registration works with any jaxlib whose major version is 0.
+
+Offsets used (in 8-byte words): call frame ``[1]`` extension chain, ``[2]`` api, ``[9]`` argument
+buffers, ``[14]`` result buffers, ``[20]`` attributes; a buffer ``[3]`` data, ``[4]`` rank, ``[5]``
+dims; an array attribute ``[1]`` size, ``[2]`` data; the api's version is its int32s 8 and 9.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from typing import Any
+
+import jax
+import numpy as np
+from numba import carray, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+HANDLER = types.voidptr(types.voidptr)  # XLA_FFI_Error* (XLA_FFI_CallFrame*)
+METADATA_EXTENSION = 1  # XLA_FFI_Extension_Metadata
+
+
+def _pointer_from_address(typingctx, address):
+    """``void*`` from an integer address."""
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+
+    return types.voidptr(address), codegen
+
+
+def _null_pointer(typingctx):
+    """A null ``void*``: the FFI's "no error"."""
+
+    def codegen(context, builder, signature, args):
+        return cgutils.voidptr_t(None)
+
+    return types.voidptr(), codegen
+
+
+# numba intrinsics: called without the typing context inside compiled code
+_pointer: Any = intrinsic(_pointer_from_address)
+_null: Any = intrinsic(_null_pointer)
+
+
+@njit(inline="always")
+def ok():
+    """The handler's return value on success."""
+    return _null()
+
+
+@njit(inline="always")
+def _words(address, count):
+    return carray(_pointer(address), (count,), dtype=np.int64)
+
+
+@njit(inline="always")
+def answer_metadata(frame_pointer) -> bool:
+    """Whether this call is XLA's metadata query (then it is answered: the runtime's API version,
+    no traits) rather than an execution."""
+    frame = carray(frame_pointer, (22,), dtype=np.int64)
+    extension = frame[1]
+    while extension != 0:
+        base = _words(extension, 3)
+        if base[1] & 0xFFFFFFFF == METADATA_EXTENSION:
+            metadata = carray(_pointer(_words(extension, 4)[3]), (10,), dtype=np.int32)
+            api = carray(_pointer(frame[2]), (10,), dtype=np.int32)
+            metadata[6], metadata[7], metadata[8] = api[8], api[9], 0  # major, minor, traits
+            return True
+        extension = base[2]
+    return False
+
+
+@njit(inline="always")
+def _buffer(frame_pointer, table_word, position):
+    frame = carray(frame_pointer, (22,), dtype=np.int64)
+    return _words(_words(frame[table_word], position + 1)[position], 6)
+
+
+@njit(inline="always")
+def _size(buffer):
+    dims = _words(buffer[5], max(buffer[4], 1))
+    size = 1
+    for axis in range(buffer[4]):
+        size *= dims[axis]
+    return size
+
+
+@njit(inline="always")
+def last_dim(frame_pointer, position) -> int:
+    """Length of the last axis of argument ``position`` (1 for a scalar)."""
+    buffer = _buffer(frame_pointer, 9, position)
+    return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
+
+
+@njit(inline="always")
+def arg_f32(frame_pointer, position):
+    """Argument ``position`` as a flat float32 array (row-major)."""
+    buffer = _buffer(frame_pointer, 9, position)
+    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.float32)
+
+
+@njit(inline="always")
+def arg_i32(frame_pointer, position):
+    """Argument ``position`` as a flat int32 array (row-major)."""
+    buffer = _buffer(frame_pointer, 9, position)
+    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.int32)
+
+
+@njit(inline="always")
+def ret_f32(frame_pointer, position):
+    """Result ``position`` as a flat float32 array (row-major)."""
+    buffer = _buffer(frame_pointer, 14, position)
+    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.float32)
+
+
+@njit(inline="always")
+def ret_i32(frame_pointer, position):
+    """Result ``position`` as a flat int32 array (row-major)."""
+    buffer = _buffer(frame_pointer, 14, position)
+    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.int32)
+
+
+@njit(inline="always")
+def attr_i64(frame_pointer):
+    """The call's only attribute, an int64 array (``ffi_call(...)(..., name=np.array(...))``)."""
+    frame = carray(frame_pointer, (22,), dtype=np.int64)
+    array = _words(_words(frame[20], 1)[0], 3)
+    return carray(_pointer(array[2]), (array[1],), dtype=np.int64)
+
+
+_capsule = ctypes.pythonapi.PyCapsule_New
+_capsule.restype = ctypes.py_object
+_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+
+
+def register(name: str, handler) -> None:
+    """Make the compiled ``handler`` (a ``numba.cfunc(HANDLER)``) the CPU FFI target ``name``.
+
+    The target is registered as batch-partitionable: the handler must treat every leading axis
+    as an independent batch axis, so a program sharded over members runs it on each shard."""
+    jax.ffi.register_ffi_target(name, _capsule(handler.address, None, None), platform="cpu")
+    jax.ffi.register_ffi_target_as_batch_partitionable(name)

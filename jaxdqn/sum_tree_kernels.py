@@ -1,0 +1,167 @@
+"""CPU kernels of the sum tree: the whole ``find`` descent, and the whole ``set``, each one call.
+
+On XLA:CPU every dependent kernel of a program costs ~3-6 us of latency whatever its size, so
+the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
+scatter and a gather per level). These kernels do the same work as one FFI call each
+(``jaxdqn.numba_ffi``), looping over the trees of any leading batch axes, so they work under
+``jax.vmap`` (``vmap_method="broadcast_all"``) and inside any jitted program. Under a member
+sharding, XLA gathers the trees onto every device around each call (correct, at the cost of a
+copy): it has no partitioning rule for a custom call.
+
+``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
+items for the same tree. ``set`` updates the tree in place (its output aliases the input: XLA
+copies only if the caller keeps the old tree alive); it writes the leaves in order (the last
+duplicate wins), then recomputes each touched parent, level by level, as a fresh sum of its
+children. The sums may round differently from the jnp path's reductions, within float32 rounding.
+
+Importing this module compiles the kernels (cached on disk by numba) and registers them;
+``jaxdqn.sum_tree`` imports it when it first traces a CPU program.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numba import cfunc, njit
+
+from jaxdqn import numba_ffi
+from jaxdqn.sum_tree import level_layout
+
+FIND = "jaxdqn_sum_tree_find"
+SET = "jaxdqn_sum_tree_set"
+MAX_LEVELS = 64  # a 2-ary tree over 2**63 items
+
+
+@njit(inline="always")
+def level_offsets(capacity, branching, offsets):
+    """Fill ``offsets`` with the levels' offsets, as ``sum_tree.level_layout``; returns the
+    number of levels."""
+    size, offset, count = -(-capacity // branching) * branching, 0, 0
+    while True:
+        offsets[count] = offset
+        offset += size
+        count += 1
+        if size == branching:
+            return count
+        size = -(-(size // branching) // branching) * branching
+
+
+@cfunc(numba_ffi.HANDLER, cache=True)
+def find_handler(frame):
+    """``items [..., B] int32`` and their ``priorities [..., B] float32`` from ``nodes [..., N]
+    float32`` and ``targets [..., B] float32``; attribute ``[capacity, branching]``."""
+    if numba_ffi.answer_metadata(frame):
+        return numba_ffi.ok()
+    nodes, targets = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1)
+    found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
+    capacity, branching = numba_ffi.attr_i64(frame)
+    offsets = np.empty(MAX_LEVELS, np.int64)
+    levels = level_offsets(capacity, branching, offsets)
+    num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
+    for tree in range(targets.size // batch):
+        base = tree * num_nodes
+        for query in range(tree * batch, (tree + 1) * batch):
+            target, node = targets[query], 0
+            for level in range(levels - 1, -1, -1):
+                first = base + offsets[level] + node * branching
+                running = below_last = np.float32(0.0)
+                chosen, last = -1, 0
+                for child in range(branching):
+                    mass = nodes[first + child]
+                    upper = running + mass
+                    if upper > target:  # the first child not wholly below the target
+                        chosen = child
+                        target = target - running
+                        break
+                    if mass > 0:
+                        last, below_last = child, running
+                    running = upper
+                if chosen < 0:  # the target is at or above this node's mass (rounding)
+                    chosen = last
+                    target = target - below_last
+                node = node * branching + chosen
+            found[query] = node
+            priorities[query] = nodes[base + node]
+    return numba_ffi.ok()
+
+
+@njit(inline="always", fastmath=True)
+def children_sum(nodes, first, branching):
+    """Sum of ``nodes[first : first + branching]``, in any order (vectorised)."""
+    total = np.float32(0.0)
+    for child in range(branching):
+        total += nodes[first + child]
+    return total
+
+
+@cfunc(numba_ffi.HANDLER, cache=True)
+def set_handler(frame):
+    """``out [..., N] float32`` (aliasing ``nodes``) from ``nodes [..., N] float32``,
+    ``indices [..., K] int32``, ``values [..., K] float32``; attribute ``[capacity, branching]``."""
+    if numba_ffi.answer_metadata(frame):
+        return numba_ffi.ok()
+    nodes, indices, values = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 1), numba_ffi.arg_f32(frame, 2)
+    out = numba_ffi.ret_f32(frame, 0)
+    capacity, branching = numba_ffi.attr_i64(frame)
+    offsets = np.empty(MAX_LEVELS, np.int64)
+    levels = level_offsets(capacity, branching, offsets)
+    num_nodes, count = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
+    if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
+        out[:] = nodes
+    touched = np.empty(count, np.int64)
+    for tree in range(indices.size // count):
+        base, used = tree * num_nodes, 0
+        for entry in range(tree * count, (tree + 1) * count):
+            index = indices[entry]
+            if 0 <= index < capacity:
+                out[base + index] = values[entry]
+                touched[used] = index
+                used += 1
+        touched[:used].sort()  # then each level's parents come out ascending too
+        for level in range(levels - 1):
+            # touched[:used]: the nodes of `level` that changed, ascending; their distinct parents replace them
+            parents, previous = 0, -1
+            for position in range(used):
+                parent = touched[position] // branching
+                if parent != previous:
+                    first = base + offsets[level] + parent * branching
+                    out[base + offsets[level + 1] + parent] = children_sum(out, first, branching)
+                    touched[parents] = parent
+                    parents += 1
+                    previous = parent
+            used = parents
+    return numba_ffi.ok()
+
+
+numba_ffi.register(FIND, find_handler)
+numba_ffi.register(SET, set_handler)
+
+
+def _layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
+    """The kernels' attribute ``[capacity, branching]``, once the shapes are checked: the kernels
+    trust them, and a wrong length would read or write outside the buffers."""
+    offset, size = level_layout(capacity, branching)[-1]
+    if nodes.shape[-1:] != (offset + size,) or nodes.shape[:-1] != queries.shape[:-1]:
+        raise ValueError(
+            f"nodes of shape {nodes.shape} do not fit a tree over capacity={capacity} with branching={branching} "
+            f"and queries of shape {queries.shape}: need [..., {offset + size}] with the same leading axes."
+        )
+    return np.array([capacity, branching], np.int64)
+
+
+def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: int) -> tuple[jax.Array, jax.Array]:
+    """``(items, priorities)``, each ``[..., B]``, of ``targets [..., B]`` in the trees
+    ``nodes [..., num_nodes]`` (``jaxdqn.sum_tree.find``)."""
+    shapes = (jax.ShapeDtypeStruct(targets.shape, jnp.int32), jax.ShapeDtypeStruct(targets.shape, jnp.float32))
+    call = jax.ffi.ffi_call(FIND, shapes, vmap_method="broadcast_all")
+    items, priorities = call(nodes, targets, layout=_layout(nodes, targets, capacity, branching))
+    return items, priorities
+
+
+def set_leaves(nodes: jax.Array, indices: jax.Array, values: jax.Array, capacity: int, branching: int) -> jax.Array:
+    """``nodes [..., num_nodes]`` with leaves ``indices [..., K]`` set to ``values [..., K]`` and
+    their parents recomputed, in place (``jaxdqn.sum_tree.set``)."""
+    shape = jax.ShapeDtypeStruct(nodes.shape, jnp.float32)
+    call = jax.ffi.ffi_call(SET, shape, vmap_method="broadcast_all", input_output_aliases={0: 0})
+    return call(nodes, indices, values, layout=_layout(nodes, indices, capacity, branching))
