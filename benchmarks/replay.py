@@ -3,7 +3,10 @@
 At capacities 2**16 and 2**20 rows (obs of 8 float32, 16 envs adding one row each per add,
 1-step transitions): ``add`` of 16 rows, ``sample`` of 256 transitions (with importance
 weights), and a priority update of 256 rows, each jitted on its own (state donated where it is
-replaced) and timed as the best of 5 rounds of back-to-back calls. jaxdqn's ``add`` leaves the
+replaced) and timed as the best of 5 rounds of back-to-back calls. Two more rows: ``update,
+then sample`` in one program (as ``train_step`` runs them: the previous batch's priorities
+refreshed, then the next batch drawn), and the ``floor``, a call that only passes the donated
+state through (what every separate call costs before its own work). jaxdqn's ``add`` leaves the
 tree alone and its ``sync`` gives the new rows their priorities once per update, so the table also
 shows ``add + sync`` per 16 rows. The ratio column is flashbax time / jaxdqn time.
 
@@ -39,6 +42,18 @@ def best_us(step, calls: int, rounds: int = 5) -> float:
         jax.block_until_ready(out)
         best = min(best, (time.perf_counter() - start) / calls * 1e6)
     return best
+
+
+def floor_step(holder: dict, touch):
+    """A call that takes the buffer state donated and returns it with one scalar changed: the
+    fixed cost of any jitted operation on the whole state, before its own work."""
+    touch_jit = jax.jit(touch, donate_argnums=0)
+
+    def step():
+        holder["state"] = touch_jit(holder["state"])
+        return holder["state"]
+
+    return step
 
 
 def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
@@ -83,6 +98,7 @@ def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
         return drawn.index
 
     return {
+        "floor": best_us(floor_step(holder, lambda s: s._replace(count=s.count + 1)), calls),
         "add": best_us(add_step, calls),
         "add + sync": best_us(add_sync_step, calls),
         "sample": best_us(lambda: sample(holder["state"], key), calls),
@@ -134,6 +150,7 @@ def flashbax_costs(capacity: int, calls: int) -> dict[str, float]:
         return drawn.indices
 
     return {
+        "floor": best_us(floor_step(holder, lambda s: s.replace(current_index=s.current_index + 1)), calls),
         "add": best_us(add_step, calls),
         "sample": best_us(lambda: sample(holder["state"], key), calls),
         "update": best_us(update_step, calls),
@@ -155,7 +172,8 @@ def main() -> None:
         theirs = flashbax_costs(2**exponent, args.calls)
         ours["sample + update"] = ours["sample"] + ours["update"]
         theirs["sample + update"] = theirs["sample"] + theirs["update"]
-        for op in ("add", "add + sync", "sample", "update", "sample + update", "update, then sample (one program)"):
+        operations = ("floor", "add", "add + sync", "sample", "update", "sample + update")
+        for op in (*operations, "update, then sample (one program)"):
             peer = theirs.get("add" if op == "add + sync" else op)
             print(f"| 2^{exponent} | {op} | {ours[op]:.1f} | {peer:.1f} | {peer / ours[op]:.2f}x |", flush=True)
 
