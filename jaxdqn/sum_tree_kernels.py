@@ -59,6 +59,8 @@ def find_handler(frame):
     offsets = np.empty(MAX_LEVELS, np.int64)
     levels = level_offsets(capacity, branching, offsets)
     num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
+    if batch == 0:
+        return numba_ffi.ok()
     for tree in range(targets.size // batch):
         base = tree * num_nodes
         for query in range(tree * batch, (tree + 1) * batch):
@@ -109,6 +111,8 @@ def set_handler(frame):
     num_nodes, count = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
         out[:] = nodes
+    if count == 0:
+        return numba_ffi.ok()
     touched = np.empty(count, np.int64)
     for tree in range(indices.size // count):
         base, used = tree * num_nodes, 0

@@ -205,6 +205,13 @@ def test_kernels_accept_trees_sharded_over_devices():
     np.testing.assert_array_equal(np.asarray(jax.vmap(sum_tree.total)(trees)), [3.0, 7.0, 11.0, 15.0])
 
 
+def test_kernels_take_empty_batches():
+    tree = tree_with(10, np.arange(10.0))
+    unchanged = sum_tree.set(tree, jnp.zeros(0, jnp.int32), jnp.zeros(0))
+    np.testing.assert_array_equal(np.asarray(unchanged.nodes), np.asarray(tree.nodes))
+    assert sum_tree.find(tree, jnp.zeros(0)).shape == (0,)
+
+
 def test_kernel_wrappers_reject_nodes_of_the_wrong_length():
     from jaxdqn.sum_tree_kernels import set_leaves
 
