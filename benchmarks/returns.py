@@ -1,12 +1,13 @@
 """Final returns of the classic presets over 8 seeds, beside CleanRL's published figures.
 
 Runs ``jaxdqn train --preset NAME --num-seeds 8`` for cartpole, acrobot, mountaincar (CleanRL's
-``dqn_jax.py`` settings, 500k steps) and lunarlander (jaxdqn's settings), each in its own process,
+``dqn_jax.py`` settings, 500k steps) and lunarlander-per (jaxdqn's LunarLander settings: Double +
+Dueling + 3-step with prioritized replay; ``lunarlander`` is its uniform twin), each in its own process,
 into ``runs/returns/NAME``; then prints a table (final eval return mean +- std and IQM over seeds,
 wall time) and saves one learning-curve PNG per env (mean over seeds, 95% bootstrap band).
 
     pip install -e ".[bench]"
-    python benchmarks/returns.py [--presets cartpole acrobot mountaincar lunarlander] [--plot-only]
+    python benchmarks/returns.py [--presets cartpole acrobot mountaincar lunarlander-per] [--plot-only]
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def plot(name: str, run: Path) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--presets", nargs="+", default=["cartpole", "acrobot", "mountaincar", "lunarlander"])
+    parser.add_argument("--presets", nargs="+", default=["cartpole", "acrobot", "mountaincar", "lunarlander-per"])
     parser.add_argument("--num-seeds", type=int, default=8)
     parser.add_argument("--plot-only", action="store_true", help="re-plot existing runs")
     args = parser.parse_args()

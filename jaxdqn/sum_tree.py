@@ -13,11 +13,11 @@ total is a fresh float32 sum of the current leaves and does not drift however ma
 so a zero-priority or never-written leaf is never returned, not even for a draw at the very top
 of the range where float rounding would otherwise run past the last child.
 
-On CPU, ``set`` and ``find`` (so ``sample``) run as one kernel call each (``jaxdqn.sum_tree_kernels``: the
-same descent and the same in-place update, compiled with numba), because XLA:CPU pays ~3-6 us per
-dependent kernel and the jnp versions chain one or two per level; elsewhere (GPU, TPU) the jnp
-versions ``set_jnp`` and ``find_jnp`` run. ``jax.lax.platform_dependent`` picks at lowering time, so
-one traced program serves either.
+On CPU, ``set`` and ``find`` (so ``sample``) run as one kernel call each
+(``jaxdqn.sum_tree_kernels``: the same descent and the same in-place update, compiled with
+numba), because XLA:CPU pays ~3-6 us per dependent kernel and the jnp versions chain one or two
+per level; elsewhere (GPU, TPU) the jnp versions ``set_jnp`` and ``find_jnp`` run.
+``jax.lax.platform_dependent`` picks at lowering time, so one traced program serves either.
 
 Shapes are for one tree; ``jax.vmap`` batches trees (e.g. one per seed) with no change.
 """
@@ -222,7 +222,7 @@ def sample(tree: SumTree, key: jax.Array, batch_size: int) -> jax.Array:
     """``[batch_size]`` int32 items drawn stratified: draw ``k`` is ``find((k + u_k) * total /
     batch_size)`` with ``u_k ~ U[0, 1)``, so each of the ``batch_size`` equal segments of the
     total gets one draw and item ``i`` is drawn with probability ``priority(i) / total`` overall.
-    The items come out in ascending order.
+    The items come out in non-decreasing order.
     """
     return sample_with_priorities(tree, key, batch_size)[0]
 
