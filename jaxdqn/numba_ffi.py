@@ -30,6 +30,7 @@ from numba.extending import intrinsic
 
 HANDLER = types.voidptr(types.voidptr)  # XLA_FFI_Error* (XLA_FFI_CallFrame*)
 METADATA_EXTENSION = 1  # XLA_FFI_Extension_Metadata
+HEADER_API_VERSION = (0, 3)  # XLA_FFI_API_MAJOR, _MINOR of the header the offsets were read from
 
 
 def _pointer_from_address(typingctx, address):
@@ -76,8 +77,11 @@ def answer_metadata(frame_pointer) -> bool:
         base = _words(extension, 3)
         if base[1] & 0xFFFFFFFF == METADATA_EXTENSION:
             metadata = carray(_pointer(_words(extension, 4)[3]), (10,), dtype=np.int32)
-            api = carray(_pointer(frame[2]), (10,), dtype=np.int32)
-            metadata[6], metadata[7], metadata[8] = api[8], api[9], 0  # major, minor, traits
+            major, minor = HEADER_API_VERSION
+            if frame[2] != 0:  # the runtime's own version, when the query carries its api
+                api = carray(_pointer(frame[2]), (10,), dtype=np.int32)
+                major, minor = api[8], api[9]
+            metadata[6], metadata[7], metadata[8] = major, minor, 0  # major, minor, traits
             return True
         extension = base[2]
     return False
