@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -73,6 +75,10 @@ def step_calls(cfg, num_seeds: int):
 
 
 def main() -> None:
+    # Run as a script, this folder comes first on sys.path, and its minatar.py (the MinAtar
+    # benchmark) would shadow the minatar package that the MinAtar preset's envs import.
+    here = Path(__file__).resolve().parent
+    sys.path[:] = [entry for entry in sys.path if Path(entry or ".").resolve() != here]
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 16])
     parser.add_argument("--calls", type=int, default=2000)
