@@ -223,9 +223,10 @@ def use_two_cpu_devices() -> None:
         pass
 
 
-# Programs that compile faster than this are not worth a disk read (CartPole's update program
-# takes ~1.7 s here, its init ~0.5 s; the trivial ones a few ms).
-CACHE_MIN_COMPILE_SECONDS = 0.1
+# Every program is cached: reading one from disk beats compiling it even for the ~20 small
+# programs of a CartPole run (a few to ~20 ms each; caching them too made a warm run's setup
+# ~0.4 s shorter here than a 0.1 s threshold). The update program takes ~1.7 s, init ~0.5 s.
+CACHE_MIN_COMPILE_SECONDS = 0.0
 # Past this size JAX deletes the least recently read programs (a CartPole run stores ~0.3 MB).
 CACHE_MAX_BYTES = 2**30
 
