@@ -109,32 +109,22 @@ def last_dim(frame_pointer, position) -> int:
     return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
 
 
-@njit(inline="always")
-def arg_f32(frame_pointer, position):
-    """Argument ``position`` as a flat float32 array (row-major)."""
-    buffer = _buffer(frame_pointer, 9, position)
-    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.float32)
+def _flat_array(table_word: int, dtype):
+    """A compiled reader of one buffer of the table at frame word ``table_word`` (arguments 9,
+    results 14) as a flat ``dtype`` array (row-major); ``reader(frame_pointer, position)``."""
+
+    @njit(inline="always")
+    def reader(frame_pointer, position):
+        buffer = _buffer(frame_pointer, table_word, position)
+        return carray(_pointer(buffer[3]), (_size(buffer),), dtype=dtype)
+
+    return reader
 
 
-@njit(inline="always")
-def arg_i32(frame_pointer, position):
-    """Argument ``position`` as a flat int32 array (row-major)."""
-    buffer = _buffer(frame_pointer, 9, position)
-    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.int32)
-
-
-@njit(inline="always")
-def ret_f32(frame_pointer, position):
-    """Result ``position`` as a flat float32 array (row-major)."""
-    buffer = _buffer(frame_pointer, 14, position)
-    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.float32)
-
-
-@njit(inline="always")
-def ret_i32(frame_pointer, position):
-    """Result ``position`` as a flat int32 array (row-major)."""
-    buffer = _buffer(frame_pointer, 14, position)
-    return carray(_pointer(buffer[3]), (_size(buffer),), dtype=np.int32)
+arg_f32 = _flat_array(9, np.float32)
+arg_i32 = _flat_array(9, np.int32)
+ret_f32 = _flat_array(14, np.float32)
+ret_i32 = _flat_array(14, np.int32)
 
 
 @njit(inline="always")
