@@ -30,34 +30,19 @@ from jaxdqn.sum_tree import level_layout
 
 FIND = "jaxdqn_sum_tree_find"
 SET = "jaxdqn_sum_tree_set"
-MAX_LEVELS = 64  # a 2-ary tree over 2**63 items
-
-
-@njit(inline="always")
-def level_offsets(capacity, branching, offsets):
-    """Fill ``offsets`` with the levels' offsets, as ``sum_tree.level_layout``; returns the
-    number of levels."""
-    size, offset, count = -(-capacity // branching) * branching, 0, 0
-    while True:
-        offsets[count] = offset
-        offset += size
-        count += 1
-        if size == branching:
-            return count
-        size = -(-(size // branching) // branching) * branching
 
 
 @cfunc(numba_ffi.HANDLER, cache=True)
 def find_handler(frame):
     """``items [..., B] int32`` and their ``priorities [..., B] float32`` from ``nodes [..., N]
-    float32`` and ``targets [..., B] float32``; attribute ``[capacity, branching]``."""
+    float32`` and ``targets [..., B] float32``; attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
     nodes, targets = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
-    capacity, branching = numba_ffi.attr_i64(frame)
-    offsets = np.empty(MAX_LEVELS, np.int64)
-    levels = level_offsets(capacity, branching, offsets)
+    layout = numba_ffi.attr_i64(frame)
+    branching, offsets = layout[1], layout[2:]
+    levels = offsets.size
     num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if batch == 0:
         return numba_ffi.ok()
@@ -100,14 +85,14 @@ def children_sum(nodes, first, branching):
 @cfunc(numba_ffi.HANDLER, cache=True)
 def set_handler(frame):
     """``out [..., N] float32`` (aliasing ``nodes``) from ``nodes [..., N] float32``,
-    ``indices [..., K] int32``, ``values [..., K] float32``; attribute ``[capacity, branching]``."""
+    ``indices [..., K] int32``, ``values [..., K] float32``; attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
     nodes, indices, values = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 1), numba_ffi.arg_f32(frame, 2)
     out = numba_ffi.ret_f32(frame, 0)
-    capacity, branching = numba_ffi.attr_i64(frame)
-    offsets = np.empty(MAX_LEVELS, np.int64)
-    levels = level_offsets(capacity, branching, offsets)
+    layout = numba_ffi.attr_i64(frame)
+    capacity, branching, offsets = layout[0], layout[1], layout[2:]
+    levels = offsets.size
     num_nodes, count = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
         out[:] = nodes
@@ -143,15 +128,17 @@ numba_ffi.register(SET, set_handler)
 
 
 def _layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
-    """The kernels' attribute ``[capacity, branching]``, once the shapes are checked: the kernels
-    trust them, and a wrong length would read or write outside the buffers."""
-    offset, size = level_layout(capacity, branching)[-1]
+    """The kernels' attribute ``[capacity, branching, offset of each level]`` (leaves first, as
+    ``sum_tree.level_layout``), once the shapes are checked: the kernels trust them, and a wrong
+    length would read or write outside the buffers."""
+    levels = level_layout(capacity, branching)
+    offset, size = levels[-1]
     if nodes.shape[-1:] != (offset + size,) or nodes.shape[:-1] != queries.shape[:-1]:
         raise ValueError(
             f"nodes of shape {nodes.shape} do not fit a tree over capacity={capacity} with branching={branching} "
             f"and queries of shape {queries.shape}: need [..., {offset + size}] with the same leading axes."
         )
-    return np.array([capacity, branching], np.int64)
+    return np.array([capacity, branching, *(offset for offset, _ in levels)], np.int64)
 
 
 def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: int) -> tuple[jax.Array, jax.Array]:
