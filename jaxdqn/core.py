@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdqn import policy
 from jaxdqn.agent import Agent
 from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.replay import Replay
@@ -156,7 +157,7 @@ def make_core(
         return key, noise, epsilon.astype(jnp.float32)
 
     def greedy_one(params, obs):
-        return jnp.argmax(agent.q_values(params, obs), axis=-1).astype(jnp.int32)
+        return policy.greedy_actions(agent.q_values(params, obs))
 
     def sample_one(replay_state, sample_key, env_step, hyper_vector):
         """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""

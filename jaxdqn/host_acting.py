@@ -22,6 +22,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
+from jaxdqn import policy
 from jaxdqn.networks import MLP, DuelingHead, QHead, QNetwork
 
 
@@ -111,4 +112,4 @@ class HostQ:
     def greedy(self, obs: np.ndarray) -> np.ndarray:
         """``[S, N]`` int32 greedy actions for ``obs [S, N, ...]`` (the exploring ones come from
         ``jaxdqn.loop.ExplorationBlock``)."""
-        return np.argmax(self(obs), axis=-1).astype(np.int32)
+        return policy.greedy_actions(self(obs), xp=np)

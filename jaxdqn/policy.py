@@ -20,8 +20,13 @@ def epsilon_greedy(q, epsilon, u_explore, u_action, xp=jnp):
     ``floor(u_action * A)``. ``xp`` is the array namespace: ``jax.numpy`` inside jitted code,
     ``numpy`` for the host's acting path (the same float32 arithmetic, so the same actions).
     """
-    greedy = xp.argmax(q, axis=-1).astype(xp.int32)
-    return xp.where(u_explore < epsilon, random_actions(u_action, q.shape[-1], xp), greedy)
+    return xp.where(u_explore < epsilon, random_actions(u_action, q.shape[-1], xp), greedy_actions(q, xp))
+
+
+def greedy_actions(q, xp=jnp):
+    """``argmax_a q [..., A] -> [...]`` int32 (the first of tied actions): what
+    ``epsilon_greedy`` picks where it does not explore."""
+    return xp.argmax(q, axis=-1).astype(xp.int32)
 
 
 def random_actions(u_action, num_actions: int, xp=jnp):
