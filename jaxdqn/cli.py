@@ -227,7 +227,8 @@ def use_two_cpu_devices() -> None:
 # programs of a CartPole run (a few to ~20 ms each; caching them too made a warm run's setup
 # ~0.4 s shorter here than a 0.1 s threshold). The update program takes ~1.7 s, init ~0.5 s.
 CACHE_MIN_COMPILE_SECONDS = 0.0
-# Past this size JAX deletes the least recently read programs (a CartPole run stores ~0.3 MB).
+# Past this size JAX deletes the least recently read programs (a CartPole run stores ~0.4 MB
+# in ~50 programs).
 CACHE_MAX_BYTES = 2**30
 
 
