@@ -51,9 +51,21 @@ def _null_pointer(typingctx):
     return types.voidptr(), codegen
 
 
+def _copy_bytes(typingctx, destination, source, count):
+    """``memcpy(destination, source, count)`` between integer addresses."""
+
+    def codegen(context, builder, signature, args):
+        target, origin = (builder.inttoptr(address, cgutils.voidptr_t) for address in args[:2])
+        cgutils.raw_memcpy(builder, target, origin, args[2], 1)
+        return context.get_dummy_value()
+
+    return types.void(destination, source, count), codegen
+
+
 # numba intrinsics: called without the typing context inside compiled code
 _pointer: Any = intrinsic(_pointer_from_address)
 _null: Any = intrinsic(_null_pointer)
+copy_bytes: Any = intrinsic(_copy_bytes)
 
 
 @njit(inline="always")
@@ -109,6 +121,13 @@ def last_dim(frame_pointer, position) -> int:
     return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
 
 
+@njit(inline="always")
+def ret_last_dim(frame_pointer, position) -> int:
+    """Length of the last axis of result ``position`` (1 for a scalar)."""
+    buffer = _buffer(frame_pointer, 14, position)
+    return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
+
+
 def _flat_array(table_word: int, dtype):
     """A compiled reader of one buffer of the table at frame word ``table_word`` (arguments 9,
     results 14) as a flat ``dtype`` array (row-major); ``reader(frame_pointer, position)``."""
@@ -121,8 +140,28 @@ def _flat_array(table_word: int, dtype):
     return reader
 
 
+@njit(inline="always")
+def arg_address(frame_pointer, position) -> int:
+    """The data address of argument ``position`` (for ``copy_bytes``)."""
+    return _buffer(frame_pointer, 9, position)[3]
+
+
+@njit(inline="always")
+def ret_address(frame_pointer, position) -> int:
+    """The data address of result ``position`` (for ``copy_bytes``)."""
+    return _buffer(frame_pointer, 14, position)[3]
+
+
+@njit(inline="always")
+def arg_size(frame_pointer, position) -> int:
+    """The number of elements of argument ``position``."""
+    return _size(_buffer(frame_pointer, 9, position))
+
+
 arg_f32 = _flat_array(9, np.float32)
 arg_i32 = _flat_array(9, np.int32)
+arg_u8 = _flat_array(9, np.uint8)
+arg_u32 = _flat_array(9, np.uint32)
 ret_f32 = _flat_array(14, np.float32)
 ret_i32 = _flat_array(14, np.int32)
 

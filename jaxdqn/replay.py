@@ -73,6 +73,17 @@ def pack_info(action, reward, terminated, truncated, reset, xp=np):
     return xp.stack([xp.asarray(action), xp.asarray(reward), flags], axis=-1).astype(xp.float32)
 
 
+def importance_weights(priority, beta):
+    """``[B]`` importance weights of draws made with probabilities ``P(i) = p_i / sum_j p_j``
+    from their priorities ``p = priority [B]``: ``(N * P(i))**-beta / max_k (N * P(k))**-beta``,
+    computed as ``(p_i / min_k p_k)**-beta`` (``N`` and the total cancel, so no pass over the
+    buffer counts its rows); draws of priority 0 (no valid row) get weight 0. Uniform draws are
+    ``p = 1`` on valid rows with ``beta = 0``: weight 1.
+    """
+    smallest = jnp.min(jnp.where(priority > 0, priority, jnp.inf))
+    return jnp.where(priority > 0, (priority / smallest) ** -beta, 0.0)
+
+
 class Replay(NamedTuple):
     """Pure functions of one seed's replay buffer.
 
@@ -118,6 +129,7 @@ def make_replay(
     priority_eps: float = 1e-6,
     sync_every: int = 1,
     frame_stack: int = 1,
+    kernels: bool = True,
 ) -> Replay:
     """Ring buffer of ``capacity`` rows for each of ``num_envs`` envs, n-step at sample time,
     sampled uniformly or, with ``prioritized``, by priority ``(|td| + priority_eps)**alpha``.
@@ -126,6 +138,8 @@ def make_replay(
     period in vector steps); longer gaps are handled exactly, by a slower path.
     ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
     their last axis; each row then stores its newest frame only (see the module docstring).
+    ``kernels``: on CPU, assemble the sampled transitions in one kernel call
+    (``jaxdqn.replay_kernels``); ``False`` runs the jnp program every other platform runs.
     """
     if n_step >= capacity:
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")
@@ -224,8 +238,10 @@ def make_replay(
     def valid_mask(state: ReplayState):
         return row_valid(state, jnp.arange(capacity)[:, None], jnp.arange(num_envs)[None, :])
 
-    def transitions(state: ReplayState, slot, env, weight, gamma) -> Batch:
-        """The n-step transitions that start at rows ``(slot [B], env [B])``.
+    def window_jnp(state: ReplayState, rows, priority, beta, gamma):
+        """``(obs_tm1, a_tm1, r_t, discount_t, obs_t, weight)`` of the n-step windows that start
+        at buffer rows ``rows [B]`` (``slot * E + env``), drawn with probabilities proportional
+        to ``priority [B]`` (``importance_weights``).
 
         ``G = sum_j alive_j * prod_{k<j} d_k * r_j`` and ``Gamma = prod_{alive k} d_k`` with
         ``d_k = gamma * (1 - terminated_k)``, where step ``j`` is alive if it has been written
@@ -234,6 +250,7 @@ def make_replay(
         unrolled into elementwise work that XLA fuses into one kernel (a scan or cumsum over
         ``n`` costs a kernel each).
         """
+        slot, env = rows // num_envs, rows % num_envs
         available = successors(state, slot)  # rows written after each start row
         steps = (slot[:, None] + jnp.arange(n_step)) % capacity  # [B, n] the window's rows
         flags, rewards = state.flags[steps, env[:, None]], state.reward[steps, env[:, None]]
@@ -248,15 +265,29 @@ def make_replay(
             alive = alive & ((flags[:, j] & (TERMINATED | TRUNCATED)) == 0)
         ends = jnp.concatenate([slot, (slot + length) % capacity])  # one gather for both ends
         obs = stacked(state, ends, jnp.concatenate([env, env]))
-        return Batch(
-            obs_tm1=obs[: slot.shape[0]],
-            a_tm1=state.action[slot, env],
-            r_t=ret,
-            discount_t=discount,
-            obs_t=obs[slot.shape[0] :],
-            index=(slot * num_envs + env).astype(jnp.int32),
-            weight=weight.astype(jnp.float32),
-        )
+        batch_size = slot.shape[0]
+        weight = importance_weights(priority, beta)
+        return obs[:batch_size], state.action[slot, env], ret, discount, obs[batch_size:], weight
+
+    def window_kernel(state: ReplayState, rows, priority, beta, gamma):
+        """``window_jnp`` as one CPU kernel call (``jaxdqn.replay_kernels``)."""
+        from jaxdqn.replay_kernels import n_step_transitions
+
+        storage = (state.obs, state.action, state.reward, state.flags, state.count)
+        return n_step_transitions(*storage, rows, priority, beta, gamma, n_step)
+
+    def transitions(state: ReplayState, rows, priority, beta, gamma) -> Batch:
+        """The n-step transitions that start at buffer rows ``rows [B]`` (``window_jnp``), on CPU
+        as one kernel call unless frames are stacked or ``kernels`` is off."""
+        rows, priority = rows.astype(jnp.int32), priority.astype(jnp.float32)
+        beta, gamma = jnp.asarray(beta, jnp.float32), jnp.asarray(gamma, jnp.float32)
+        operands = (state, rows, priority, beta, gamma)
+        if history or not kernels:
+            window = window_jnp(*operands)
+        else:
+            window = jax.lax.platform_dependent(*operands, cpu=window_kernel, default=window_jnp)
+        obs_tm1, a_tm1, r_t, discount_t, obs_t, weight = window
+        return Batch(obs_tm1, a_tm1, r_t, discount_t, obs_t, index=rows, weight=weight)
 
     def sample_uniform(state: ReplayState, key, batch_size: int, gamma) -> Batch:
         size = jnp.minimum(state.count, capacity)
@@ -268,15 +299,12 @@ def make_replay(
         ok = row_valid(state, slots, envs)
         first = jnp.argmax(ok, axis=1)
         pick = jnp.arange(batch_size)
-        return transitions(state, slots[pick, first], envs[pick, first], ok[pick, first], gamma)
+        rows = slots[pick, first] * num_envs + envs[pick, first]
+        return transitions(state, rows, ok[pick, first], 0.0, gamma)  # weight 1 if valid, else 0
 
     def sample_prioritized(state: ReplayState, key, batch_size: int, beta, gamma) -> Batch:
         index, priority = sum_tree.sample_with_priorities(state.priorities, key, batch_size)
-        # (N P(i))**-beta / max_j (N P(j))**-beta == (p_i / min_j p_j)**-beta: N and the total
-        # cancel, so no pass over the buffer counts the valid rows. An empty tree gives weight 0.
-        smallest = jnp.min(jnp.where(priority > 0, priority, jnp.inf))
-        weight = jnp.where(priority > 0, (priority / smallest) ** -beta, 0.0)
-        return transitions(state, index // num_envs, index % num_envs, weight, gamma)
+        return transitions(state, index, priority, beta, gamma)
 
     def sample(state: ReplayState, key, batch_size: int, beta=1.0, gamma=None) -> Batch:
         gamma = default_gamma if gamma is None else gamma
@@ -331,17 +359,33 @@ def make_replay(
     def update_priorities(state: ReplayState, index, td, alpha=None) -> ReplayState:
         """Leaves ``index [K]`` <- ``(|td| + eps)**alpha``, except for non-finite ``td [K]`` and
         rows not sampleable now (e.g. the newest row); the running max follows. ``alpha``
-        defaults to the one the replay was built with.
+        defaults to the one the replay was built with. On CPU one kernel call unless
+        ``kernels`` is off (``jaxdqn.replay_kernels``).
 
         Validity is read from the flags and the cursor (the tree's leaf is positive exactly on
         valid rows once synced), not from the tree, so the tree is updated in place.
         """
-        fresh = (jnp.abs(td) + priority_eps) ** (default_alpha if alpha is None else alpha)
+        operands = (state, jnp.asarray(index, jnp.int32), jnp.asarray(td, jnp.float32))
+        operands += (jnp.asarray(default_alpha if alpha is None else alpha, jnp.float32),)
+        if kernels:
+            nodes, max_priority = jax.lax.platform_dependent(*operands, cpu=refresh_kernel, default=refresh_jnp)
+        else:
+            nodes, max_priority = refresh_jnp(*operands)
+        return state._replace(priorities=state.priorities.replace(nodes=nodes), max_priority=max_priority)
+
+    def refresh_jnp(state: ReplayState, index, td, alpha):
+        """``update_priorities``'s new ``(nodes, max_priority)`` in jnp."""
+        fresh = (jnp.abs(td) + priority_eps) ** alpha
         usable = jnp.isfinite(fresh) & row_valid(state, index // num_envs, index % num_envs)
-        return state._replace(
-            priorities=sum_tree.set(state.priorities, jnp.where(usable, index, -1), fresh),
-            max_priority=jnp.maximum(state.max_priority, jnp.max(jnp.where(usable, fresh, 0.0))),
-        )
+        tree = sum_tree.set(state.priorities, jnp.where(usable, index, -1), fresh)
+        return tree.nodes, jnp.maximum(state.max_priority, jnp.max(jnp.where(usable, fresh, 0.0)))
+
+    def refresh_kernel(state: ReplayState, index, td, alpha):
+        """``refresh_jnp`` as one CPU kernel call."""
+        from jaxdqn.replay_kernels import refresh_priorities
+
+        storage = (state.priorities, state.flags, state.count)
+        return refresh_priorities(*storage, index, td, state.max_priority, alpha, priority_eps, history)
 
     return Replay(
         init=init,

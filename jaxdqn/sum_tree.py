@@ -228,6 +228,24 @@ def sample(tree: SumTree, key: jax.Array, batch_size: int) -> jax.Array:
 
 
 def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
-    """``sample``'s items ``[batch_size]`` int32 and their priorities ``[batch_size]`` float32."""
-    u = jax.random.uniform(key, (batch_size,))
-    return find_with_priorities(tree, (jnp.arange(batch_size) + u) * (total(tree) / batch_size))
+    """``sample``'s items ``[batch_size]`` int32 and their priorities ``[batch_size]`` float32.
+
+    On CPU, for a threefry2x32 key (JAX's default, with ``jax_threefry_partitionable``), one
+    kernel call draws the same uniforms as ``jax.random.uniform`` and descends: XLA:CPU runs
+    threefry as a rolled loop of ~5 dependent kernels."""
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)  # a raw uint32 key of the default implementation
+
+    def portable(nodes, key):
+        u = jax.random.uniform(key, (batch_size,))
+        return find_with_priorities(SumTree(nodes, tree.capacity, tree.branching), (jnp.arange(batch_size) + u) * (total(tree) / batch_size))
+
+    if str(jax.random.key_impl(key)) != "threefry2x32" or not jax.config.jax_threefry_partitionable:
+        return portable(tree.nodes, key)
+
+    def on_cpu(nodes, key):
+        from jaxdqn.sum_tree_kernels import sample_leaves
+
+        return sample_leaves(nodes, jax.random.key_data(key), total(tree), batch_size, tree.capacity, tree.branching)
+
+    return jax.lax.platform_dependent(tree.nodes, key, cpu=on_cpu, default=portable)

@@ -29,7 +29,34 @@ from jaxdqn import numba_ffi
 from jaxdqn.sum_tree import level_layout
 
 FIND = "jaxdqn_sum_tree_find"
+SAMPLE = "jaxdqn_sum_tree_sample"
 SET = "jaxdqn_sum_tree_set"
+
+
+@njit(inline="always")
+def descend(nodes, base, offsets, branching, target):
+    """The item whose prefix range holds ``target``, in the tree at ``nodes[base:]`` (the float32
+    steps of ``jaxdqn.sum_tree.find_jnp``, in its order)."""
+    node = 0
+    for level in range(offsets.size - 1, -1, -1):
+        first = base + offsets[level] + node * branching
+        running = below_last = np.float32(0.0)
+        chosen, last = -1, 0
+        for child in range(branching):
+            mass = nodes[first + child]
+            upper = running + mass
+            if upper > target:  # the first child not wholly below the target
+                chosen = child
+                target = target - running
+                break
+            if mass > 0:
+                last, below_last = child, running
+            running = upper
+        if chosen < 0:  # the target is at or above this node's mass (rounding)
+            chosen = last
+            target = target - below_last
+        node = node * branching + chosen
+    return node
 
 
 @cfunc(numba_ffi.HANDLER, cache=True)
@@ -42,34 +69,59 @@ def find_handler(frame):
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
     branching, offsets = layout[1], layout[2:]
-    levels = offsets.size
     num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if batch == 0:
         return numba_ffi.ok()
     for tree in range(targets.size // batch):
         base = tree * num_nodes
         for query in range(tree * batch, (tree + 1) * batch):
-            target, node = targets[query], 0
-            for level in range(levels - 1, -1, -1):
-                first = base + offsets[level] + node * branching
-                running = below_last = np.float32(0.0)
-                chosen, last = -1, 0
-                for child in range(branching):
-                    mass = nodes[first + child]
-                    upper = running + mass
-                    if upper > target:  # the first child not wholly below the target
-                        chosen = child
-                        target = target - running
-                        break
-                    if mass > 0:
-                        last, below_last = child, running
-                    running = upper
-                if chosen < 0:  # the target is at or above this node's mass (rounding)
-                    chosen = last
-                    target = target - below_last
-                node = node * branching + chosen
-            found[query] = node
+            found[query] = node = descend(nodes, base, offsets, branching, targets[query])
             priorities[query] = nodes[base + node]
+    return numba_ffi.ok()
+
+
+WORD = 0xFFFFFFFF
+ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+@njit(inline="always")
+def threefry_uniform(key_0, key_1, count):
+    """``jax.random.uniform(key, (n,))[count]`` for a threefry2x32 key of data ``(key_0,
+    key_1)`` with ``jax_threefry_partitionable``: the Threefry-2x32 hash (20 rounds) of the
+    counter ``(0, count)``, its two words xor-ed, and their top 23 bits ``m`` as ``m / 2**23``
+    (what jax's ``1.m - 1`` bit trick gives, exactly)."""
+    keys = (key_0, key_1, key_0 ^ key_1 ^ 0x1BD11BDA)
+    x_0, x_1 = (keys[0]) & WORD, (count + keys[1]) & WORD
+    for group in range(5):
+        for rotation in ROTATIONS[group % 2]:
+            x_0 = (x_0 + x_1) & WORD
+            x_1 = ((x_1 << rotation) | (x_1 >> (32 - rotation))) & WORD
+            x_1 = x_0 ^ x_1
+        x_0 = (x_0 + keys[(group + 1) % 3]) & WORD
+        x_1 = (x_1 + keys[(group + 2) % 3] + group + 1) & WORD
+    return np.float32((x_0 ^ x_1) >> 9) * np.float32(2.0**-23)
+
+
+@cfunc(numba_ffi.HANDLER, cache=True)
+def sample_handler(frame):
+    """``items [..., B] int32`` and ``priorities [..., B] float32`` drawn stratified from ``nodes
+    [..., N] float32`` with ``key [..., 2] uint32`` (threefry2x32 key data) and ``total [...]
+    float32``: draw ``k`` is ``find((k + u_k) * (total / B))``, ``u = jax.random.uniform(key,
+    (B,))``; attribute ``[capacity, branching, *level offsets]``."""
+    if numba_ffi.answer_metadata(frame):
+        return numba_ffi.ok()
+    nodes, key, total = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_u32(frame, 1), numba_ffi.arg_f32(frame, 2)
+    found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
+    layout = numba_ffi.attr_i64(frame)
+    branching, offsets = layout[1], layout[2:]
+    num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.ret_last_dim(frame, 0)
+    for tree in range(total.size):
+        base, key_0, key_1 = tree * num_nodes, np.int64(key[2 * tree]), np.int64(key[2 * tree + 1])
+        stratum = total[tree] / np.float32(batch)
+        for draw in range(batch):
+            target = (np.float32(draw) + threefry_uniform(key_0, key_1, draw)) * stratum
+            found[tree * batch + draw] = node = descend(nodes, base, offsets, branching, target)
+            priorities[tree * batch + draw] = nodes[base + node]
     return numba_ffi.ok()
 
 
@@ -82,6 +134,34 @@ def children_sum(nodes, first, branching):
     return total
 
 
+@njit(inline="always")
+def set_in_tree(out, base, indices, values, capacity, branching, offsets, touched):
+    """Write ``values[k]`` to leaf ``indices[k]`` (in order, so the last duplicate wins; an index
+    outside ``[0, capacity)`` skips its entry) of the tree at ``out[base:]``, then recompute each
+    touched parent, level by level, as a fresh sum of its children. ``touched``: scratch space of
+    ``len(indices)`` int64."""
+    used = 0
+    for entry in range(indices.size):
+        index = indices[entry]
+        if 0 <= index < capacity:
+            out[base + index] = values[entry]
+            touched[used] = index
+            used += 1
+    touched[:used].sort()  # then each level's parents come out ascending too
+    for level in range(offsets.size - 1):
+        # touched[:used]: the nodes of `level` that changed, ascending; their distinct parents replace them
+        parents, previous = 0, -1
+        for position in range(used):
+            parent = touched[position] // branching
+            if parent != previous:
+                first = base + offsets[level] + parent * branching
+                out[base + offsets[level + 1] + parent] = children_sum(out, first, branching)
+                touched[parents] = parent
+                parents += 1
+                previous = parent
+        used = parents
+
+
 @cfunc(numba_ffi.HANDLER, cache=True)
 def set_handler(frame):
     """``out [..., N] float32`` (aliasing ``nodes``) from ``nodes [..., N] float32``,
@@ -91,8 +171,6 @@ def set_handler(frame):
     nodes, indices, values = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 1), numba_ffi.arg_f32(frame, 2)
     out = numba_ffi.ret_f32(frame, 0)
     layout = numba_ffi.attr_i64(frame)
-    capacity, branching, offsets = layout[0], layout[1], layout[2:]
-    levels = offsets.size
     num_nodes, count = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
         out[:] = nodes
@@ -100,34 +178,17 @@ def set_handler(frame):
         return numba_ffi.ok()
     touched = np.empty(count, np.int64)
     for tree in range(indices.size // count):
-        base, used = tree * num_nodes, 0
-        for entry in range(tree * count, (tree + 1) * count):
-            index = indices[entry]
-            if 0 <= index < capacity:
-                out[base + index] = values[entry]
-                touched[used] = index
-                used += 1
-        touched[:used].sort()  # then each level's parents come out ascending too
-        for level in range(levels - 1):
-            # touched[:used]: the nodes of `level` that changed, ascending; their distinct parents replace them
-            parents, previous = 0, -1
-            for position in range(used):
-                parent = touched[position] // branching
-                if parent != previous:
-                    first = base + offsets[level] + parent * branching
-                    out[base + offsets[level + 1] + parent] = children_sum(out, first, branching)
-                    touched[parents] = parent
-                    parents += 1
-                    previous = parent
-            used = parents
+        entries = slice(tree * count, (tree + 1) * count)
+        set_in_tree(out, tree * num_nodes, indices[entries], values[entries], layout[0], layout[1], layout[2:], touched)
     return numba_ffi.ok()
 
 
 numba_ffi.register(FIND, find_handler)
+numba_ffi.register(SAMPLE, sample_handler)
 numba_ffi.register(SET, set_handler)
 
 
-def _layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
+def tree_layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
     """The kernels' attribute ``[capacity, branching, offset of each level]`` (leaves first, as
     ``sum_tree.level_layout``), once the shapes are checked: the kernels trust them, and a wrong
     length would read or write outside the buffers."""
@@ -146,7 +207,22 @@ def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: 
     ``nodes [..., num_nodes]`` (``jaxdqn.sum_tree.find``)."""
     shapes = (jax.ShapeDtypeStruct(targets.shape, jnp.int32), jax.ShapeDtypeStruct(targets.shape, jnp.float32))
     call = jax.ffi.ffi_call(FIND, shapes, vmap_method="broadcast_all")
-    items, priorities = call(nodes, targets, layout=_layout(nodes, targets, capacity, branching))
+    items, priorities = call(nodes, targets, layout=tree_layout(nodes, targets, capacity, branching))
+    return items, priorities
+
+
+def sample_leaves(nodes: jax.Array, key_data: jax.Array, total: jax.Array, batch_size: int, capacity: int, branching: int):
+    """``(items, priorities)``, each ``[..., batch_size]``, drawn stratified from the trees
+    ``nodes [..., num_nodes]`` of sums ``total [...]`` with threefry2x32 key data ``key_data
+    [..., 2] uint32`` (``jaxdqn.sum_tree.sample``)."""
+    if key_data.shape[-1:] != (2,) or key_data.dtype != jnp.uint32:
+        raise ValueError(f"key data of shape {key_data.shape} and dtype {key_data.dtype}: need [..., 2] uint32 (threefry2x32).")
+    layout = tree_layout(nodes, key_data, capacity, branching)
+    draws = (*nodes.shape[:-1], batch_size)
+    shapes = (jax.ShapeDtypeStruct(draws, jnp.int32), jax.ShapeDtypeStruct(draws, jnp.float32))
+    call = jax.ffi.ffi_call(SAMPLE, shapes, vmap_method="broadcast_all")
+    total = jnp.broadcast_to(jnp.asarray(total, jnp.float32), nodes.shape[:-1])
+    items, priorities = call(nodes, key_data, total, layout=layout)
     return items, priorities
 
 
@@ -155,4 +231,4 @@ def set_leaves(nodes: jax.Array, indices: jax.Array, values: jax.Array, capacity
     their parents recomputed, in place (``jaxdqn.sum_tree.set``)."""
     shape = jax.ShapeDtypeStruct(nodes.shape, jnp.float32)
     call = jax.ffi.ffi_call(SET, shape, vmap_method="broadcast_all", input_output_aliases={0: 0})
-    return call(nodes, indices, values, layout=_layout(nodes, indices, capacity, branching))
+    return call(nodes, indices, values, layout=tree_layout(nodes, indices, capacity, branching))
