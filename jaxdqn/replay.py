@@ -365,8 +365,8 @@ def make_replay(
         Validity is read from the flags and the cursor (the tree's leaf is positive exactly on
         valid rows once synced), not from the tree, so the tree is updated in place.
         """
-        operands = (state, jnp.asarray(index, jnp.int32), jnp.asarray(td, jnp.float32))
-        operands += (jnp.asarray(default_alpha if alpha is None else alpha, jnp.float32),)
+        alpha = default_alpha if alpha is None else alpha
+        operands = (state, jnp.asarray(index, jnp.int32), jnp.asarray(td, jnp.float32), jnp.asarray(alpha, jnp.float32))
         if kernels:
             nodes, max_priority = jax.lax.platform_dependent(*operands, cpu=refresh_kernel, default=refresh_jnp)
         else:

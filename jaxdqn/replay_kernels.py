@@ -125,8 +125,9 @@ def refresh_handler(frame):
         for entry in range(entries):
             at = buffer * entries + entry
             fresh[entry] = priority = (abs(td[at]) + eps[buffer]) ** alpha[buffer]
-            usable = np.isfinite(priority)
-            usable = usable and row_valid(flags, buffer * capacity * num_envs, count[buffer], capacity, num_envs, history, index[at])
+            first_row = buffer * capacity * num_envs
+            valid = row_valid(flags, first_row, count[buffer], capacity, num_envs, history, index[at])
+            usable = np.isfinite(priority) and valid
             leaves[entry] = index[at] if usable else -1
             if usable:
                 largest = max(largest, priority)
@@ -146,15 +147,16 @@ def n_step_transitions(obs, action, reward, flags, count, rows, priority, beta, 
     proportional to ``priority [B]`` (``jaxdqn.replay``'s ``window_jnp`` and
     ``importance_weights``)."""
     capacity, num_envs = flags.shape
-    fields = (("obs", obs, obs.dtype), ("action", action, jnp.int32), ("reward", reward, jnp.float32), ("flags", flags, jnp.uint8))
-    for name, array, dtype in fields:
+    fields = {"obs": (obs, obs.dtype), "action": (action, jnp.int32), "reward": (reward, jnp.float32)}
+    for name, (array, dtype) in {**fields, "flags": (flags, jnp.uint8)}.items():
         if array.shape[:2] != (capacity, num_envs) or array.dtype != dtype or (name != "obs" and array.ndim != 2):
             raise ValueError(
                 f"{name} of shape {array.shape} and dtype {array.dtype} does not fit a ring of flags {flags.shape}: "
-                f"need obs [{capacity}, {num_envs}, ...], int32 actions, float32 rewards and uint8 flags [{capacity}, {num_envs}]."
+                f"need obs [{capacity}, {num_envs}, ...], int32 actions, float32 rewards and uint8 flags "
+                f"[{capacity}, {num_envs}]."
             )
     if rows.ndim != 1 or priority.shape != rows.shape:
-        raise ValueError(f"rows of shape {rows.shape} and priority of shape {priority.shape} must be the same one axis.")
+        raise ValueError(f"rows of shape {rows.shape} and priority of shape {priority.shape} must be one same axis.")
     frames = jax.ShapeDtypeStruct((*rows.shape, *obs.shape[2:]), obs.dtype)
     scalars = jax.ShapeDtypeStruct(rows.shape, jnp.float32)
     shapes = (frames, jax.ShapeDtypeStruct(rows.shape, jnp.int32), scalars, scalars, frames, scalars)

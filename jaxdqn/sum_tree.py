@@ -238,9 +238,10 @@ def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tu
 
     def portable(nodes, key):
         u = jax.random.uniform(key, (batch_size,))
-        return find_with_priorities(SumTree(nodes, tree.capacity, tree.branching), (jnp.arange(batch_size) + u) * (total(tree) / batch_size))
+        targets = (jnp.arange(batch_size) + u) * (total(tree) / batch_size)
+        return find_with_priorities(SumTree(nodes, tree.capacity, tree.branching), targets)
 
-    if str(jax.random.key_impl(key)) != "threefry2x32" or not jax.config.jax_threefry_partitionable:
+    if str(jax.random.key_impl(key)) != "threefry2x32" or not jax.config.jax_threefry_partitionable:  # type: ignore[attr-defined]
         return portable(tree.nodes, key)
 
     def on_cpu(nodes, key):

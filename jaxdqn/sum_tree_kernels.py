@@ -211,12 +211,16 @@ def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: 
     return items, priorities
 
 
-def sample_leaves(nodes: jax.Array, key_data: jax.Array, total: jax.Array, batch_size: int, capacity: int, branching: int):
+def sample_leaves(
+    nodes: jax.Array, key_data: jax.Array, total: jax.Array, batch_size: int, capacity: int, branching: int
+) -> tuple[jax.Array, jax.Array]:
     """``(items, priorities)``, each ``[..., batch_size]``, drawn stratified from the trees
     ``nodes [..., num_nodes]`` of sums ``total [...]`` with threefry2x32 key data ``key_data
     [..., 2] uint32`` (``jaxdqn.sum_tree.sample``)."""
     if key_data.shape[-1:] != (2,) or key_data.dtype != jnp.uint32:
-        raise ValueError(f"key data of shape {key_data.shape} and dtype {key_data.dtype}: need [..., 2] uint32 (threefry2x32).")
+        raise ValueError(
+            f"key data of shape {key_data.shape} and dtype {key_data.dtype}: need [..., 2] uint32 (threefry2x32)."
+        )
     layout = tree_layout(nodes, key_data, capacity, branching)
     draws = (*nodes.shape[:-1], batch_size)
     shapes = (jax.ShapeDtypeStruct(draws, jnp.int32), jax.ShapeDtypeStruct(draws, jnp.float32))
