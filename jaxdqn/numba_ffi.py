@@ -182,7 +182,6 @@ _capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
 def register(name: str, handler) -> None:
     """Make the compiled ``handler`` (a ``numba.cfunc(HANDLER)``) the CPU FFI target ``name``.
 
-    The target is registered as batch-partitionable: the handler must treat every leading axis
-    as an independent batch axis, so a program sharded over members runs it on each shard."""
+    XLA has no partitioning rule for it: in a program sharded over members, XLA gathers its
+    operands onto every device around the call (correct, at the cost of a copy)."""
     jax.ffi.register_ffi_target(name, _capsule(handler.address, None, None), platform="cpu")
-    jax.ffi.register_ffi_target_as_batch_partitionable(name)

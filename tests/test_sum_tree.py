@@ -179,6 +179,43 @@ def test_cpu_kernels_agree_with_the_jnp_versions(capacity, branching):
     assert (np.asarray(priorities) > 0).all()
 
 
+def strata(tree, key, batch_size):
+    """The stratified targets ``(k + u_k) * total / batch_size`` of ``jax.random.uniform``'s ``u``."""
+    u = jax.random.uniform(key, (batch_size,))
+    return (jnp.arange(batch_size) + u) * (sum_tree.total(tree) / batch_size)
+
+
+@pytest.mark.parametrize("capacity", [1, 3, 1000, 2**20])
+def test_sample_kernel_draws_the_uniforms_of_jax_random(capacity):
+    rng = np.random.default_rng(capacity)
+    count = min(capacity, 5000)
+    tree = tree_with(capacity, rng.uniform(0.1, 2.0, count) * (rng.uniform(size=count) < 0.7) + (count == 1))
+    sample = jax.jit(lambda t, k: sum_tree.sample_with_priorities(t, k, 256))
+    assert "jaxdqn_sum_tree_sample" in sample.lower(tree, jax.random.key(0)).as_text()
+    for seed in range(3):
+        items, priorities = sample(tree, jax.random.key(seed))
+        expected = sum_tree.find_jnp(tree, strata(tree, jax.random.key(seed), 256))
+        np.testing.assert_array_equal(np.asarray(items), np.asarray(expected))
+        np.testing.assert_array_equal(np.asarray(priorities), np.asarray(sum_tree.get(tree, expected)))
+
+
+def test_sample_takes_any_key():
+    tree = tree_with(50, np.arange(50.0) % 3)
+    raw = sum_tree.sample(tree, jax.random.PRNGKey(4), 64)  # a raw uint32 key: the default implementation
+    np.testing.assert_array_equal(np.asarray(raw), np.asarray(sum_tree.sample(tree, jax.random.key(4), 64)))
+    for key in (jax.random.key(4, impl="rbg"), jax.random.key(4, impl="unsafe_rbg")):
+        program = jax.jit(lambda t, k: sum_tree.sample(t, k, 64)).lower(tree, key).as_text()
+        assert "jaxdqn_sum_tree_sample" not in program  # the kernel draws threefry uniforms only
+        np.testing.assert_array_equal(
+            np.asarray(sum_tree.sample(tree, key, 64)), sum_tree.find_jnp(tree, strata(tree, key, 64))
+        )
+    with jax.threefry_partitionable(False):
+        key = jax.random.key(4)
+        np.testing.assert_array_equal(
+            np.asarray(sum_tree.sample(tree, key, 64)), sum_tree.find_jnp(tree, strata(tree, key, 64))
+        )
+
+
 def test_kernels_run_on_cpu_under_vmap_and_update_in_place():
     trees = jax.vmap(lambda _: sum_tree.init(100))(jnp.arange(4))
     indices = jnp.arange(8).reshape(4, 2) * 10
