@@ -2,9 +2,12 @@
 
 At capacities 2**16 and 2**20 rows (obs of 8 float32, 16 envs adding one row each per add,
 1-step transitions): ``add`` of 16 rows, ``sample`` of 256 transitions (with importance
-weights), and a priority update of 256 rows, each jitted on its own (state donated where it is
-replaced) and timed as the best of 5 rounds of back-to-back calls. Two more rows: ``update,
-then sample`` in one program (as ``train_step`` runs them: the previous batch's priorities
+weights; a new key each call), and a priority update of 256 rows (those a sample drew; other
+rows each call), each jitted on its own (state donated where it is
+replaced) and timed as the best of 7 rounds of back-to-back calls, after a warm-up round, with
+the rounds of the two libraries alternating (this VM's speed drifts by up to 2x over minutes,
+so measuring one library after the other skews the ratio). Two more rows: ``update, then
+sample`` in one program (as ``train_step`` runs them: the previous batch's priorities
 refreshed, then the next batch drawn), and the ``floor``, a call that only passes the donated
 state through (what every separate call costs before its own work). jaxdqn's ``add`` leaves the
 tree alone and its ``sync`` gives the new rows their priorities once per update, so the table also
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import platform
 import time
 
@@ -30,18 +34,23 @@ from jaxdqn.replay import make_replay
 ENVS, BATCH, OBS = 16, 256, 8
 
 
-def best_us(step, calls: int, rounds: int = 5) -> float:
-    """Best mean time per call over ``rounds`` rounds; ``step()`` runs one call and returns a
+def round_us(step, calls: int) -> float:
+    """Mean time per call of ``calls`` back-to-back calls; ``step()`` runs one call and returns a
     value to wait for."""
-    jax.block_until_ready(step())
-    best = np.inf
-    for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(calls):
-            out = step()
-        jax.block_until_ready(out)
-        best = min(best, (time.perf_counter() - start) / calls * 1e6)
-    return best
+    start = time.perf_counter()
+    for _ in range(calls):
+        out = step()
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / calls * 1e6
+
+
+def best_pair_us(ours, theirs, calls: int, rounds: int = 7) -> tuple[float, float]:
+    """Best time per call of each of two steps over ``rounds`` rounds that alternate between
+    them (so a slow spell of this shared VM hits both), after one warm-up round each (the first
+    rounds here run up to 1.5x slower)."""
+    round_us(ours, calls), round_us(theirs, calls)
+    times = [(round_us(ours, calls), round_us(theirs, calls)) for _ in range(rounds)]
+    return min(t for t, _ in times), min(t for _, t in times)
 
 
 def floor_step(holder: dict, touch):
@@ -56,7 +65,15 @@ def floor_step(holder: dict, touch):
     return step
 
 
-def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
+def fresh_draws(sample_indices, count: int):
+    """Endless iterators over ``count`` keys and over the rows each key samples
+    (``sample_indices(key)``): every call of a round draws or updates rows of its own, as
+    training does, instead of the rows a repeated key keeps in the caches."""
+    keys = list(jax.random.split(jax.random.key(1), count))
+    return itertools.cycle(keys), itertools.cycle([sample_indices(key) for key in keys])
+
+
+def jaxdqn_steps(capacity: int, calls: int) -> dict:
     replay = make_replay(capacity=capacity // ENVS, num_envs=ENVS, prioritized=True, sync_every=1)
     rng = np.random.default_rng(0)
     obs = jnp.asarray(rng.normal(size=(ENVS, OBS)), jnp.float32)
@@ -79,13 +96,12 @@ def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
         return holder["state"].count
 
     sample = jax.jit(lambda s, k: replay.sample(s, k, BATCH, 0.5))
-    key = jax.random.key(1)
-    batch = sample(holder["state"], key)
+    keys, indices = fresh_draws(lambda key: sample(holder["state"], key).index, calls)
     update = jax.jit(replay.update_priorities, donate_argnums=0)
     td = jnp.asarray(rng.normal(size=BATCH), jnp.float32)
 
     def update_step():
-        holder["state"] = update(holder["state"], batch.index, td)
+        holder["state"] = update(holder["state"], next(indices), td)
         return holder["state"].max_priority
 
     @functools.partial(jax.jit, donate_argnums=0)
@@ -94,20 +110,20 @@ def jaxdqn_costs(capacity: int, calls: int) -> dict[str, float]:
         return state, replay.sample(state, key, BATCH, 0.5)
 
     def fused_step():
-        holder["state"], drawn = update_then_sample(holder["state"], batch.index, key)
+        holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
         return drawn.index
 
     return {
-        "floor": best_us(floor_step(holder, lambda s: s._replace(count=s.count + 1)), calls),
-        "add": best_us(add_step, calls),
-        "add + sync": best_us(add_sync_step, calls),
-        "sample": best_us(lambda: sample(holder["state"], key), calls),
-        "update": best_us(update_step, calls),
-        "update, then sample (one program)": best_us(fused_step, calls),
+        "floor": floor_step(holder, lambda s: s._replace(count=s.count + 1)),
+        "add": add_step,
+        "add + sync": add_sync_step,
+        "sample": lambda: sample(holder["state"], next(keys)),
+        "update": update_step,
+        "update, then sample (one program)": fused_step,
     }
 
 
-def flashbax_costs(capacity: int, calls: int) -> dict[str, float]:
+def flashbax_steps(capacity: int, calls: int) -> dict:
     import flashbax
 
     buffer = flashbax.make_prioritised_flat_buffer(
@@ -131,13 +147,12 @@ def flashbax_costs(capacity: int, calls: int) -> dict[str, float]:
         return holder["state"].current_index
 
     sample = jax.jit(buffer.sample)
-    key = jax.random.key(1)
-    indices = sample(holder["state"], key).indices
+    keys, indices = fresh_draws(lambda key: sample(holder["state"], key).indices, calls)
     update = jax.jit(buffer.set_priorities, donate_argnums=0)
     priorities = jnp.asarray(np.abs(rng.normal(size=BATCH)) + 1e-6, jnp.float32)
 
     def update_step():
-        holder["state"] = update(holder["state"], indices, priorities)
+        holder["state"] = update(holder["state"], next(indices), priorities)
         return holder["state"].current_index
 
     @functools.partial(jax.jit, donate_argnums=0)
@@ -146,15 +161,16 @@ def flashbax_costs(capacity: int, calls: int) -> dict[str, float]:
         return state, buffer.sample(state, key)
 
     def fused_step():
-        holder["state"], drawn = update_then_sample(holder["state"], indices, key)
+        holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
         return drawn.indices
 
     return {
-        "floor": best_us(floor_step(holder, lambda s: s.replace(current_index=s.current_index + 1)), calls),
-        "add": best_us(add_step, calls),
-        "sample": best_us(lambda: sample(holder["state"], key), calls),
-        "update": best_us(update_step, calls),
-        "update, then sample (one program)": best_us(fused_step, calls),
+        "floor": floor_step(holder, lambda s: s.replace(current_index=s.current_index + 1)),
+        "add": add_step,
+        "add + sync": add_step,  # flashbax's add sets the priorities itself
+        "sample": lambda: sample(holder["state"], next(keys)),
+        "update": update_step,
+        "update, then sample (one program)": fused_step,
     }
 
 
@@ -168,14 +184,13 @@ def main() -> None:
     print("| capacity | operation | jaxdqn (us) | flashbax (us) | flashbax / jaxdqn |")
     print("|---|---|---|---|---|")
     for exponent in (16, 20):
-        ours = jaxdqn_costs(2**exponent, args.calls)
-        theirs = flashbax_costs(2**exponent, args.calls)
-        ours["sample + update"] = ours["sample"] + ours["update"]
-        theirs["sample + update"] = theirs["sample"] + theirs["update"]
+        ours, theirs = jaxdqn_steps(2**exponent, args.calls), flashbax_steps(2**exponent, args.calls)
+        times = {op: best_pair_us(ours[op], theirs[op], args.calls) for op in ours}
+        times["sample + update"] = tuple(a + b for a, b in zip(times["sample"], times["update"]))
         operations = ("floor", "add", "add + sync", "sample", "update", "sample + update")
         for op in (*operations, "update, then sample (one program)"):
-            peer = theirs.get("add" if op == "add + sync" else op)
-            print(f"| 2^{exponent} | {op} | {ours[op]:.1f} | {peer:.1f} | {peer / ours[op]:.2f}x |", flush=True)
+            mine, peer = times[op]
+            print(f"| 2^{exponent} | {op} | {mine:.1f} | {peer:.1f} | {peer / mine:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from llvmlite import ir
 from numba import carray, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -62,10 +63,25 @@ def _copy_bytes(typingctx, destination, source, count):
     return types.void(destination, source, count), codegen
 
 
+def _prefetch_address(typingctx, address):
+    """Start loading the cache line at an integer address (``llvm.prefetch``: a read, kept in
+    all cache levels); a hint, so any address is safe."""
+
+    def codegen(context, builder, signature, args):
+        word = ir.IntType(32)
+        declared = ir.FunctionType(ir.VoidType(), [cgutils.voidptr_t, word, word, word])
+        function = builder.module.declare_intrinsic("llvm.prefetch", [cgutils.voidptr_t], declared)
+        builder.call(function, [builder.inttoptr(args[0], cgutils.voidptr_t), word(0), word(3), word(1)])
+        return context.get_dummy_value()
+
+    return types.void(address), codegen
+
+
 # numba intrinsics: called without the typing context inside compiled code
 _pointer: Any = intrinsic(_pointer_from_address)
 _null: Any = intrinsic(_null_pointer)
 copy_bytes: Any = intrinsic(_copy_bytes)
+prefetch: Any = intrinsic(_prefetch_address)
 
 
 @njit(inline="always")

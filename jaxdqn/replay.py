@@ -32,6 +32,12 @@ batch's largest (computed as ``(p_i / min_j p_j)**-beta``, the same number with 
 that the ring overwrote with a valid one since it was drawn, one update ago, takes the error of
 the row it replaced: rare, and harmless beyond one stale priority).
 
+CPU kernels: on CPU the transitions of a sample (n-step windows, importance weights, both
+observations) and ``update_priorities`` each run as one kernel call (``jaxdqn.replay_kernels``),
+because XLA:CPU pays ~3-6 us per dependent kernel and the jnp programs chain about a dozen. The
+jnp programs stay the definition: they run on every other platform and with ``kernels=False``,
+and the tests hold the kernels to them. Frame-stacked buffers sample in jnp.
+
 Frame stacking (``frame_stack=K > 1``, pixel envs whose observation is ``[H, W, K]``, the last
 ``K`` frames channels-last): a row stores only its newest frame ``obs[..., -1]``, so each frame is
 stored once instead of ``2K`` times (``K`` stack slots, again as the next observation), and the

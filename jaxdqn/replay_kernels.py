@@ -27,6 +27,25 @@ REFRESH = "jaxdqn_replay_refresh_priorities"
 TERMINATED, TRUNCATED, RESET = 1, 2, 4
 
 
+LOOKAHEAD = 16  # draws between the prefetch of a draw's rows and the draw that reads them
+
+
+@njit(inline="always")
+def prefetch_window(storage, first_row, row, capacity, num_envs, n_step, row_bytes):
+    """Prefetch what the window from buffer row ``row`` reads: its rows' flags and rewards, its
+    action, and the observations at its start and at its likely end (``n_step`` rows on).
+    ``storage``: the addresses of ``(obs, action, reward, flags)``."""
+    obs, action, reward, flags = storage
+    slot, env = row // num_envs, row % num_envs
+    numba_ffi.prefetch(action + 4 * (first_row + row))
+    numba_ffi.prefetch(obs + (first_row + row) * row_bytes)
+    numba_ffi.prefetch(obs + (first_row + ((slot + n_step) % capacity) * num_envs + env) * row_bytes)
+    for step in range(n_step):
+        at = first_row + ((slot + step) % capacity) * num_envs + env
+        numba_ffi.prefetch(reward + 4 * at)
+        numba_ffi.prefetch(flags + at)
+
+
 @cfunc(numba_ffi.HANDLER, cache=True)
 def transitions_handler(frame):
     """``obs_tm1 [..., B, *obs]``, ``a_tm1 [..., B] int32``, ``r_t``, ``discount_t [..., B]
@@ -50,6 +69,7 @@ def transitions_handler(frame):
     if batch == 0:
         return numba_ffi.ok()
     buffer_rows = capacity * num_envs
+    storage = (obs, action.ctypes.data, reward.ctypes.data, flags.ctypes.data)
     buffers = rows.size // batch
     row_bytes = numba_ffi.arg_size(frame, 0) * itemsize // (buffers * buffer_rows)
     for buffer in range(buffers):
@@ -61,7 +81,11 @@ def transitions_handler(frame):
         for draw in draws:
             if priority[draw] > 0:
                 smallest = min(smallest, priority[draw])
+        for ahead in range(buffer * batch, min(buffer * batch + LOOKAHEAD, (buffer + 1) * batch)):
+            prefetch_window(storage, first_row, rows[ahead], capacity, num_envs, n_step, row_bytes)
         for draw in draws:
+            if draw + LOOKAHEAD < (buffer + 1) * batch:
+                prefetch_window(storage, first_row, rows[draw + LOOKAHEAD], capacity, num_envs, n_step, row_bytes)
             p = priority[draw]
             weight[draw] = (p / smallest) ** -beta[buffer] if p > 0 else np.float32(0.0)
             row = min(max(rows[draw], 0), buffer_rows - 1)  # clamped, as XLA's gathers clamp
@@ -121,11 +145,14 @@ def refresh_handler(frame):
     leaves, fresh = np.empty(entries, np.int64), np.empty(entries, np.float32)
     touched = np.empty(entries, np.int64)
     for buffer in range(count.size):
-        largest = max_priority[buffer]
+        largest, first_row = max_priority[buffer], buffer * capacity * num_envs
+        for at in range(buffer * entries, (buffer + 1) * entries):  # start loading the rows' flags and leaves
+            row = min(max(index[at], 0), capacity * num_envs - 1)
+            numba_ffi.prefetch(flags.ctypes.data + first_row + row)
+            numba_ffi.prefetch(out.ctypes.data + 4 * (buffer * num_nodes + row))
         for entry in range(entries):
             at = buffer * entries + entry
             fresh[entry] = priority = (abs(td[at]) + eps[buffer]) ** alpha[buffer]
-            first_row = buffer * capacity * num_envs
             valid = row_valid(flags, first_row, count[buffer], capacity, num_envs, history, index[at])
             usable = np.isfinite(priority) and valid
             leaves[entry] = index[at] if usable else -1

@@ -13,7 +13,7 @@ total is a fresh float32 sum of the current leaves and does not drift however ma
 so a zero-priority or never-written leaf is never returned, not even for a draw at the very top
 of the range where float rounding would otherwise run past the last child.
 
-On CPU, ``set`` and ``find`` (so ``sample``) run as one kernel call each
+On CPU, ``set``, ``find`` and ``sample`` (its uniforms included) run as one kernel call each
 (``jaxdqn.sum_tree_kernels``: the same descent and the same in-place update, compiled with
 numba), because XLA:CPU pays ~3-6 us per dependent kernel and the jnp versions chain one or two
 per level; elsewhere (GPU, TPU) the jnp versions ``set_jnp`` and ``find_jnp`` run.

@@ -1,4 +1,5 @@
-"""CPU kernels of the sum tree: the whole ``find`` descent, and the whole ``set``, each one call.
+"""CPU kernels of the sum tree: the whole ``find`` descent, the whole stratified ``sample``
+(uniforms included) and the whole ``set``, each one call.
 
 On XLA:CPU every dependent kernel of a program costs ~3-6 us of latency whatever its size, so
 the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
@@ -9,7 +10,9 @@ sharding, XLA gathers the trees onto every device around each call (correct, at 
 copy): it has no partitioning rule for a custom call.
 
 ``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
-items for the same tree. ``set`` updates the tree in place (its output aliases the input: XLA
+items for the same tree. ``sample`` computes ``jax.random.uniform``'s numbers itself (the
+Threefry-2x32 hash of a threefry key's data), because XLA:CPU runs threefry as a rolled loop of
+~5 dependent kernels per round (~10 us); it then draws exactly what the jnp path draws. ``set`` updates the tree in place (its output aliases the input: XLA
 copies only if the caller keeps the old tree alive); it writes the leaves in order (the last
 duplicate wins), then recomputes each touched parent, level by level, as a fresh sum of its
 children. The sums may round differently from the jnp path's reductions, within float32 rounding.
@@ -33,30 +36,48 @@ SAMPLE = "jaxdqn_sum_tree_sample"
 SET = "jaxdqn_sum_tree_set"
 
 
+LOOKAHEAD = 16  # draws between the prefetch of a node's children and the draw that reads them
+
+
 @njit(inline="always")
-def descend(nodes, base, offsets, branching, target):
-    """The item whose prefix range holds ``target``, in the tree at ``nodes[base:]`` (the float32
-    steps of ``jaxdqn.sum_tree.find_jnp``, in its order)."""
-    node = 0
+def pick_child(nodes, first, branching, target):
+    """``(child, target left)``: the child of the node whose children start at ``nodes[first]``
+    that holds ``target`` (the float32 steps of ``jaxdqn.sum_tree.find_jnp``, in its order)."""
+    running = below_last = np.float32(0.0)
+    last = 0
+    for child in range(branching):
+        mass = nodes[first + child]
+        upper = running + mass
+        if upper > target:  # the first child not wholly below the target
+            return child, target - running
+        if mass > 0:
+            last, below_last = child, running
+        running = upper
+    return last, target - below_last  # the target is at or above this node's mass (rounding)
+
+
+@njit
+def descend(nodes, base, offsets, branching, targets, found, priorities):
+    """``found [B]`` items whose prefix ranges hold ``targets [B]`` (overwritten) in the tree at
+    ``nodes[base:]``, and their ``priorities [B]``.
+
+    Breadth-first: all draws descend one level before any goes deeper, and each draw's children
+    are prefetched ``LOOKAHEAD`` draws ahead, so the cache misses of a large tree (a random leaf
+    row of 2**20 is one) overlap instead of queueing one after another."""
+    count = targets.size
+    node = np.zeros(count, np.int64)
+    address = nodes.ctypes.data + 4 * base
     for level in range(offsets.size - 1, -1, -1):
-        first = base + offsets[level] + node * branching
-        running = below_last = np.float32(0.0)
-        chosen, last = -1, 0
-        for child in range(branching):
-            mass = nodes[first + child]
-            upper = running + mass
-            if upper > target:  # the first child not wholly below the target
-                chosen = child
-                target = target - running
-                break
-            if mass > 0:
-                last, below_last = child, running
-            running = upper
-        if chosen < 0:  # the target is at or above this node's mass (rounding)
-            chosen = last
-            target = target - below_last
-        node = node * branching + chosen
-    return node
+        start = offsets[level]
+        for draw in range(min(LOOKAHEAD, count)):
+            numba_ffi.prefetch(address + 4 * (start + node[draw] * branching))
+        for draw in range(count):
+            if draw + LOOKAHEAD < count:
+                numba_ffi.prefetch(address + 4 * (start + node[draw + LOOKAHEAD] * branching))
+            child, targets[draw] = pick_child(nodes, base + start + node[draw] * branching, branching, targets[draw])
+            node[draw] = node[draw] * branching + child
+    for draw in range(count):
+        found[draw], priorities[draw] = node[draw], nodes[base + node[draw]]
 
 
 @cfunc(numba_ffi.HANDLER, cache=True)
@@ -68,15 +89,13 @@ def find_handler(frame):
     nodes, targets = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
-    branching, offsets = layout[1], layout[2:]
     num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
     if batch == 0:
         return numba_ffi.ok()
     for tree in range(targets.size // batch):
-        base = tree * num_nodes
-        for query in range(tree * batch, (tree + 1) * batch):
-            found[query] = node = descend(nodes, base, offsets, branching, targets[query])
-            priorities[query] = nodes[base + node]
+        draws = slice(tree * batch, (tree + 1) * batch)
+        left = targets[draws].copy()
+        descend(nodes, tree * num_nodes, layout[2:], layout[1], left, found[draws], priorities[draws])
     return numba_ffi.ok()
 
 
@@ -115,13 +134,14 @@ def sample_handler(frame):
     layout = numba_ffi.attr_i64(frame)
     branching, offsets = layout[1], layout[2:]
     num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.ret_last_dim(frame, 0)
+    targets = np.empty(batch, np.float32)
     for tree in range(total.size):
-        base, key_0, key_1 = tree * num_nodes, np.int64(key[2 * tree]), np.int64(key[2 * tree + 1])
+        key_0, key_1 = np.int64(key[2 * tree]), np.int64(key[2 * tree + 1])
         stratum = total[tree] / np.float32(batch)
         for draw in range(batch):
-            target = (np.float32(draw) + threefry_uniform(key_0, key_1, draw)) * stratum
-            found[tree * batch + draw] = node = descend(nodes, base, offsets, branching, target)
-            priorities[tree * batch + draw] = nodes[base + node]
+            targets[draw] = (np.float32(draw) + threefry_uniform(key_0, key_1, draw)) * stratum
+        draws = slice(tree * batch, (tree + 1) * batch)
+        descend(nodes, tree * num_nodes, offsets, branching, targets, found[draws], priorities[draws])
     return numba_ffi.ok()
 
 
