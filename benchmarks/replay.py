@@ -65,6 +65,32 @@ def floor_step(holder: dict, touch):
     return step
 
 
+LOOPED = "update, then sample, in a jitted loop (per iteration)"
+LOOP_ITERATIONS = 100
+
+
+def looped_step(holder: dict, iteration, index):
+    """A call that runs ``LOOP_ITERATIONS`` iterations of ``iteration(state, index, key) ->
+    (state, next index)`` in one ``fori_loop`` (a new key each, folded in), as a training program
+    runs them: the cost of the work itself, without a call's dispatch; the time is per iteration."""
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def loop(state, index, key):
+        def body(i, carry):
+            return iteration(*carry, jax.random.fold_in(key, i))
+
+        return jax.lax.fori_loop(0, LOOP_ITERATIONS, body, (state, index))
+
+    keys = itertools.cycle(jax.random.split(jax.random.key(2), 16))
+    carry = {"index": index}
+
+    def step():
+        holder["state"], carry["index"] = loop(holder["state"], carry["index"], next(keys))
+        return carry["index"]
+
+    return step
+
+
 def fresh_draws(sample_indices, count: int):
     """Endless iterators over ``count`` keys and over the rows each key samples
     (``sample_indices(key)``): every call of a round draws or updates rows of its own, as
@@ -113,6 +139,10 @@ def jaxdqn_steps(capacity: int, calls: int) -> dict:
         holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
         return drawn.index
 
+    def iteration(state, index, key):
+        state = replay.update_priorities(state, index, td)
+        return state, replay.sample(state, key, BATCH, 0.5).index
+
     return {
         "floor": floor_step(holder, lambda s: s._replace(count=s.count + 1)),
         "add": add_step,
@@ -120,6 +150,7 @@ def jaxdqn_steps(capacity: int, calls: int) -> dict:
         "sample": lambda: sample(holder["state"], next(keys)),
         "update": update_step,
         "update, then sample (one program)": fused_step,
+        LOOPED: looped_step(holder, iteration, next(indices)),
     }
 
 
@@ -164,6 +195,10 @@ def flashbax_steps(capacity: int, calls: int) -> dict:
         holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
         return drawn.indices
 
+    def iteration(state, indices, key):
+        state = buffer.set_priorities(state, indices, priorities)
+        return state, buffer.sample(state, key).indices
+
     return {
         "floor": floor_step(holder, lambda s: s.replace(current_index=s.current_index + 1)),
         "add": add_step,
@@ -171,6 +206,7 @@ def flashbax_steps(capacity: int, calls: int) -> dict:
         "sample": lambda: sample(holder["state"], next(keys)),
         "update": update_step,
         "update, then sample (one program)": fused_step,
+        LOOPED: looped_step(holder, iteration, next(indices)),
     }
 
 
@@ -185,10 +221,12 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for exponent in (16, 20):
         ours, theirs = jaxdqn_steps(2**exponent, args.calls), flashbax_steps(2**exponent, args.calls)
-        times = {op: best_pair_us(ours[op], theirs[op], args.calls) for op in ours}
+        times = {op: best_pair_us(ours[op], theirs[op], args.calls) for op in ours if op != LOOPED}
+        looped = best_pair_us(ours[LOOPED], theirs[LOOPED], max(args.calls // LOOP_ITERATIONS, 3))
+        times[LOOPED] = tuple(t / LOOP_ITERATIONS for t in looped)
         times["sample + update"] = tuple(a + b for a, b in zip(times["sample"], times["update"]))
         operations = ("floor", "add", "add + sync", "sample", "update", "sample + update")
-        for op in (*operations, "update, then sample (one program)"):
+        for op in (*operations, "update, then sample (one program)", LOOPED):
             mine, peer = times[op]
             print(f"| 2^{exponent} | {op} | {mine:.1f} | {peer:.1f} | {peer / mine:.2f}x |", flush=True)
 

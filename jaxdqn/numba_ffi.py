@@ -130,18 +130,52 @@ def _size(buffer):
     return size
 
 
-@njit(inline="always")
-def last_dim(frame_pointer, position) -> int:
-    """Length of the last axis of argument ``position`` (1 for a scalar)."""
-    buffer = _buffer(frame_pointer, 9, position)
-    return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
+def _shape_reader(table_word: int):
+    """A compiled reader of the shape of one buffer of the table at frame word ``table_word``
+    (arguments 9, results 14): ``reader(frame_pointer, position)``, an int64 array of its axes'
+    lengths (empty for a scalar)."""
+
+    @njit(inline="always")
+    def reader(frame_pointer, position):
+        buffer = _buffer(frame_pointer, table_word, position)
+        return _words(buffer[5], buffer[4])
+
+    return reader
+
+
+arg_dims = _shape_reader(9)
+ret_dims = _shape_reader(14)
 
 
 @njit(inline="always")
-def ret_last_dim(frame_pointer, position) -> int:
-    """Length of the last axis of result ``position`` (1 for a scalar)."""
-    buffer = _buffer(frame_pointer, 14, position)
-    return _words(buffer[5], buffer[4])[buffer[4] - 1] if buffer[4] > 0 else 1
+def last_dim(dims) -> int:
+    """Length of the last axis of a shape from ``arg_dims`` / ``ret_dims`` (1 for a scalar)."""
+    return dims[dims.size - 1] if dims.size > 0 else 1
+
+
+@njit(inline="always")
+def leading_size(dims, lead) -> int:
+    """Product of the first ``lead`` lengths of a shape: the entries of its batch axes."""
+    size = 1
+    for axis in range(lead):
+        size *= dims[axis]
+    return size
+
+
+@njit(inline="always")
+def broadcast_source(batch_dims, operand_dims, entry, lead) -> int:
+    """Which batch entry of an operand of shape ``operand_dims`` the call's batch entry ``entry``
+    reads, under ``vmap_method="expand_dims"``: every operand then has the call's ``lead``
+    leading batch axes, each of the results' length ``batch_dims`` or of length 1 (broadcast);
+    ``entry`` and the result count row-major."""
+    source, stride = 0, 1
+    for axis in range(lead - 1, -1, -1):
+        index = entry % batch_dims[axis]
+        entry //= batch_dims[axis]
+        if operand_dims[axis] != 1:
+            source += index * stride
+        stride *= operand_dims[axis]
+    return source
 
 
 def _flat_array(table_word: int, dtype):

@@ -1,15 +1,21 @@
-"""CPU kernel of the replay's n-step assembly: the transitions that start at sampled rows, one call.
+"""CPU kernels of the replay: the transitions that start at sampled rows, and the priority
+refresh of ``update_priorities``, one call each.
 
 ``jaxdqn.replay`` builds each sampled transition from 1-step rows: the window's flags and
-rewards, its return and discount, then the observations at both of its ends. In jnp that is a
-chain of about a dozen dependent gathers and fusions, and XLA:CPU pays ~3-6 us of latency for
-each whatever its size, so on CPU this kernel does the whole walk in one FFI call
-(``jaxdqn.numba_ffi``), looping over the buffers of any leading batch axes, so it works under
-``jax.vmap`` (``vmap_method="broadcast_all"``) and inside any jitted program.
+rewards, its return and discount, the observations at both of its ends and the importance
+weights. In jnp that is a chain of about a dozen dependent gathers and fusions, and XLA:CPU pays
+~3-6 us of latency for each whatever its size, so on CPU ``transitions_handler`` does the whole
+walk in one FFI call (``jaxdqn.numba_ffi``); ``refresh_handler`` likewise computes the new
+priorities, checks each row's validity, writes the sum tree in place (``sum_tree_kernels``) and
+the running max. Both loop over any leading batch axes, so they work under ``jax.vmap`` and
+inside any jitted program; the transitions broadcast unbatched operands themselves
+(``vmap_method="expand_dims"``), so many keys sampling one buffer read it in place.
 
-The kernel repeats the jnp window rule step for step (``jaxdqn.replay``'s ``transitions``) and
-its float32 arithmetic in the same order; observations of any dtype and shape are copied as
-bytes. Frame-stacked buffers keep the jnp path (their stacks are rebuilt from earlier rows).
+The kernels repeat the jnp rules step for step (``jaxdqn.replay``'s ``window_jnp``,
+``importance_weights``, ``row_valid`` and ``refresh_jnp``) and their float32 arithmetic in the
+same order; observations of any dtype and shape are copied as bytes. Each draw's rows are
+prefetched a few draws ahead, so the cache misses of a large buffer overlap. Frame-stacked
+buffers keep the jnp path for sampling (their stacks are rebuilt from earlier rows).
 """
 
 from __future__ import annotations
@@ -25,23 +31,22 @@ TRANSITIONS = "jaxdqn_replay_transitions"
 REFRESH = "jaxdqn_replay_refresh_priorities"
 # the flag bits of jaxdqn.replay (restated: this module must not import it, it imports this one)
 TERMINATED, TRUNCATED, RESET = 1, 2, 4
-
-
 LOOKAHEAD = 16  # draws between the prefetch of a draw's rows and the draw that reads them
 
 
 @njit(inline="always")
-def prefetch_window(storage, first_row, row, capacity, num_envs, n_step, row_bytes):
+def prefetch_window(storage, row, capacity, num_envs, n_step, row_bytes):
     """Prefetch what the window from buffer row ``row`` reads: its rows' flags and rewards, its
     action, and the observations at its start and at its likely end (``n_step`` rows on).
-    ``storage``: the addresses of ``(obs, action, reward, flags)``."""
+    ``storage``: the addresses of the buffer's ``(obs, action, reward, flags)``; any address is
+    safe to prefetch."""
     obs, action, reward, flags = storage
     slot, env = row // num_envs, row % num_envs
-    numba_ffi.prefetch(action + 4 * (first_row + row))
-    numba_ffi.prefetch(obs + (first_row + row) * row_bytes)
-    numba_ffi.prefetch(obs + (first_row + ((slot + n_step) % capacity) * num_envs + env) * row_bytes)
+    numba_ffi.prefetch(action + 4 * row)
+    numba_ffi.prefetch(obs + row * row_bytes)
+    numba_ffi.prefetch(obs + (((slot + n_step) % capacity) * num_envs + env) * row_bytes)
     for step in range(n_step):
-        at = first_row + ((slot + step) % capacity) * num_envs + env
+        at = ((slot + step) % capacity) * num_envs + env
         numba_ffi.prefetch(reward + 4 * at)
         numba_ffi.prefetch(flags + at)
 
@@ -65,47 +70,61 @@ def transitions_handler(frame):
     obs_tm1, a_tm1 = numba_ffi.ret_address(frame, 0), numba_ffi.ret_i32(frame, 1)
     r_t, discount_t, obs_t = numba_ffi.ret_f32(frame, 2), numba_ffi.ret_f32(frame, 3), numba_ffi.ret_address(frame, 4)
     weight = numba_ffi.ret_f32(frame, 5)
-    batch = numba_ffi.last_dim(frame, 5)
-    if batch == 0:
-        return numba_ffi.ok()
+    shape = numba_ffi.ret_dims(frame, 1)  # [..., B]: the call's batch axes, then the draws
+    lead, batch = shape.size - 1, numba_ffi.last_dim(shape)
     buffer_rows = capacity * num_envs
-    storage = (obs, action.ctypes.data, reward.ctypes.data, flags.ctypes.data)
-    buffers = rows.size // batch
-    row_bytes = numba_ffi.arg_size(frame, 0) * itemsize // (buffers * buffer_rows)
-    for buffer in range(buffers):
-        first_row = buffer * buffer_rows
-        newest = (count[buffer] - 1) % capacity
-        discount_per_step = gamma[buffer]
-        draws = range(buffer * batch, (buffer + 1) * batch)
+    obs_shape = numba_ffi.arg_dims(frame, 0)
+    row_bytes = numba_ffi.arg_size(frame, 0) * itemsize // max(numba_ffi.leading_size(obs_shape, lead) * buffer_rows, 1)
+    read = np.empty(9, np.int64)  # the batch entry of each operand that a call's entry reads
+    for entry in range(numba_ffi.leading_size(shape, lead)):
+        for operand in range(9):  # batch axes of length 1 broadcast
+            read[operand] = numba_ffi.broadcast_source(shape, numba_ffi.arg_dims(frame, operand), entry, lead)
+        obs_row, action_row, reward_row, flags_row = (
+            read[0] * buffer_rows,
+            read[1] * buffer_rows,
+            read[2] * buffer_rows,
+            read[3] * buffer_rows,
+        )
+        count_of, rows_of, priority_of, beta_of, gamma_of = read[4], read[5], read[6], read[7], read[8]
+        storage = (
+            obs + obs_row * row_bytes,
+            action.ctypes.data + 4 * action_row,
+            reward.ctypes.data + 4 * reward_row,
+            flags.ctypes.data + flags_row,
+        )
+        newest = (count[count_of] - 1) % capacity
+        discount_per_step, exponent = gamma[gamma_of], beta[beta_of]
+        first_draw = rows_of * batch  # this entry's rows are rows[first_draw : first_draw + batch]
         smallest = np.float32(np.inf)
-        for draw in draws:
-            if priority[draw] > 0:
-                smallest = min(smallest, priority[draw])
-        for ahead in range(buffer * batch, min(buffer * batch + LOOKAHEAD, (buffer + 1) * batch)):
-            prefetch_window(storage, first_row, rows[ahead], capacity, num_envs, n_step, row_bytes)
-        for draw in draws:
-            if draw + LOOKAHEAD < (buffer + 1) * batch:
-                prefetch_window(storage, first_row, rows[draw + LOOKAHEAD], capacity, num_envs, n_step, row_bytes)
-            p = priority[draw]
-            weight[draw] = (p / smallest) ** -beta[buffer] if p > 0 else np.float32(0.0)
-            row = min(max(rows[draw], 0), buffer_rows - 1)  # clamped, as XLA's gathers clamp
+        for source in range(priority_of * batch, (priority_of + 1) * batch):
+            if priority[source] > 0:
+                smallest = min(smallest, priority[source])
+        for ahead in range(min(LOOKAHEAD, batch)):
+            prefetch_window(storage, rows[first_draw + ahead], capacity, num_envs, n_step, row_bytes)
+        for draw in range(batch):
+            if draw + LOOKAHEAD < batch:
+                prefetch_window(storage, rows[first_draw + draw + LOOKAHEAD], capacity, num_envs, n_step, row_bytes)
+            out = entry * batch + draw
+            p = priority[priority_of * batch + draw]
+            weight[out] = (p / smallest) ** -exponent if p > 0 else np.float32(0.0)
+            row = min(max(rows[first_draw + draw], 0), buffer_rows - 1)  # clamped, as XLA's gathers clamp
             slot, env = row // num_envs, row % num_envs
             available = (newest - slot) % capacity  # rows written after the start row
             ret, discount, length = np.float32(0.0), np.float32(1.0), 0
             for step in range(min(n_step, available)):
-                at = first_row + ((slot + step) % capacity) * num_envs + env
-                bits = flags[at]
+                at = ((slot + step) % capacity) * num_envs + env
+                bits = flags[flags_row + at]
                 if bits & RESET:
                     break
-                ret = ret + discount * reward[at]
+                ret = ret + discount * reward[reward_row + at]
                 length += 1
                 discount = discount * discount_per_step * np.float32(0.0 if bits & TERMINATED else 1.0)
                 if bits & (TERMINATED | TRUNCATED):
                     break
-            a_tm1[draw], r_t[draw], discount_t[draw] = action[first_row + row], ret, discount
+            a_tm1[out], r_t[out], discount_t[out] = action[action_row + row], ret, discount
             end = ((slot + length) % capacity) * num_envs + env
-            numba_ffi.copy_bytes(obs_tm1 + draw * row_bytes, obs + (first_row + row) * row_bytes, row_bytes)
-            numba_ffi.copy_bytes(obs_t + draw * row_bytes, obs + (first_row + end) * row_bytes, row_bytes)
+            numba_ffi.copy_bytes(obs_tm1 + out * row_bytes, storage[0] + row * row_bytes, row_bytes)
+            numba_ffi.copy_bytes(obs_t + out * row_bytes, storage[0] + end * row_bytes, row_bytes)
     return numba_ffi.ok()
 
 
@@ -141,7 +160,10 @@ def refresh_handler(frame):
     out, max_out = numba_ffi.ret_f32(frame, 0), numba_ffi.ret_f32(frame, 1)
     if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
         out[:] = nodes
-    num_nodes, entries = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 3)
+    num_nodes, entries = (
+        numba_ffi.last_dim(numba_ffi.arg_dims(frame, 0)),
+        numba_ffi.last_dim(numba_ffi.arg_dims(frame, 3)),
+    )
     leaves, fresh = np.empty(entries, np.int64), np.empty(entries, np.float32)
     touched = np.empty(entries, np.int64)
     for buffer in range(count.size):
@@ -187,7 +209,7 @@ def n_step_transitions(obs, action, reward, flags, count, rows, priority, beta, 
     frames = jax.ShapeDtypeStruct((*rows.shape, *obs.shape[2:]), obs.dtype)
     scalars = jax.ShapeDtypeStruct(rows.shape, jnp.float32)
     shapes = (frames, jax.ShapeDtypeStruct(rows.shape, jnp.int32), scalars, scalars, frames, scalars)
-    call = jax.ffi.ffi_call(TRANSITIONS, shapes, vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(TRANSITIONS, shapes, vmap_method="expand_dims")
     layout = np.array([capacity, num_envs, n_step, np.dtype(obs.dtype).itemsize], np.int64)
     scalars_in = (jnp.asarray(count, jnp.int32), rows.astype(jnp.int32), priority.astype(jnp.float32))
     return call(obs, action, reward, flags, *scalars_in, jnp.float32(beta), jnp.float32(gamma), layout=layout)

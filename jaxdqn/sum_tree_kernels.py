@@ -5,17 +5,22 @@ On XLA:CPU every dependent kernel of a program costs ~3-6 us of latency whatever
 the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
 scatter and a gather per level). These kernels do the same work as one FFI call each
 (``jaxdqn.numba_ffi``), looping over the trees of any leading batch axes, so they work under
-``jax.vmap`` (``vmap_method="broadcast_all"``) and inside any jitted program. Under a member
-sharding, XLA gathers the trees onto every device around each call (correct, at the cost of a
-copy): it has no partitioning rule for a custom call.
+``jax.vmap`` and inside any jitted program. The read-only ``find`` and ``sample`` broadcast
+unbatched operands themselves (``vmap_method="expand_dims"``), so many queries of one tree read
+it in place; ``set`` gets every operand batched (a shared tree updated per query is a copy per
+query anyway). Under a member sharding, XLA gathers the trees onto every device around each
+call (correct, at the cost of a copy): it has no partitioning rule for a custom call.
 
 ``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
-items for the same tree. ``sample`` computes ``jax.random.uniform``'s numbers itself (the
-Threefry-2x32 hash of a threefry key's data), because XLA:CPU runs threefry as a rolled loop of
-~5 dependent kernels per round (~10 us); it then draws exactly what the jnp path draws. ``set`` updates the tree in place (its output aliases the input: XLA
-copies only if the caller keeps the old tree alive); it writes the leaves in order (the last
-duplicate wins), then recomputes each touched parent, level by level, as a fresh sum of its
-children. The sums may round differently from the jnp path's reductions, within float32 rounding.
+items for the same tree; it descends breadth-first, all draws one level at a time, prefetching
+each draw's children a few draws ahead, so the cache misses of a large tree overlap. ``sample``
+computes ``jax.random.uniform``'s numbers itself (the Threefry-2x32 hash of a threefry key's
+data), because XLA:CPU runs threefry as a rolled loop of ~5 dependent kernels per round
+(~10 us); it then draws exactly what the jnp path draws. ``set`` updates the tree in place (its
+output aliases the input: XLA copies only if the caller keeps the old tree alive); it writes the
+leaves in order (the last duplicate wins), then recomputes each touched parent, level by level,
+as a fresh sum of its children. The sums may round differently from the jnp path's reductions,
+within float32 rounding.
 
 Importing this module compiles the kernels (cached on disk by numba) and registers them;
 ``jaxdqn.sum_tree`` imports it when it first traces a CPU program.
@@ -83,18 +88,24 @@ def descend(nodes, base, offsets, branching, targets, found, priorities):
 @cfunc(numba_ffi.HANDLER, cache=True)
 def find_handler(frame):
     """``items [..., B] int32`` and their ``priorities [..., B] float32`` from ``nodes [..., N]
-    float32`` and ``targets [..., B] float32``; attribute ``[capacity, branching, *level offsets]``."""
+    float32`` and ``targets [..., B] float32`` (leading axes broadcast, ``expand_dims``);
+    attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
     nodes, targets = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
-    num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
-    if batch == 0:
-        return numba_ffi.ok()
-    for tree in range(targets.size // batch):
-        draws = slice(tree * batch, (tree + 1) * batch)
-        left = targets[draws].copy()
+    shape, tree_shape, target_shape = (
+        numba_ffi.ret_dims(frame, 0),
+        numba_ffi.arg_dims(frame, 0),
+        numba_ffi.arg_dims(frame, 1),
+    )
+    lead, num_nodes, batch = shape.size - 1, numba_ffi.last_dim(tree_shape), numba_ffi.last_dim(shape)
+    for entry in range(numba_ffi.leading_size(shape, lead)):
+        tree = numba_ffi.broadcast_source(shape, tree_shape, entry, lead)
+        query = numba_ffi.broadcast_source(shape, target_shape, entry, lead)
+        draws = slice(entry * batch, (entry + 1) * batch)
+        left = targets[query * batch : (query + 1) * batch].copy()
         descend(nodes, tree * num_nodes, layout[2:], layout[1], left, found[draws], priorities[draws])
     return numba_ffi.ok()
 
@@ -132,16 +143,20 @@ def sample_handler(frame):
     nodes, key, total = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_u32(frame, 1), numba_ffi.arg_f32(frame, 2)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
-    branching, offsets = layout[1], layout[2:]
-    num_nodes, batch = numba_ffi.last_dim(frame, 0), numba_ffi.ret_last_dim(frame, 0)
+    shape, tree_shape = numba_ffi.ret_dims(frame, 0), numba_ffi.arg_dims(frame, 0)
+    key_shape, total_shape = numba_ffi.arg_dims(frame, 1), numba_ffi.arg_dims(frame, 2)
+    lead, num_nodes, batch = shape.size - 1, numba_ffi.last_dim(tree_shape), numba_ffi.last_dim(shape)
     targets = np.empty(batch, np.float32)
-    for tree in range(total.size):
-        key_0, key_1 = np.int64(key[2 * tree]), np.int64(key[2 * tree + 1])
-        stratum = total[tree] / np.float32(batch)
+    for entry in range(numba_ffi.leading_size(shape, lead)):
+        tree = numba_ffi.broadcast_source(shape, tree_shape, entry, lead)
+        pair = 2 * numba_ffi.broadcast_source(shape, key_shape, entry, lead)
+        stratum = total[numba_ffi.broadcast_source(shape, total_shape, entry, lead)] / np.float32(batch)
         for draw in range(batch):
-            targets[draw] = (np.float32(draw) + threefry_uniform(key_0, key_1, draw)) * stratum
-        draws = slice(tree * batch, (tree + 1) * batch)
-        descend(nodes, tree * num_nodes, offsets, branching, targets, found[draws], priorities[draws])
+            targets[draw] = (
+                np.float32(draw) + threefry_uniform(np.int64(key[pair]), np.int64(key[pair + 1]), draw)
+            ) * stratum
+        draws = slice(entry * batch, (entry + 1) * batch)
+        descend(nodes, tree * num_nodes, layout[2:], layout[1], targets, found[draws], priorities[draws])
     return numba_ffi.ok()
 
 
@@ -191,7 +206,10 @@ def set_handler(frame):
     nodes, indices, values = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 1), numba_ffi.arg_f32(frame, 2)
     out = numba_ffi.ret_f32(frame, 0)
     layout = numba_ffi.attr_i64(frame)
-    num_nodes, count = numba_ffi.last_dim(frame, 0), numba_ffi.last_dim(frame, 1)
+    num_nodes, count = (
+        numba_ffi.last_dim(numba_ffi.arg_dims(frame, 0)),
+        numba_ffi.last_dim(numba_ffi.arg_dims(frame, 1)),
+    )
     if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
         out[:] = nodes
     if count == 0:
@@ -226,7 +244,7 @@ def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: 
     """``(items, priorities)``, each ``[..., B]``, of ``targets [..., B]`` in the trees
     ``nodes [..., num_nodes]`` (``jaxdqn.sum_tree.find``)."""
     shapes = (jax.ShapeDtypeStruct(targets.shape, jnp.int32), jax.ShapeDtypeStruct(targets.shape, jnp.float32))
-    call = jax.ffi.ffi_call(FIND, shapes, vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(FIND, shapes, vmap_method="expand_dims")
     items, priorities = call(nodes, targets, layout=tree_layout(nodes, targets, capacity, branching))
     return items, priorities
 
@@ -244,7 +262,7 @@ def sample_leaves(
     layout = tree_layout(nodes, key_data, capacity, branching)
     draws = (*nodes.shape[:-1], batch_size)
     shapes = (jax.ShapeDtypeStruct(draws, jnp.int32), jax.ShapeDtypeStruct(draws, jnp.float32))
-    call = jax.ffi.ffi_call(SAMPLE, shapes, vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(SAMPLE, shapes, vmap_method="expand_dims")
     total = jnp.broadcast_to(jnp.asarray(total, jnp.float32), nodes.shape[:-1])
     items, priorities = call(nodes, key_data, total, layout=layout)
     return items, priorities

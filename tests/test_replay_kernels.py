@@ -111,3 +111,14 @@ def test_kernel_wrappers_name_the_misfit_argument():
         )
     with pytest.raises(ValueError, match=r"flags of shape \(4, 2\) .* do not fit a tree over 16 rows"):
         refresh_priorities(sum_tree.init(16), flags, 0, rows, priority, 1.0, 0.6, 1e-6, 0)
+
+
+def test_keys_vmapped_over_one_shared_buffer_read_it_in_place():
+    replay, without, state = both(capacity=40, num_envs=3, steps=90, n_step=3, prioritized=True, seed=4)
+    keys = jax.random.split(jax.random.key(8), 5)
+    program = jax.jit(jax.vmap(lambda s, k: replay.sample(s, k, 64, 0.5), in_axes=(None, 0)))
+    compiled = program.lower(state, keys).compile().as_text()
+    assert "f32[5,40,3," not in compiled and "f32[5,144]" not in compiled  # no per-key copy of obs or the tree
+    batches = program(state, keys)
+    for g in range(5):
+        assert_same_batches(jax.tree.map(lambda x, g=g: x[g], batches), without.sample(state, keys[g], 64, 0.5))

@@ -230,6 +230,11 @@ def test_kernels_run_on_cpu_under_vmap_and_update_in_place():
     find_jit = jax.jit(jax.vmap(sum_tree.find, in_axes=(0, None)))
     assert "jaxdqn_sum_tree_find" in find_jit.lower(trees, targets).as_text()
     np.testing.assert_array_equal(np.asarray(find_jit(trees, targets)), [[0, 10], [20, 30], [40, 50], [60, 60]])
+    tree = jax.tree.map(lambda x: x[1], trees)  # one tree, the targets batched: read in place, not copied
+    shared_jit = jax.jit(jax.vmap(sum_tree.find, in_axes=(None, 0)))
+    batched_targets = jnp.array([[0.5, 5.0], [2.9, 3.1], [6.9, 7.5]])
+    assert "f32[3,128]" not in shared_jit.lower(tree, batched_targets).compile().as_text()
+    np.testing.assert_array_equal(np.asarray(shared_jit(tree, batched_targets)), [[20, 30], [20, 30], [30, 30]])
 
 
 def test_kernels_accept_trees_sharded_over_devices():
