@@ -2,9 +2,12 @@
 
 A handler is a ``@numba.cfunc(HANDLER)`` function taking the ``XLA_FFI_CallFrame*`` of one call
 and returning a null ``XLA_FFI_Error*``. It begins with ``if answer_metadata(frame): return
-ok()`` and then reads its buffers with ``arg_f32`` / ``arg_i32`` / ``ret_f32`` / ... and its
-single array attribute with ``attr_i64``; ``register`` makes it an FFI target for the CPU, which
-``jax.ffi.ffi_call`` then calls as one operation inside any jitted program.
+ok()`` and then reads its buffers with ``arg_f32`` / ``arg_i32`` / ``ret_f32`` / ... (flat
+arrays), ``arg_address`` / ``ret_address`` (raw addresses, for ``copy_bytes`` and ``prefetch``)
+and ``arg_dims`` / ``ret_dims`` (shapes; ``broadcast_source`` maps batch entries under
+``vmap_method="expand_dims"``), and its single array attribute with ``attr_i64``; ``register``
+makes it an FFI target for the CPU, which ``jax.ffi.ffi_call`` then calls as one operation inside
+any jitted program.
 
 Why numba instead of a C++ extension: the kernels then compile on the user's machine at first
 use (and are cached on disk), so installing jaxdqn needs no compiler and no platform wheels.

@@ -144,8 +144,9 @@ def make_replay(
     period in vector steps); longer gaps are handled exactly, by a slower path.
     ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
     their last axis; each row then stores its newest frame only (see the module docstring).
-    ``kernels``: on CPU, assemble the sampled transitions in one kernel call
-    (``jaxdqn.replay_kernels``); ``False`` runs the jnp program every other platform runs.
+    ``kernels``: on CPU, run the assembly of sampled transitions and the priority update as one
+    kernel call each (``jaxdqn.replay_kernels``); ``False`` runs the jnp programs every other
+    platform runs.
     """
     if n_step >= capacity:
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")

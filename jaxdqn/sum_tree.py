@@ -237,9 +237,9 @@ def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tu
         key = jax.random.wrap_key_data(key)  # a raw uint32 key of the default implementation
 
     def portable(nodes, key):
+        same = SumTree(nodes, tree.capacity, tree.branching)
         u = jax.random.uniform(key, (batch_size,))
-        targets = (jnp.arange(batch_size) + u) * (total(tree) / batch_size)
-        return find_with_priorities(SumTree(nodes, tree.capacity, tree.branching), targets)
+        return find_with_priorities(same, (jnp.arange(batch_size) + u) * (total(same) / batch_size))
 
     if str(jax.random.key_impl(key)) != "threefry2x32" or not jax.config.jax_threefry_partitionable:  # type: ignore[attr-defined]
         return portable(tree.nodes, key)
@@ -247,6 +247,7 @@ def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tu
     def on_cpu(nodes, key):
         from jaxdqn.sum_tree_kernels import sample_leaves
 
-        return sample_leaves(nodes, jax.random.key_data(key), total(tree), batch_size, tree.capacity, tree.branching)
+        same = SumTree(nodes, tree.capacity, tree.branching)
+        return sample_leaves(nodes, jax.random.key_data(key), total(same), batch_size, tree.capacity, tree.branching)
 
     return jax.lax.platform_dependent(tree.nodes, key, cpu=on_cpu, default=portable)
