@@ -91,8 +91,12 @@ def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vecto
         if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
             vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
         else:
+            # copy=False: it hands out its own observation buffer, which HostEnvs copies once
+            # (its deepcopy cost ~11 us a step, 40% of a 1-env step here)
             vec = gym.vector.SyncVectorEnv(
-                [lambda: make_env(env_id, training) for _ in range(total)], autoreset_mode=AutoresetMode.NEXT_STEP
+                [lambda: make_env(env_id, training) for _ in range(total)],
+                autoreset_mode=AutoresetMode.NEXT_STEP,
+                copy=False,
             )
     except gym.error.DependencyNotInstalled as error:
         raise missing_dependency(env_id, error) from error
@@ -161,7 +165,8 @@ class HostEnvs:
         return self._split(obs), reward.astype(np.float32).reshape(s), terminated.reshape(s), truncated.reshape(s)
 
     def _split(self, obs) -> np.ndarray:
-        return np.asarray(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
+        """A copy (a vector env may reuse its buffer on the next step) as ``[M, E, *obs]``."""
+        return np.array(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
 
     def get_state(self) -> bytes | None:
         """The vector envs' state as a pickle (everything but their env factories), or ``None``
