@@ -95,6 +95,23 @@ class Core(NamedTuple):
     noise_block: int
 
 
+def per_shard(learn: Callable, placement) -> Callable:
+    """``learn`` run by each device on its own members where ``placement`` shards the member
+    axis (``jax.shard_map``), else ``learn`` itself.
+
+    Members never communicate, so this changes no result; it keeps the replay's CPU kernels
+    (``jaxdqn.replay_kernels``, ``jaxdqn.sum_tree_kernels``) on local arrays, where XLA, which
+    cannot partition a custom call, would gather every member's buffer onto each device around
+    each kernel (a CartPole run of 16 sharded seeds: 22-24k SPS that way, ~37k this way). The
+    last two arguments (row count and env step) are the same for all members.
+    """
+    if not isinstance(placement, jax.sharding.NamedSharding):
+        return learn
+    members, shared = placement.spec, jax.sharding.PartitionSpec()
+    in_specs = (members,) * 6 + (shared, shared)
+    return jax.shard_map(learn, mesh=placement.mesh, in_specs=in_specs, out_specs=members, check_vma=False)
+
+
 def make_core(
     *,
     agent: Agent,
@@ -230,7 +247,7 @@ def make_core(
     )
     exploration_jit = jax.jit(jax.vmap(exploration_one, in_axes=(0, None, 0)), donate_argnums=0)
     add_rows_jit = jax.jit(extend_all, donate_argnums=0)
-    learn_jit = jax.jit(learn, donate_argnums=(1, 2, 3, 4))
+    learn_jit = jax.jit(per_shard(learn, learner_placement), donate_argnums=(1, 2, 3, 4))
     mark_jit = jax.jit(jax.vmap(replay.mark_newest_reset), donate_argnums=0)
     greedy_jit = jax.jit(jax.vmap(greedy_one))
 

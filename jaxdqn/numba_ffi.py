@@ -236,5 +236,6 @@ def register(name: str, handler) -> None:
     """Make the compiled ``handler`` (a ``numba.cfunc(HANDLER)``) the CPU FFI target ``name``.
 
     XLA has no partitioning rule for it: in a program sharded over members, XLA gathers its
-    operands onto every device around the call (correct, at the cost of a copy)."""
+    operands onto every device around the call (correct, at the cost of a copy), unless the
+    program runs per device (``jax.shard_map``, as ``jaxdqn.core.per_shard`` does)."""
     jax.ffi.register_ffi_target(name, _capsule(handler.address, None, None), platform="cpu")

@@ -9,7 +9,8 @@ scatter and a gather per level). These kernels do the same work as one FFI call 
 unbatched operands themselves (``vmap_method="expand_dims"``), so many queries of one tree read
 it in place; ``set`` gets every operand batched (a shared tree updated per query is a copy per
 query anyway). Under a member sharding, XLA gathers the trees onto every device around each
-call (correct, at the cost of a copy): it has no partitioning rule for a custom call.
+call (correct, at the cost of a copy): it has no partitioning rule for a custom call, so
+``jaxdqn.core`` runs its sharded update per device (``core.per_shard``).
 
 ``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
 items for the same tree; it descends breadth-first, all draws one level at a time, prefetching

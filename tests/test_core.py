@@ -274,3 +274,27 @@ def test_nan_td_errors_are_counted_and_never_reach_the_priorities():
     state, _ = core.train_step(state, *no_rows(2), 30)  # writes the NaN errors of seed 1: they are skipped
     np.testing.assert_array_equal(leaf_values(state, 1), before)
     assert np.isfinite(leaf_values(state, 0)).all() and np.isfinite(np.asarray(state.replay.max_priority)).all()
+
+
+def test_sharded_members_run_the_replay_kernels_on_their_own_devices():
+    sharding = jax.sharding.NamedSharding(
+        jax.sharding.Mesh(np.array(jax.devices()[:2]), ("members",)), jax.sharding.PartitionSpec("members")
+    )
+    replay = make_replay(capacity=32, num_envs=2, n_step=2, prioritized=True)
+    obs = np.arange(12, dtype=np.float32).reshape(2, 6)
+    states = jax.vmap(lambda _: replay.init(np.zeros(6, np.float32)))(jnp.arange(4))
+    add = jax.vmap(lambda s: replay.add(s, obs, jnp.zeros(2), jnp.ones(2), *(jnp.zeros(2, bool),) * 3))
+    for _ in range(5):
+        states = add(states)
+    states = jax.device_put(jax.vmap(replay.sync)(states), sharding)
+    keys = jax.device_put(jax.random.split(jax.random.key(0), 4), sharding)
+
+    def draw(states, keys, *unused):  # the signature of core's learn: 6 member arguments, 2 shared
+        return jax.vmap(lambda s, k: replay.sample(s, k, 8).obs_tm1)(states, keys)
+
+    operands = (states, keys, None, None, None, None, np.int32(0), np.int32(0))
+    gathered = jax.jit(draw).lower(*operands).compile().as_text()
+    assert "all-gather" in gathered  # XLA cannot partition a custom call
+    per_device = jax.jit(core_lib.per_shard(draw, sharding))
+    assert "all-gather" not in per_device.lower(*operands).compile().as_text()
+    np.testing.assert_array_equal(np.asarray(per_device(*operands)), np.asarray(jax.jit(draw)(*operands)))
