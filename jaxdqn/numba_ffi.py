@@ -1,11 +1,11 @@
 """XLA FFI handlers written in Python: numba-compiled C functions that read XLA's call frame.
 
-A handler is a ``@numba.cfunc(HANDLER)`` function taking the ``XLA_FFI_CallFrame*`` of one call
+A handler is a Python function, compiled as a ``numba.cfunc(HANDLER)``, taking the ``XLA_FFI_CallFrame*`` of one call
 and returning a null ``XLA_FFI_Error*``. It begins with ``if answer_metadata(frame): return
 ok()`` and then reads its buffers with ``arg_f32`` / ``arg_i32`` / ``ret_f32`` / ... (flat
 arrays), ``arg_address`` / ``ret_address`` (raw addresses, for ``copy_bytes`` and ``prefetch``)
 and ``arg_dims`` / ``ret_dims`` (shapes; ``broadcast_source`` maps batch entries under
-``vmap_method="expand_dims"``), and its single array attribute with ``attr_i64``; ``register``
+``vmap_method="expand_dims"``), and its single array attribute with ``attr_i64``; ``Target``
 makes it an FFI target for the CPU, which ``jax.ffi.ffi_call`` then calls as one operation inside
 any jitted program.
 
@@ -28,7 +28,7 @@ from typing import Any
 import jax
 import numpy as np
 from llvmlite import ir
-from numba import carray, njit, types
+from numba import carray, cfunc, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
@@ -232,10 +232,23 @@ _capsule.restype = ctypes.py_object
 _capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
 
 
-def register(name: str, handler) -> None:
-    """Make the compiled ``handler`` (a ``numba.cfunc(HANDLER)``) the CPU FFI target ``name``.
+class Target:
+    """The CPU FFI target ``name``, served by ``handler`` (a Python function of the call frame,
+    see the module docstring). It is compiled (numba's disk cache keeps it across processes) and
+    registered the first time ``Target.name`` is read, as ``jax.ffi.ffi_call`` needs it, so a
+    run compiles only the kernels its programs use.
 
     XLA has no partitioning rule for it: in a program sharded over members, XLA gathers its
     operands onto every device around the call (correct, at the cost of a copy), unless the
     program runs per device (``jax.shard_map``, as ``jaxdqn.core.per_shard`` does)."""
-    jax.ffi.register_ffi_target(name, _capsule(handler.address, None, None), platform="cpu")
+
+    def __init__(self, name: str, handler):
+        self._name, self._handler = name, handler
+        self._compiled: Any = None
+
+    @property
+    def name(self) -> str:
+        if self._compiled is None:
+            self._compiled = cfunc(HANDLER, cache=True)(self._handler)  # kept alive: XLA calls its address
+            jax.ffi.register_ffi_target(self._name, _capsule(self._compiled.address, None, None), platform="cpu")
+        return self._name

@@ -23,12 +23,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numba import cfunc, njit
+from numba import njit
 
 from jaxdqn import numba_ffi, sum_tree_kernels
 
-TRANSITIONS = "jaxdqn_replay_transitions"
-REFRESH = "jaxdqn_replay_refresh_priorities"
 # the flag bits of jaxdqn.replay (restated: this module must not import it, it imports this one)
 TERMINATED, TRUNCATED, RESET = 1, 2, 4
 LOOKAHEAD = 16  # draws between the prefetch of a draw's rows and the draw that reads them
@@ -51,7 +49,6 @@ def prefetch_window(storage, row, capacity, num_envs, n_step, row_bytes):
         numba_ffi.prefetch(flags + at)
 
 
-@cfunc(numba_ffi.HANDLER, cache=True)
 def transitions_handler(frame):
     """``obs_tm1 [..., B, *obs]``, ``a_tm1 [..., B] int32``, ``r_t``, ``discount_t [..., B]
     float32``, ``obs_t [..., B, *obs]``, ``weight [..., B] float32`` from ``obs [..., C, E,
@@ -143,7 +140,6 @@ def row_valid(flags, first_row, count, capacity, num_envs, history, row):
     return history == 0 or count <= capacity or age >= history
 
 
-@cfunc(numba_ffi.HANDLER, cache=True)
 def refresh_handler(frame):
     """``nodes_out [..., N]`` (aliasing ``nodes``) and ``max_out [...] float32`` from ``nodes
     [..., N] float32``, ``flags [..., C, E] uint8``, ``count [...] int32``, ``index [..., K]
@@ -185,8 +181,8 @@ def refresh_handler(frame):
     return numba_ffi.ok()
 
 
-numba_ffi.register(TRANSITIONS, transitions_handler)
-numba_ffi.register(REFRESH, refresh_handler)
+TRANSITIONS = numba_ffi.Target("jaxdqn_replay_transitions", transitions_handler)
+REFRESH = numba_ffi.Target("jaxdqn_replay_refresh_priorities", refresh_handler)
 
 
 def n_step_transitions(obs, action, reward, flags, count, rows, priority, beta, gamma, n_step: int):
@@ -209,7 +205,7 @@ def n_step_transitions(obs, action, reward, flags, count, rows, priority, beta, 
     frames = jax.ShapeDtypeStruct((*rows.shape, *obs.shape[2:]), obs.dtype)
     scalars = jax.ShapeDtypeStruct(rows.shape, jnp.float32)
     shapes = (frames, jax.ShapeDtypeStruct(rows.shape, jnp.int32), scalars, scalars, frames, scalars)
-    call = jax.ffi.ffi_call(TRANSITIONS, shapes, vmap_method="expand_dims")
+    call = jax.ffi.ffi_call(TRANSITIONS.name, shapes, vmap_method="expand_dims")
     layout = np.array([capacity, num_envs, n_step, np.dtype(obs.dtype).itemsize], np.int64)
     scalars_in = (jnp.asarray(count, jnp.int32), rows.astype(jnp.int32), priority.astype(jnp.float32))
     return call(obs, action, reward, flags, *scalars_in, jnp.float32(beta), jnp.float32(gamma), layout=layout)
@@ -229,7 +225,7 @@ def refresh_priorities(tree, flags, count, index, td, max_priority, alpha, eps, 
         raise ValueError(f"index of shape {index.shape} and td of shape {td.shape} must be the same one axis.")
     layout = sum_tree_kernels.tree_layout(tree.nodes, index, tree.capacity, tree.branching)
     shapes = (jax.ShapeDtypeStruct(tree.nodes.shape, jnp.float32), jax.ShapeDtypeStruct((), jnp.float32))
-    call = jax.ffi.ffi_call(REFRESH, shapes, vmap_method="broadcast_all", input_output_aliases={0: 0, 5: 1})
+    call = jax.ffi.ffi_call(REFRESH.name, shapes, vmap_method="broadcast_all", input_output_aliases={0: 0, 5: 1})
     operands = (tree.nodes, flags, jnp.asarray(count, jnp.int32), index.astype(jnp.int32), td.astype(jnp.float32))
     scalars = [jnp.asarray(value, jnp.float32) for value in (max_priority, alpha, eps)]
     return call(*operands, *scalars, layout=np.array([capacity, num_envs, history, *layout], np.int64))

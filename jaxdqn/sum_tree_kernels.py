@@ -23,8 +23,9 @@ leaves in order (the last duplicate wins), then recomputes each touched parent, 
 as a fresh sum of its children. The sums may round differently from the jnp path's reductions,
 within float32 rounding.
 
-Importing this module compiles the kernels (cached on disk by numba) and registers them;
-``jaxdqn.sum_tree`` imports it when it first traces a CPU program.
+Each kernel is compiled (cached on disk by numba) and registered the first time a program uses
+it (``numba_ffi.Target``); ``jaxdqn.sum_tree`` imports this module when it first traces a CPU
+program.
 """
 
 from __future__ import annotations
@@ -32,15 +33,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numba import cfunc, njit
+from numba import njit
 
 from jaxdqn import numba_ffi
 from jaxdqn.sum_tree import level_layout
-
-FIND = "jaxdqn_sum_tree_find"
-SAMPLE = "jaxdqn_sum_tree_sample"
-SET = "jaxdqn_sum_tree_set"
-
 
 LOOKAHEAD = 16  # draws between the prefetch of a node's children and the draw that reads them
 
@@ -86,7 +82,6 @@ def descend(nodes, base, offsets, branching, targets, found, priorities):
         found[draw], priorities[draw] = node[draw], nodes[base + node[draw]]
 
 
-@cfunc(numba_ffi.HANDLER, cache=True)
 def find_handler(frame):
     """``items [..., B] int32`` and their ``priorities [..., B] float32`` from ``nodes [..., N]
     float32`` and ``targets [..., B] float32`` (leading axes broadcast, ``expand_dims``);
@@ -133,7 +128,6 @@ def threefry_uniform(key_0, key_1, count):
     return np.float32((x_0 ^ x_1) >> 9) * np.float32(2.0**-23)
 
 
-@cfunc(numba_ffi.HANDLER, cache=True)
 def sample_handler(frame):
     """``items [..., B] int32`` and ``priorities [..., B] float32`` drawn stratified from ``nodes
     [..., N] float32`` with ``key [..., 2] uint32`` (threefry2x32 key data) and ``total [...]
@@ -198,7 +192,6 @@ def set_in_tree(out, base, indices, values, capacity, branching, offsets, touche
         used = parents
 
 
-@cfunc(numba_ffi.HANDLER, cache=True)
 def set_handler(frame):
     """``out [..., N] float32`` (aliasing ``nodes``) from ``nodes [..., N] float32``,
     ``indices [..., K] int32``, ``values [..., K] float32``; attribute ``[capacity, branching, *level offsets]``."""
@@ -222,9 +215,9 @@ def set_handler(frame):
     return numba_ffi.ok()
 
 
-numba_ffi.register(FIND, find_handler)
-numba_ffi.register(SAMPLE, sample_handler)
-numba_ffi.register(SET, set_handler)
+FIND = numba_ffi.Target("jaxdqn_sum_tree_find", find_handler)
+SAMPLE = numba_ffi.Target("jaxdqn_sum_tree_sample", sample_handler)
+SET = numba_ffi.Target("jaxdqn_sum_tree_set", set_handler)
 
 
 def tree_layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
@@ -245,7 +238,7 @@ def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: 
     """``(items, priorities)``, each ``[..., B]``, of ``targets [..., B]`` in the trees
     ``nodes [..., num_nodes]`` (``jaxdqn.sum_tree.find``)."""
     shapes = (jax.ShapeDtypeStruct(targets.shape, jnp.int32), jax.ShapeDtypeStruct(targets.shape, jnp.float32))
-    call = jax.ffi.ffi_call(FIND, shapes, vmap_method="expand_dims")
+    call = jax.ffi.ffi_call(FIND.name, shapes, vmap_method="expand_dims")
     items, priorities = call(nodes, targets, layout=tree_layout(nodes, targets, capacity, branching))
     return items, priorities
 
@@ -263,7 +256,7 @@ def sample_leaves(
     layout = tree_layout(nodes, key_data, capacity, branching)
     draws = (*nodes.shape[:-1], batch_size)
     shapes = (jax.ShapeDtypeStruct(draws, jnp.int32), jax.ShapeDtypeStruct(draws, jnp.float32))
-    call = jax.ffi.ffi_call(SAMPLE, shapes, vmap_method="expand_dims")
+    call = jax.ffi.ffi_call(SAMPLE.name, shapes, vmap_method="expand_dims")
     total = jnp.broadcast_to(jnp.asarray(total, jnp.float32), nodes.shape[:-1])
     items, priorities = call(nodes, key_data, total, layout=layout)
     return items, priorities
@@ -273,5 +266,5 @@ def set_leaves(nodes: jax.Array, indices: jax.Array, values: jax.Array, capacity
     """``nodes [..., num_nodes]`` with leaves ``indices [..., K]`` set to ``values [..., K]`` and
     their parents recomputed, in place (``jaxdqn.sum_tree.set``)."""
     shape = jax.ShapeDtypeStruct(nodes.shape, jnp.float32)
-    call = jax.ffi.ffi_call(SET, shape, vmap_method="broadcast_all", input_output_aliases={0: 0})
+    call = jax.ffi.ffi_call(SET.name, shape, vmap_method="broadcast_all", input_output_aliases={0: 0})
     return call(nodes, indices, values, layout=tree_layout(nodes, indices, capacity, branching))
