@@ -91,6 +91,39 @@ def looped_step(holder: dict, iteration, index):
     return step
 
 
+def sample_and_update_steps(holder: dict, sample, update, index_of, calls: int) -> dict:
+    """The steps of the rows ``sample``, ``update``, ``update, then sample (one program)`` and
+    ``LOOPED`` for one library, from its ``sample(state, key) -> batch``, ``update(state, rows)
+    -> state`` and ``index_of(batch) -> rows``; the state lives in ``holder``."""
+    sample_jit, update_jit = jax.jit(sample), jax.jit(update, donate_argnums=0)
+    keys, indices = fresh_draws(lambda key: index_of(sample_jit(holder["state"], key)), calls)
+
+    def update_then_sample(state, index, key):
+        state = update(state, index)
+        return state, sample(state, key)
+
+    fused = jax.jit(update_then_sample, donate_argnums=0)
+
+    def update_step():
+        holder["state"] = update_jit(holder["state"], next(indices))
+        return holder["state"]
+
+    def fused_step():
+        holder["state"], drawn = fused(holder["state"], next(indices), next(keys))
+        return index_of(drawn)
+
+    def iteration(state, index, key):
+        state, drawn = update_then_sample(state, index, key)
+        return state, index_of(drawn)
+
+    return {
+        "sample": lambda: sample_jit(holder["state"], next(keys)),
+        "update": update_step,
+        "update, then sample (one program)": fused_step,
+        LOOPED: looped_step(holder, iteration, next(indices)),
+    }
+
+
 def fresh_draws(sample_indices, count: int):
     """Endless iterators over ``count`` keys and over the rows each key samples
     (``sample_indices(key)``): every call of a round draws or updates rows of its own, as
@@ -121,36 +154,19 @@ def jaxdqn_steps(capacity: int, calls: int) -> dict:
         holder["state"] = sync(add(holder["state"], obs, action, reward, no, no, no))
         return holder["state"].count
 
-    sample = jax.jit(lambda s, k: replay.sample(s, k, BATCH, 0.5))
-    keys, indices = fresh_draws(lambda key: sample(holder["state"], key).index, calls)
-    update = jax.jit(replay.update_priorities, donate_argnums=0)
     td = jnp.asarray(rng.normal(size=BATCH), jnp.float32)
-
-    def update_step():
-        holder["state"] = update(holder["state"], next(indices), td)
-        return holder["state"].max_priority
-
-    @functools.partial(jax.jit, donate_argnums=0)
-    def update_then_sample(state, index, key):
-        state = replay.update_priorities(state, index, td)
-        return state, replay.sample(state, key, BATCH, 0.5)
-
-    def fused_step():
-        holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
-        return drawn.index
-
-    def iteration(state, index, key):
-        state = replay.update_priorities(state, index, td)
-        return state, replay.sample(state, key, BATCH, 0.5).index
-
+    operations = sample_and_update_steps(
+        holder,
+        sample=lambda state, key: replay.sample(state, key, BATCH, 0.5),
+        update=lambda state, index: replay.update_priorities(state, index, td),
+        index_of=lambda batch: batch.index,
+        calls=calls,
+    )
     return {
         "floor": floor_step(holder, lambda s: s._replace(count=s.count + 1)),
         "add": add_step,
         "add + sync": add_sync_step,
-        "sample": lambda: sample(holder["state"], next(keys)),
-        "update": update_step,
-        "update, then sample (one program)": fused_step,
-        LOOPED: looped_step(holder, iteration, next(indices)),
+        **operations,
     }
 
 
@@ -177,36 +193,19 @@ def flashbax_steps(capacity: int, calls: int) -> dict:
         holder["state"] = add(holder["state"], rows)
         return holder["state"].current_index
 
-    sample = jax.jit(buffer.sample)
-    keys, indices = fresh_draws(lambda key: sample(holder["state"], key).indices, calls)
-    update = jax.jit(buffer.set_priorities, donate_argnums=0)
     priorities = jnp.asarray(np.abs(rng.normal(size=BATCH)) + 1e-6, jnp.float32)
-
-    def update_step():
-        holder["state"] = update(holder["state"], next(indices), priorities)
-        return holder["state"].current_index
-
-    @functools.partial(jax.jit, donate_argnums=0)
-    def update_then_sample(state, indices, key):
-        state = buffer.set_priorities(state, indices, priorities)
-        return state, buffer.sample(state, key)
-
-    def fused_step():
-        holder["state"], drawn = update_then_sample(holder["state"], next(indices), next(keys))
-        return drawn.indices
-
-    def iteration(state, indices, key):
-        state = buffer.set_priorities(state, indices, priorities)
-        return state, buffer.sample(state, key).indices
-
+    operations = sample_and_update_steps(
+        holder,
+        sample=buffer.sample,
+        update=lambda state, indices: buffer.set_priorities(state, indices, priorities),
+        index_of=lambda batch: batch.indices,
+        calls=calls,
+    )
     return {
         "floor": floor_step(holder, lambda s: s.replace(current_index=s.current_index + 1)),
         "add": add_step,
         "add + sync": add_step,  # flashbax's add sets the priorities itself
-        "sample": lambda: sample(holder["state"], next(keys)),
-        "update": update_step,
-        "update, then sample (one program)": fused_step,
-        LOOPED: looped_step(holder, iteration, next(indices)),
+        **operations,
     }
 
 
