@@ -125,12 +125,17 @@ def _buffer(frame_pointer, table_word, position):
 
 
 @njit(inline="always")
-def _size(buffer):
-    dims = _words(buffer[5], max(buffer[4], 1))
+def leading_size(dims, lead) -> int:
+    """Product of the first ``lead`` lengths of a shape: the entries of its batch axes."""
     size = 1
-    for axis in range(buffer[4]):
+    for axis in range(lead):
         size *= dims[axis]
     return size
+
+
+@njit(inline="always")
+def _size(buffer):
+    return leading_size(_words(buffer[5], max(buffer[4], 1)), buffer[4])
 
 
 def _shape_reader(table_word: int):
@@ -154,15 +159,6 @@ ret_dims = _shape_reader(14)
 def last_dim(dims) -> int:
     """Length of the last axis of a shape from ``arg_dims`` / ``ret_dims`` (1 for a scalar)."""
     return dims[dims.size - 1] if dims.size > 0 else 1
-
-
-@njit(inline="always")
-def leading_size(dims, lead) -> int:
-    """Product of the first ``lead`` lengths of a shape: the entries of its batch axes."""
-    size = 1
-    for axis in range(lead):
-        size *= dims[axis]
-    return size
 
 
 @njit(inline="always")
@@ -193,22 +189,27 @@ def _flat_array(table_word: int, dtype):
     return reader
 
 
-@njit(inline="always")
-def arg_address(frame_pointer, position) -> int:
-    """The data address of argument ``position`` (for ``copy_bytes``)."""
-    return _buffer(frame_pointer, 9, position)[3]
+def _address_reader(table_word: int):
+    """A compiled reader of the data address of one buffer of the table at frame word
+    ``table_word`` (for ``copy_bytes`` and ``prefetch``): ``reader(frame_pointer, position)``."""
+
+    @njit(inline="always")
+    def reader(frame_pointer, position):
+        return _buffer(frame_pointer, table_word, position)[3]
+
+    return reader
+
+
+arg_address = _address_reader(9)
+ret_address = _address_reader(14)
 
 
 @njit(inline="always")
-def ret_address(frame_pointer, position) -> int:
-    """The data address of result ``position`` (for ``copy_bytes``)."""
-    return _buffer(frame_pointer, 14, position)[3]
-
-
-@njit(inline="always")
-def arg_size(frame_pointer, position) -> int:
-    """The number of elements of argument ``position``."""
-    return _size(_buffer(frame_pointer, 9, position))
+def start_from(out, operand):
+    """Make the result ``out`` start as ``operand``: a no-op where XLA aliased the two (an
+    in-place update), else a copy."""
+    if out.ctypes.data != operand.ctypes.data:
+        out[:] = operand
 
 
 arg_f32 = _flat_array(9, np.float32)

@@ -70,8 +70,10 @@ def transitions_handler(frame):
     shape = numba_ffi.ret_dims(frame, 1)  # [..., B]: the call's batch axes, then the draws
     lead, batch = shape.size - 1, numba_ffi.last_dim(shape)
     buffer_rows = capacity * num_envs
-    obs_shape = numba_ffi.arg_dims(frame, 0)
-    row_bytes = numba_ffi.arg_size(frame, 0) * itemsize // max(numba_ffi.leading_size(obs_shape, lead) * buffer_rows, 1)
+    obs_shape = numba_ffi.arg_dims(frame, 0)  # [..., C, E, *obs]
+    row_bytes = itemsize  # of one observation
+    for axis in range(lead + 2, obs_shape.size):
+        row_bytes *= obs_shape[axis]
     read = np.empty(9, np.int64)  # the batch entry of each operand that a call's entry reads
     for entry in range(numba_ffi.leading_size(shape, lead)):
         for operand in range(9):  # batch axes of length 1 broadcast
@@ -154,8 +156,7 @@ def refresh_handler(frame):
     index, td, max_priority = numba_ffi.arg_i32(frame, 3), numba_ffi.arg_f32(frame, 4), numba_ffi.arg_f32(frame, 5)
     alpha, eps = numba_ffi.arg_f32(frame, 6), numba_ffi.arg_f32(frame, 7)
     out, max_out = numba_ffi.ret_f32(frame, 0), numba_ffi.ret_f32(frame, 1)
-    if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
-        out[:] = nodes
+    numba_ffi.start_from(out, nodes)
     num_nodes, entries = (
         numba_ffi.last_dim(numba_ffi.arg_dims(frame, 0)),
         numba_ffi.last_dim(numba_ffi.arg_dims(frame, 3)),

@@ -204,8 +204,7 @@ def set_handler(frame):
         numba_ffi.last_dim(numba_ffi.arg_dims(frame, 0)),
         numba_ffi.last_dim(numba_ffi.arg_dims(frame, 1)),
     )
-    if out.ctypes.data != nodes.ctypes.data:  # not aliased: start from a copy
-        out[:] = nodes
+    numba_ffi.start_from(out, nodes)
     if count == 0:
         return numba_ffi.ok()
     touched = np.empty(count, np.int64)
