@@ -13,6 +13,10 @@ state through (what every separate call costs before its own work). jaxdqn's ``a
 tree alone and its ``sync`` gives the new rows their priorities once per update, so the table also
 shows ``add + sync`` per 16 rows. The ratio column is flashbax time / jaxdqn time.
 
+A second table splits jaxdqn's separate ``sample`` and ``update`` calls: each against the same
+compiled program whose CPU kernel does no work (same operands and results), so the difference is
+the kernel's work and the rest is what the call itself costs (JAX's dispatch, the outputs).
+
     pip install -e ".[bench]"
     python benchmarks/replay.py [--calls 300]
 """
@@ -20,15 +24,18 @@ shows ``add + sync`` per 16 rows. The ratio column is flashbax time / jaxdqn tim
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import itertools
 import platform
 import time
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdqn import numba_ffi, replay_kernels
 from jaxdqn.replay import make_replay
 
 ENVS, BATCH, OBS = 16, 256, 8
@@ -137,35 +144,48 @@ def fresh_draws(sample_indices, count: int):
     return itertools.cycle(keys), itertools.cycle([sample_indices(key) for key in keys])
 
 
-def jaxdqn_steps(capacity: int, calls: int) -> dict:
+def filled_jaxdqn(capacity: int):
+    """``(replay, state, add)``: jaxdqn's prioritised replay of ``capacity`` rows, half full and
+    synced, and its jitted ``add`` (state donated) of the benchmark's 16 rows."""
     replay = make_replay(capacity=capacity // ENVS, num_envs=ENVS, prioritized=True, sync_every=1)
-    rng = np.random.default_rng(0)
-    obs = jnp.asarray(rng.normal(size=(ENVS, OBS)), jnp.float32)
-    action, reward = jnp.zeros(ENVS, jnp.int32), jnp.ones(ENVS)
-    no = jnp.zeros(ENVS, bool)
-    add = jax.jit(replay.add, donate_argnums=0)
-    sync = jax.jit(lambda s: replay.sync(s, whole=False), donate_argnums=0)
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(ENVS, OBS)), jnp.float32)
+    action, reward, no = jnp.zeros(ENVS, jnp.int32), jnp.ones(ENVS), jnp.zeros(ENVS, bool)
+    add_jit = jax.jit(replay.add, donate_argnums=0)
+
+    def add(state):
+        return add_jit(state, obs, action, reward, no, no, no)
+
     state = replay.init(np.zeros(OBS, np.float32))
     for _ in range(capacity // ENVS // 2):  # half full
-        state = add(state, obs, action, reward, no, no, no)
-    state = jax.jit(lambda s: replay.sync(s, whole=True))(state)
+        state = add(state)
+    return replay, jax.jit(lambda s: replay.sync(s, whole=True))(state), add
+
+
+def jaxdqn_operations(replay):
+    """jaxdqn's ``sample(state, key)`` and ``update(state, rows)`` as the benchmark calls them."""
+    td = jnp.asarray(np.random.default_rng(1).normal(size=BATCH), jnp.float32)
+    return (
+        lambda state, key: replay.sample(state, key, BATCH, 0.5),
+        lambda state, index: replay.update_priorities(state, index, td),
+    )
+
+
+def jaxdqn_steps(capacity: int, calls: int) -> dict:
+    replay, state, add = filled_jaxdqn(capacity)
+    sync = jax.jit(lambda s: replay.sync(s, whole=False), donate_argnums=0)
     holder = {"state": state}
 
     def add_step():
-        holder["state"] = add(holder["state"], obs, action, reward, no, no, no)
+        holder["state"] = add(holder["state"])
         return holder["state"].count
 
     def add_sync_step():
-        holder["state"] = sync(add(holder["state"], obs, action, reward, no, no, no))
+        holder["state"] = sync(add(holder["state"]))
         return holder["state"].count
 
-    td = jnp.asarray(rng.normal(size=BATCH), jnp.float32)
+    sample, update = jaxdqn_operations(replay)
     operations = sample_and_update_steps(
-        holder,
-        sample=lambda state, key: replay.sample(state, key, BATCH, 0.5),
-        update=lambda state, index: replay.update_priorities(state, index, td),
-        index_of=lambda batch: batch.index,
-        calls=calls,
+        holder, sample=sample, update=update, index_of=lambda batch: batch.index, calls=calls
     )
     return {
         "floor": floor_step(holder, lambda s: s._replace(count=s.count + 1)),
@@ -173,6 +193,51 @@ def jaxdqn_steps(capacity: int, calls: int) -> dict:
         "add + sync": add_sync_step,
         **operations,
     }
+
+
+def skip_work(frame):
+    """A CPU kernel that does no work (it only answers XLA's metadata query)."""
+    if numba_ffi.answer_metadata(frame):
+        return numba_ffi.ok()
+    return numba_ffi.ok()
+
+
+NO_WORK = numba_ffi.Target("jaxdqn_benchmark_no_work", skip_work)
+
+
+def compiled(function, *args, donate: bool = False, work: bool = True):
+    """``function`` compiled for ``args`` (state first, donated with ``donate``), an executable
+    held outside JAX's caches; with ``work=False`` traced with jaxdqn's sample and refresh kernels
+    replaced by ``NO_WORK``: the same program, operands and results, so its time is what the
+    call costs besides the kernel's work. JAX caches the branches of ``platform_dependent`` by
+    callable, so each compilation starts from cleared caches."""
+    jax.clear_caches()
+    kernels = {"PRIORITIZED_SAMPLE": NO_WORK, "REFRESH": NO_WORK} if not work else {}
+    with mock.patch.multiple(replay_kernels, **kernels) if kernels else contextlib.nullcontext():
+        executable = jax.jit(function, donate_argnums=0 if donate else ()).lower(*args).compile()
+    jax.clear_caches()
+    return executable
+
+
+def kernel_shares(capacity: int, calls: int) -> dict:
+    """``{operation: (whole call, the same call whose kernel does no work)}`` for jaxdqn's
+    ``sample`` and ``update`` at ``capacity`` rows, timed alternating (``best_pair_us``)."""
+    replay, state, _ = filled_jaxdqn(capacity)
+    sample, update = jaxdqn_operations(replay)
+    holder = {"state": state}
+    keys, indices = fresh_draws(lambda key: jax.jit(sample)(holder["state"], key).index, calls)
+    key, index = next(keys), next(indices)
+    steps = {}
+    for work in (True, False):
+        sample_call = compiled(sample, state, key, work=work)
+        update_call = compiled(update, state, index, donate=True, work=work)
+
+        def update_step(update_call=update_call):
+            holder["state"] = update_call(holder["state"], next(indices))
+            return holder["state"]
+
+        steps[work] = {"sample": lambda call=sample_call: call(holder["state"], next(keys)), "update": update_step}
+    return {op: best_pair_us(steps[True][op], steps[False][op], calls) for op in ("sample", "update")}
 
 
 def flashbax_steps(capacity: int, calls: int) -> dict:
@@ -233,6 +298,12 @@ def main() -> None:
         for op in (*operations, "update, then sample (one program)", LOOPED):
             mine, peer = times[op]
             print(f"| 2^{exponent} | {op} | {mine:.1f} | {peer:.1f} | {peer / mine:.2f}x |", flush=True)
+    print("\njaxdqn's separate calls: the whole call against the same call whose kernel does no work")
+    print("| capacity | operation | whole call (us) | kernel doing no work (us) | the kernel's work (us) |")
+    print("|---|---|---|---|---|")
+    for exponent in (16, 20):
+        for op, (whole, idle) in kernel_shares(2**exponent, args.calls).items():
+            print(f"| 2^{exponent} | {op} | {whole:.1f} | {idle:.1f} | {whole - idle:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
