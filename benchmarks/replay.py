@@ -224,13 +224,13 @@ def kernel_shares(capacity: int, calls: int) -> dict:
     ``sample`` and ``update`` at ``capacity`` rows, timed alternating (``best_pair_us``)."""
     replay, state, _ = filled_jaxdqn(capacity)
     sample, update = jaxdqn_operations(replay)
-    holder = {"state": state}
-    keys, indices = fresh_draws(lambda key: jax.jit(sample)(holder["state"], key).index, calls)
-    key, index = next(keys), next(indices)
+    holder, sample_jit = {"state": state}, jax.jit(sample)
+    keys, indices = fresh_draws(lambda key: sample_jit(holder["state"], key).index, calls)
+    example_key, example_index = jax.random.key(0), jnp.zeros(BATCH, jnp.int32)
     steps = {}
     for work in (True, False):
-        sample_call = compiled(sample, state, key, work=work)
-        update_call = compiled(update, state, index, donate=True, work=work)
+        sample_call = compiled(sample, state, example_key, work=work)
+        update_call = compiled(update, state, example_index, donate=True, work=work)
 
         def update_step(update_call=update_call):
             holder["state"] = update_call(holder["state"], next(indices))
