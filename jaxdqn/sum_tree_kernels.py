@@ -13,8 +13,9 @@ call (correct, at the cost of a copy): it has no partitioning rule for a custom 
 ``jaxdqn.core`` runs its sharded update per device (``core.per_shard``).
 
 ``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
-items for the same tree; it descends breadth-first, all draws one level at a time: on the top
-levels draws that share a node share its running sums, deeper down each draw's children are
+items for the same tree; it descends breadth-first, all draws one level at a time, each draw
+counting the running sums below its target without a branch (draws that share a node share
+its sums), and where a level has more nodes than the draws read, each draw's children are
 prefetched a few draws ahead, so the cache misses of a large tree overlap. ``sample``
 computes ``jax.random.uniform``'s numbers itself (the Threefry-2x32 hash of a threefry key's
 data), because XLA:CPU runs threefry as a rolled loop of ~5 dependent kernels per round
@@ -99,14 +100,15 @@ def descend_levels(nodes, base, offsets, branching, targets, found, priorities):
     same array as ``priorities``) in the tree at ``nodes[base:]``, and their ``priorities [B]``;
     ``found`` holds each draw's node on the way down.
 
-    Breadth-first: all draws descend one level before any goes deeper. Where a level has no
-    more parents than there are draws, consecutive draws often share a parent (a stratified
-    sample's targets are sorted), so its children's running sums are computed once for the run
-    of draws and each draw only counts the sums below its target, without the early exit whose
-    branch mispredicts (2**20 leaves, 256 draws: ~16 instead of ~21 us here). Deeper levels pick
-    each draw's child with the early exit, its children prefetched ``LOOKAHEAD`` draws ahead, so
-    the cache misses of a large tree (a random leaf row of 2**20 is one) overlap instead of
-    queueing one after another."""
+    Breadth-first: all draws descend one level before any goes deeper. At each draw its
+    children's running sums are computed (once for a run of draws that share a parent: a
+    stratified sample's targets are sorted, so on the top levels they often do) and the draw
+    counts the sums below its target, without the early exit whose branch mispredicts (2**20
+    leaves, 256 draws, uniforms included: ~14 us here, ~17 with the early exit on the levels
+    of more parents than draws, measured directly in a loop of fresh keys). Where
+    a level has more parents than there are draws, each draw's children are prefetched
+    ``LOOKAHEAD`` draws ahead, so the cache misses of a large tree (a random leaf row of 2**20 is
+    one) overlap instead of queueing one after another."""
     count = targets.size
     node = found
     node[:] = 0
@@ -116,27 +118,24 @@ def descend_levels(nodes, base, offsets, branching, targets, found, priorities):
     for level in range(top, -1, -1):
         start = offsets[level]
         nodes_here = offsets[level + 1] - start if level < top else branching
-        if nodes_here <= count * branching:  # no more parents than draws: runs share one
-            previous = -1
-            for draw in range(count):
-                first = base + start + node[draw] * branching
-                if node[draw] != previous:
-                    running_sums(nodes, first, branching, sums)
-                    previous = node[draw]
-                target = targets[draw]
-                child = count_below(sums, branching, target)
-                if child < branching:
-                    targets[draw] = target - (sums[child - 1] if child > 0 else np.float32(0.0))
-                else:  # the target is at or above this node's mass (rounding): pick_child's rule
-                    child, targets[draw] = pick_child(nodes, first, branching, target)
-                node[draw] = node[draw] * branching + child
-            continue
-        for draw in range(min(LOOKAHEAD, count)):
-            numba_ffi.prefetch(address + 4 * (start + node[draw] * branching))
+        deep = nodes_here > count * branching  # more parents than draws: rarely shared
+        if deep:
+            for draw in range(min(LOOKAHEAD, count)):
+                numba_ffi.prefetch(address + 4 * (start + node[draw] * branching))
+        previous = -1
         for draw in range(count):
-            if draw + LOOKAHEAD < count:
+            if deep and draw + LOOKAHEAD < count:
                 numba_ffi.prefetch(address + 4 * (start + node[draw + LOOKAHEAD] * branching))
-            child, targets[draw] = pick_child(nodes, base + start + node[draw] * branching, branching, targets[draw])
+            first = base + start + node[draw] * branching
+            if node[draw] != previous:
+                running_sums(nodes, first, branching, sums)
+                previous = node[draw]
+            target = targets[draw]
+            child = count_below(sums, branching, target)
+            if child < branching:
+                targets[draw] = target - (sums[child - 1] if child > 0 else np.float32(0.0))
+            else:  # the target is at or above this node's mass (rounding): pick_child's rule
+                child, targets[draw] = pick_child(nodes, first, branching, target)
             node[draw] = node[draw] * branching + child
     for draw in range(count):
         priorities[draw] = nodes[base + node[draw]]
