@@ -15,7 +15,7 @@ call (correct, at the cost of a copy): it has no partitioning rule for a custom 
 ``find`` repeats the jnp descent's float32 arithmetic in the same order, so both return the same
 items for the same tree; it descends breadth-first, all draws one level at a time, each draw
 counting the running sums below its target without a branch (draws that share a node share
-its sums), and where a level has more nodes than the draws read, each draw's children are
+its sums), and where a level has more parents than there are draws, each draw's children are
 prefetched a few draws ahead, so the cache misses of a large tree overlap. ``sample``
 computes ``jax.random.uniform``'s numbers itself (the Threefry-2x32 hash of a threefry key's
 data), because XLA:CPU runs threefry as a rolled loop of ~5 dependent kernels per round
@@ -105,10 +105,10 @@ def descend_levels(nodes, base, offsets, branching, targets, found, priorities):
     stratified sample's targets are sorted, so on the top levels they often do) and the draw
     counts the sums below its target, without the early exit whose branch mispredicts (2**20
     leaves, 256 draws, uniforms included: ~14 us here, ~17 with the early exit on the levels
-    of more parents than draws, measured directly in a loop of fresh keys). Where
-    a level has more parents than there are draws, each draw's children are prefetched
-    ``LOOKAHEAD`` draws ahead, so the cache misses of a large tree (a random leaf row of 2**20 is
-    one) overlap instead of queueing one after another."""
+    of more parents than draws, measured directly in a loop of fresh keys). Where a level has
+    more parents than there are draws, each draw's children are prefetched ``LOOKAHEAD`` draws
+    ahead, so the cache misses of a large tree (a random leaf row of 2**20 is one) overlap
+    instead of queueing one after another."""
     count = targets.size
     node = found
     node[:] = 0
