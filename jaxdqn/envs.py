@@ -1,14 +1,18 @@
 """Host side: S seeds x E envs of one gymnasium id (per sweep setting), stepped outside ``jit``.
 
-All ``S * E`` envs of a run live in ONE gymnasium vector env (a sweep has one per setting): its
-numpy-vectorised form where the id has one (e.g. CartPole) and there are at least 4 envs, since
-its cost per call is nearly flat in the number of envs; ``OneEnv`` for a single env (the step
-without ``SyncVectorEnv``'s batching of one result); ``SyncVectorEnv`` otherwise. Arrays are
-reshaped to ``[S, E, ...]``. The autoreset mode is fixed to NEXT_STEP: the step after an episode
-end is a reset step whose action is ignored, and the core marks that row RESET so it is never
-stored as a transition (see ``jaxdqn.replay``). Atari ids get the Nature-DQN preprocessing of
-``jaxdqn.atari`` (training envs: a life loss ends the episode but not the game, rewards clipped;
-evaluation envs: full games, raw score) and ``frame_stack = 4``.
+All envs of a run live in ONE gymnasium vector env: jaxdqn's per-env-seeded numpy CartPole
+(``jaxdqn.vector_cartpole``) for CartPole ids with at least 4 envs, since its cost per call is
+nearly flat in the number of envs; ``OneEnv`` for a single env (the step without
+``SyncVectorEnv``'s batching of one result); ``SyncVectorEnv`` otherwise. Arrays are reshaped to
+``[S, E, ...]``. Env ``j`` of member ``(setting k, seed i)`` is seeded with ``seed + i * E + j``
+whatever the other members, so a seed's env stream is a function of ``(seed, i)`` alone: the
+same in a run of 2 seeds or 64, in a sweep, and in a multi-host run. The autoreset mode is fixed
+to NEXT_STEP: the step after an episode end is a reset step whose action is ignored, and the
+core marks that row RESET so it is never stored as a transition (see ``jaxdqn.replay``). Atari
+ids get the Nature-DQN preprocessing of ``jaxdqn.atari`` in every env (training envs: a life
+loss ends the episode but not the game, rewards clipped; evaluation envs: full games, raw
+score) and ``frame_stack = 4``; ale-py's own vector env (which skips that preprocessing) is
+never used.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from jaxdqn import atari
+from jaxdqn import atari, vector_cartpole
 
 
 def check_env_id(env_id: str) -> None:
@@ -100,8 +104,9 @@ class OneEnv(gym.vector.VectorEnv):
         self.action_space = batch_space(env.action_space, 1)
         self.needs_reset = False  # the last step ended the episode: the next one resets
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        obs, info = self.envs[0].reset(seed=seed, options=options)
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        """``seed``: an int or a list of one (as ``SyncVectorEnv`` takes them)."""
+        obs, info = self.envs[0].reset(seed=seed[0] if isinstance(seed, list) else seed, options=options)
         self.needs_reset = False
         return np.asarray(obs)[None], info
 
@@ -124,12 +129,13 @@ class OneEnv(gym.vector.VectorEnv):
 
 
 def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vector.VectorEnv:
-    """``total`` envs of ``env_id`` as one NEXT_STEP vector env (numpy-vectorised where it pays,
-    ``OneEnv`` for one env; Atari envs preprocessed for ``training`` or evaluation, see
+    """``total`` envs of ``env_id`` as one NEXT_STEP vector env whose env ``j`` is seeded by
+    ``reset(seed=[...])``'s entry ``j`` alone (the numpy CartPole where it pays, ``OneEnv`` for one
+    env, else ``SyncVectorEnv``; Atari envs preprocessed for ``training`` or evaluation, see
     ``jaxdqn.atari``)."""
     try:
-        if gym.spec(env_id).vector_entry_point is not None and total >= NUMPY_VECTOR_MIN_ENVS:
-            vec = gym.make_vec(env_id, num_envs=total, vectorization_mode="vector_entry_point")
+        if vector_cartpole.is_cartpole(env_id) and total >= NUMPY_VECTOR_MIN_ENVS:
+            vec = vector_cartpole.make(env_id, total)
         elif total == 1:
             vec = OneEnv(make_env(env_id, training))
         else:
@@ -148,6 +154,16 @@ def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vecto
     return vec
 
 
+def check_same_observations(env_id: str, training: gym.Space, evaluation: gym.Space) -> None:
+    """Raise ``ValueError`` unless the evaluation envs' single observation space is the
+    training envs' (the network was built for the latter)."""
+    if training != evaluation:
+        raise ValueError(
+            f"env_id={env_id!r}: the evaluation envs observe {evaluation}, the training envs {training}; "
+            "both must give the same observations (same preprocessing, layout and dtype)."
+        )
+
+
 def host_obs_dtype(space: gym.Space):
     """uint8 frames and bool grids keep their dtype (the network scales them on device); any
     other observation becomes float32."""
@@ -155,16 +171,15 @@ def host_obs_dtype(space: gym.Space):
 
 
 class HostEnvs:
-    """``groups`` vector envs of ``num_seeds * num_envs`` NEXT_STEP envs each, with
+    """``groups * num_seeds * num_envs`` NEXT_STEP envs in one vector env, with
     ``[groups * num_seeds, E, ...]`` arrays.
 
-    Every group is built and seeded exactly as the envs of a plain run of ``num_seeds`` seeds,
-    so member ``(group k, seed i)`` of a sweep sees the env stream of seed ``i`` of that run (a
-    numpy-vectorised env draws all its envs from one generator, so one big vector env would
-    not). Observations are cast to float32 unless they are uint8 frames or bool grids
-    (``host_obs_dtype``); rewards are float32, flags bool. ``training=False`` builds evaluation
-    envs (for Atari: full games, unclipped rewards). ``first_seed``: these are the envs of seeds
-    ``first_seed ..`` of a larger run (one process of a multi-host run), seeded as there.
+    Member ``(group k, seed i)`` (row ``k * num_seeds + i``) sees the env stream of seed ``i``
+    of a plain run: its env ``j`` is seeded with ``seed + (first_seed + i) * num_envs + j`` in
+    every group (``env_seeds``). Observations are cast to float32 unless they are uint8 frames
+    or bool grids (``host_obs_dtype``); rewards are float32, flags bool. ``training=False``
+    builds evaluation envs (for Atari: full games, unclipped rewards). ``first_seed``: these are
+    the envs of seeds ``first_seed ..`` of a larger run (one process of a multi-host run).
     """
 
     def __init__(
@@ -180,29 +195,27 @@ class HostEnvs:
         check_env_id(env_id)
         self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
-        self.seed_offset = first_seed * num_envs  # each env gets the seed it has in the whole run
-        self.vecs = [make_vector_env(env_id, num_seeds * num_envs, training) for _ in range(groups)]
+        self.env_offsets = np.tile(np.arange(first_seed * num_envs, (first_seed + num_seeds) * num_envs), groups)
+        self.vec = make_vector_env(env_id, groups * num_seeds * num_envs, training)
         self.frame_stack = atari.FRAME_STACK if atari.is_atari(env_id) else 1  # frames on the obs's last axis
-        first = self.vecs[0]
-        space = first.single_observation_space
-        check_spaces(env_id, space, first.single_action_space)
-        self.num_actions = int(typing.cast(gym.spaces.Discrete, first.single_action_space).n)
-        self.obs_dtype = host_obs_dtype(space)
-        self.obs_shape: tuple[int, ...] = tuple(space.shape or ())
+        self.observation_space = self.vec.single_observation_space
+        check_spaces(env_id, self.observation_space, self.vec.single_action_space)
+        self.num_actions = int(typing.cast(gym.spaces.Discrete, self.vec.single_action_space).n)
+        self.obs_dtype = host_obs_dtype(self.observation_space)
+        self.obs_shape: tuple[int, ...] = tuple(self.observation_space.shape or ())
+
+    def env_seeds(self, seed: int) -> list[int]:
+        """Each env's reset seed for the run seed ``seed``: ``seed`` + its index in its group's
+        plain run."""
+        return [seed + int(offset) for offset in self.env_offsets]
 
     def reset(self, seed: int | None = None) -> np.ndarray:
-        """Reset every env; ``seed`` (default: the constructor's) seeds each group alike."""
-        seed = (self.seed if seed is None else seed) + self.seed_offset
-        return self._split(np.concatenate([vec.reset(seed=seed)[0] for vec in self.vecs]))
+        """Reset every env; ``seed`` (default: the constructor's) seeds each one (``env_seeds``)."""
+        return self._split(self.vec.reset(seed=self.env_seeds(self.seed if seed is None else seed))[0])
 
     def step(self, actions: np.ndarray):
         """``actions [M, E]`` -> obs ``[M, E, ...]``, reward, terminated, truncated ``[M, E]``."""
-        if len(self.vecs) == 1:  # per env step: no concatenation of one part
-            obs, reward, terminated, truncated = self.vecs[0].step(np.asarray(actions).reshape(-1))[:4]
-        else:
-            per_group = np.asarray(actions).reshape(len(self.vecs), -1)
-            results = [vec.step(a)[:4] for vec, a in zip(self.vecs, per_group)]
-            obs, reward, terminated, truncated = (np.concatenate(parts) for parts in zip(*results))
+        obs, reward, terminated, truncated = self.vec.step(np.asarray(actions).reshape(-1))[:4]
         s = self.shape
         return self._split(obs), reward.astype(np.float32).reshape(s), terminated.reshape(s), truncated.reshape(s)
 
@@ -211,25 +224,22 @@ class HostEnvs:
         return np.array(obs, self.obs_dtype).reshape(*self.shape, *self.obs_shape)
 
     def get_state(self) -> bytes | None:
-        """The vector envs' state as a pickle (everything but their env factories), or ``None``
+        """The vector env's state as a pickle (everything but its env factories), or ``None``
         where it cannot be pickled; ``set_state`` puts it back.
 
         Envs built on ``gymnasium.utils.EzPickle`` (Box2D, MuJoCo, Atari) pickle their
         constructor arguments, not their state, so they count as not picklable.
         """
-        singles = [env for vec in self.vecs for env in getattr(vec, "envs", [vec])]
+        singles = getattr(self.vec, "envs", [self.vec])
         if any(isinstance(env.unwrapped, EzPickle) for env in singles):
             return None
-        states = [{name: value for name, value in vars(vec).items() if name != "env_fns"} for vec in self.vecs]
         try:
-            return pickle.dumps(states)
+            return pickle.dumps({name: value for name, value in vars(self.vec).items() if name != "env_fns"})
         except (pickle.PicklingError, TypeError, AttributeError, ValueError):
             return None
 
     def set_state(self, state: bytes) -> None:
-        for vec, saved in zip(self.vecs, pickle.loads(state), strict=True):
-            vars(vec).update(saved)
+        vars(self.vec).update(pickle.loads(state))
 
     def close(self) -> None:
-        for vec in self.vecs:
-            vec.close()
+        self.vec.close()

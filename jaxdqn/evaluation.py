@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
-from jaxdqn.envs import HostEnvs, host_obs_dtype, make_env
+from jaxdqn.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
 from jaxdqn.loop import evaluate
 from jaxdqn.metrics import summarize
 from jaxdqn.training import build_core
@@ -89,6 +89,8 @@ def evaluate_run(
         checkpoints.close()
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]), training=False)
     try:
+        with make_env(cfg.env_id, training=True) as trained_on:  # what the network was built for
+            check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)
         core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)  # greedy actions only
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:

@@ -32,7 +32,7 @@ from jaxdqn import distributed, host_acting
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
-from jaxdqn.envs import HostEnvs
+from jaxdqn.envs import HostEnvs, check_same_observations
 from jaxdqn.loop import LoopState, run_stage, training_loop
 from jaxdqn.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
@@ -266,6 +266,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     writer = board = bar = None
     last_eval: dict[int, float] = {}
     try:
+        check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
         # the program of the first setting serves all (they differ in Hyper values only)
         setting = with_hyper(local, settings[0])
         core = build_core(setting, envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)

@@ -134,3 +134,59 @@ def test_pong_trains_end_to_end_with_frame_efficient_replay(tmp_path):
 def test_pong_smoke_run_of_a_few_thousand_steps(tmp_path):
     result = train(pong_config(tmp_path, total_steps=4_000, learning_starts=2_000), progress=False)
     check_pong_run(tmp_path, result, updates=500)
+
+
+def test_vector_envs_of_any_size_get_the_preprocessing_of_a_single_env():
+    """ALE ids register ale-py's own vector env (channels-first stacks, rewards clipped in
+    evaluation too): HostEnvs must never use it, for 10 eval envs of 4 seeds as for one env."""
+    many = HostEnvs("ALE/Pong-v5", num_seeds=4, num_envs=10, seed=3, training=False)
+    try:
+        assert isinstance(many.vec, gym.vector.SyncVectorEnv)
+        assert many.obs_shape == (84, 84, 4) and many.obs_dtype == np.uint8
+        trained_on = make_env("ALE/Pong-v5", training=True).observation_space
+        assert many.observation_space == trained_on
+        obs = [many.reset()]
+        actions = np.random.default_rng(0).integers(0, many.num_actions, (3, 4, 10))
+        obs += [many.step(a)[0] for a in actions]
+        for seed, env in ((0, 0), (3, 9)):  # env j of seed i is seeded with seed + i * E + j
+            one = HostEnvs("ALE/Pong-v5", num_seeds=1, num_envs=1, seed=3 + seed * 10 + env, training=False)
+            alone = [one.reset()] + [one.step(a[seed : seed + 1, env : env + 1])[0] for a in actions]
+            one.close()
+            for together, single in zip(obs, alone, strict=True):
+                np.testing.assert_array_equal(together[seed, env], single[0, 0])
+    finally:
+        many.close()
+
+
+def test_atari_evaluation_with_many_envs_runs_the_nature_cnn(tmp_path):
+    """The preset's first evaluation (10 eval envs, 4 seeds) used to die inside the CNN."""
+    from jaxdqn.core import member_keys
+    from jaxdqn.training import build_core
+
+    cfg = dataclasses.replace(pong_config(tmp_path, total_steps=400, learning_starts=300), num_seeds=4)
+    envs = HostEnvs("ALE/Pong-v5", num_seeds=4, num_envs=10, seed=0, training=False)
+    try:
+        core = build_core(cfg, envs.num_actions, 4, envs.obs_shape, envs.frame_stack)
+        example = np.zeros(envs.obs_shape, envs.obs_dtype)
+        state = core.init(member_keys(0, np.arange(4)), example)
+        actions = np.asarray(core.greedy_actions(state.agent.params, envs.reset()))
+        assert actions.shape == (4, 10) and ((actions >= 0) & (actions < envs.num_actions)).all()
+    finally:
+        envs.close()
+
+
+def test_a_run_refuses_eval_envs_that_observe_differently(monkeypatch, tmp_path):
+    from jaxdqn import envs as envs_module
+
+    real = envs_module.make_vector_env
+
+    def channels_first_eval(env_id, total, training=True):
+        vec = real(env_id, total, training)
+        if not training:
+            space = vec.single_observation_space
+            vec.single_observation_space = gym.spaces.Box(0, 255, (4, *space.shape[:2]), np.uint8)
+        return vec
+
+    monkeypatch.setattr(envs_module, "make_vector_env", channels_first_eval)
+    with pytest.raises(ValueError, match=r"env_id='ALE/Pong-v5': the evaluation envs observe Box.*\(4, 84, 84\)"):
+        train(pong_config(tmp_path, total_steps=400, learning_starts=300), progress=False)

@@ -92,6 +92,33 @@ def test_two_processes_repeat_the_one_process_run_and_resume_together(tmp_path):
     np.testing.assert_allclose(evaluated[1], evaluated[0])
 
 
+def episodes_of(run_dir, seeds):
+    """``{seed: [(step, return, length), ...]}`` of the episodes in a run's metrics."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    episodes = [r for r in rows if "episodic_return" in r]
+    return {
+        s: [(r["step"], r["episodic_return"], r["episodic_length"]) for r in episodes if r["seed"] == s] for s in seeds
+    }
+
+
+def test_a_seeds_env_stream_does_not_depend_on_the_seeds_beside_it(tmp_path):
+    """The default cartpole preset runs its 8 envs in one numpy-vectorised CartPole: seed i's
+    warm-up episodes must still be those of seed i in a 2-seed run (2 gym.make envs) and in
+    each process of a 2-process run."""
+    logs = tmp_path / "logs"
+    # the preset's first 10k steps (learning starts after them), with its 500k-step schedules
+    warm_up = ["--preset", "cartpole", "--total-steps", "10000", "--schedule-steps", "500000"]
+    jaxdqn(logs, "train", *warm_up, "--out", str(tmp_path / "eight"))
+    jaxdqn(logs, "train", *warm_up, "--num-seeds", "2", "--out", str(tmp_path / "two"))
+    jaxdqn(logs, "train", *warm_up, "--out", str(tmp_path / "split"), processes=2)
+    eight = episodes_of(tmp_path / "eight", range(8))
+    assert all(len(eight[s]) >= 300 for s in range(8))  # ~22 steps per episode of random actions
+    assert eight[0] != eight[1]
+    two = episodes_of(tmp_path / "two", range(2))
+    assert two == {s: eight[s] for s in range(2)}
+    assert episodes_of(tmp_path / "split", range(8)) == eight
+
+
 def test_seeds_must_split_evenly_over_the_processes(monkeypatch):
     monkeypatch.setattr(jax, "process_count", lambda: 3)
     monkeypatch.setattr(jax, "process_index", lambda: 1)
