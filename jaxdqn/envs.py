@@ -211,7 +211,8 @@ class HostEnvs:
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset every env; ``seed`` (default: the constructor's) seeds each one (``env_seeds``)."""
-        return self._split(self.vec.reset(seed=self.env_seeds(self.seed if seed is None else seed))[0])
+        seeds = typing.cast(typing.Any, self.env_seeds(self.seed if seed is None else seed))  # one per env
+        return self._split(self.vec.reset(seed=seeds)[0])
 
     def step(self, actions: np.ndarray):
         """``actions [M, E]`` -> obs ``[M, E, ...]``, reward, terminated, truncated ``[M, E]``."""

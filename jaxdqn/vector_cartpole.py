@@ -13,6 +13,7 @@ env ``j`` with ``s + j``, as ``SyncVectorEnv`` does.
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 import gymnasium as gym
 import numpy as np
@@ -37,8 +38,8 @@ class SeededCartPoleVectorEnv(CartPoleVectorEnv):
             self.generators = [seeding.np_random(s)[0] for s in seeds]
         super().reset(options=options)  # bounds, counters and flags; its shared draw is replaced
         for j in range(self.num_envs):
-            self.state[:, j] = self._initial_state(j)
-        return self.state.T.astype(np.float32), {}
+            self._start(j)
+        return self._states().T.astype(np.float32), {}
 
     def step(self, action):
         """``CartPoleVectorEnv.step``, then the envs it reset (NEXT_STEP) start from their own
@@ -46,13 +47,19 @@ class SeededCartPoleVectorEnv(CartPoleVectorEnv):
         resetting = np.flatnonzero(self.prev_done)
         obs, reward, terminated, truncated, info = super().step(action)
         for j in resetting:
-            self.state[:, j] = self._initial_state(j)
-            obs[j] = self.state[:, j]
+            obs[j] = self._start(int(j))
         return obs, reward, terminated, truncated, info
 
-    def _initial_state(self, env: int) -> np.ndarray:
-        """``[4]`` float64: what ``CartPoleEnv.reset`` draws (``np_random.uniform(low, high, (4,))``)."""
-        return self.generators[env].uniform(low=self.low, high=self.high, size=(4,))
+    def _states(self) -> np.ndarray:
+        """``[4, num_envs]`` float64 physics state (set by the first ``reset``)."""
+        return typing.cast(np.ndarray, self.state)
+
+    def _start(self, env: int) -> np.ndarray:
+        """Start env ``env``'s episode from what ``CartPoleEnv.reset`` draws,
+        ``np_random.uniform(low, high, (4,))`` float64, and return that state."""
+        start = self.generators[env].uniform(low=self.low, high=self.high, size=(4,))
+        self._states()[:, env] = start
+        return start
 
 
 def make(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
