@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import sum_tree
+from jaxdqn import cpu_kernels, sum_tree
 from jaxdqn.types import (
     CURSOR_COUNT,
     CURSOR_MAX_PRIORITY,
@@ -184,12 +184,13 @@ def make_replay(
     history = frame_stack - 1  # earlier rows a row's stack reads
 
     def kernel_or_jnp(kernel, definition, *operands, supported: bool = True):
-        """``kernel(*operands)`` (a ``jaxdqn.replay_kernels`` call) on CPU when ``kernels`` is on
-        and the kernel ``supported`` this case, else ``definition(*operands)``, the jnp program
-        every other platform runs (``jax.lax.platform_dependent`` picks at lowering time)."""
+        """``kernel(*operands)`` (a ``jaxdqn.replay_kernels`` call) on CPU when ``kernels`` is on,
+        the kernel ``supported`` this case and the CPU kernels can run
+        (``cpu_kernels.kernel_or_definition``), else ``definition(*operands)``, the jnp program
+        every other platform runs."""
         if not (kernels and supported):
             return definition(*operands)
-        return jax.lax.platform_dependent(*operands, cpu=kernel, default=definition)
+        return cpu_kernels.kernel_or_definition(kernel, definition, *operands)
 
     def init(example_obs) -> ReplayState:
         example_obs = jnp.asarray(example_obs)

@@ -170,6 +170,9 @@ def transitions_handler(frame):
     envs E, n_step, bytes per observation element]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = TRANSITIONS_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     layout = numba_ffi.attr_i64(frame)
     capacity, num_envs, n_step = layout[0], layout[1], layout[2]
     cursor, rows, priority = numba_ffi.arg_i32(frame, 2), numba_ffi.arg_i32(frame, 3), numba_ffi.arg_f32(frame, 4)
@@ -203,6 +206,9 @@ def prioritized_sample_handler(frame):
     element, *tree layout]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = PRIORITIZED_SAMPLE_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     layout = numba_ffi.attr_i64(frame)
     capacity, num_envs, n_step, tree = layout[0], layout[1], layout[2], layout[4:]
     cursor, nodes, key = numba_ffi.arg_i32(frame, 2), numba_ffi.arg_f32(frame, 3), numba_ffi.arg_u32(frame, 4)
@@ -267,6 +273,9 @@ def refresh_handler(frame):
     index sees the tree as it came in."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = REFRESH_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     tree = numba_ffi.attr_i64(frame)
     capacity = tree[0]
     nodes, index, td = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 2), numba_ffi.arg_f32(frame, 3)
@@ -307,6 +316,9 @@ def sync_handler(frame):
     frame history, *tree layout]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = SYNC_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     layout = numba_ffi.attr_i64(frame)
     capacity, num_envs, history, tree = layout[0], layout[1], layout[2], layout[3:]
     nodes, info, cursor = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1), numba_ffi.arg_i32(frame, 2)
@@ -334,6 +346,24 @@ def sync_handler(frame):
     return numba_ffi.ok()
 
 
+# each buffer's (dtype, own rank, whether the rank is a minimum): see numba_ffi.call_check
+F32, S32, U32, ANY = numba_ffi.F32, numba_ffi.S32, numba_ffi.U32, numba_ffi.ANY
+RING = ((ANY, 2, 1), (F32, 3, 0), (S32, 1, 0))  # obs [C, E, *obs], info [C, E, 3], cursor [W]
+SCALARS = ((F32, 0, 0), (F32, 0, 0))  # beta, gamma
+DRAWN = ((ANY, 1, 1), (S32, 1, 0), (F32, 1, 0), (F32, 1, 0), (ANY, 1, 1))  # obs_tm1, a_tm1, r_t, discount_t, obs_t
+ROWS = (S32, 1, 0), (F32, 1, 0)  # rows or index [B] int32; priority or weight [B] float32
+TRANSITIONS_CHECK = numba_ffi.call_check("jaxdqn_replay_transitions", (*RING, *ROWS, *SCALARS), (*DRAWN, ROWS[1]))
+PRIORITIZED_SAMPLE_CHECK = numba_ffi.call_check(
+    "jaxdqn_replay_prioritized_sample", (*RING, (F32, 1, 0), (U32, 1, 0), *SCALARS), (*DRAWN, *ROWS)
+)
+REFRESH_CHECK = numba_ffi.call_check(
+    "jaxdqn_replay_refresh_priorities",
+    ((F32, 1, 0), (S32, 1, 0), (S32, 1, 0), (F32, 1, 0), (F32, 0, 0), (F32, 0, 0)),
+    ((F32, 1, 0), (S32, 1, 0)),
+)
+SYNC_CHECK = numba_ffi.call_check(
+    "jaxdqn_replay_sync_priorities", ((F32, 1, 0), (F32, 3, 0), (S32, 1, 0), (S32, 1, 0)), ((F32, 1, 0),)
+)
 TRANSITIONS = numba_ffi.Target("jaxdqn_replay_transitions", transitions_handler)
 PRIORITIZED_SAMPLE = numba_ffi.Target("jaxdqn_replay_prioritized_sample", prioritized_sample_handler)
 REFRESH = numba_ffi.Target("jaxdqn_replay_refresh_priorities", refresh_handler)

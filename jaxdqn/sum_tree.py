@@ -17,7 +17,9 @@ On CPU, ``set``, ``find`` and ``sample`` (its uniforms included) run as one kern
 (``jaxdqn.sum_tree_kernels``: the same descent and the same in-place update, compiled with
 numba), because XLA:CPU pays ~3-6 us per dependent kernel and the jnp versions chain one or two
 per level; elsewhere (GPU, TPU) the jnp versions ``set_jnp`` and ``find_jnp`` run.
-``jax.lax.platform_dependent`` picks at lowering time, so one traced program serves either.
+``jax.lax.platform_dependent`` picks at lowering time, so one traced program serves either, and
+where the kernels cannot run (or ``JAXDQN_CPU_KERNELS=0``) the jnp versions run on CPU too
+(``jaxdqn.cpu_kernels``).
 
 Shapes are for one tree; ``jax.vmap`` batches trees (e.g. one per seed) with no change.
 """
@@ -30,6 +32,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 from jax.typing import ArrayLike
+
+from jaxdqn import cpu_kernels
 
 BRANCHING = 16
 
@@ -113,7 +117,7 @@ def set(tree: SumTree, indices: ArrayLike, values: ArrayLike) -> SumTree:  # noq
     def portable(nodes, indices, values):
         return set_jnp(SumTree(nodes, tree.capacity, tree.branching), indices, values).nodes
 
-    nodes = jax.lax.platform_dependent(tree.nodes, indices, values, cpu=on_cpu, default=portable)
+    nodes = cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, indices, values)
     return SumTree(nodes, tree.capacity, tree.branching)
 
 
@@ -186,7 +190,7 @@ def find_with_priorities(tree: SumTree, targets: ArrayLike) -> tuple[jax.Array, 
         items = find_jnp(SumTree(nodes, tree.capacity, tree.branching), targets)
         return items, nodes[items]
 
-    return jax.lax.platform_dependent(tree.nodes, targets, cpu=on_cpu, default=portable)
+    return cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, targets)
 
 
 def find_jnp(tree: SumTree, targets: ArrayLike) -> jax.Array:
@@ -268,4 +272,4 @@ def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tu
 
         return sample_leaves(nodes, jax.random.key_data(key), batch_size, tree.capacity, tree.branching)
 
-    return jax.lax.platform_dependent(tree.nodes, key, cpu=on_cpu, default=portable)
+    return cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, key)

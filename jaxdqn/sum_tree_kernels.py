@@ -147,6 +147,9 @@ def find_handler(frame):
     attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = FIND_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     nodes, targets = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_f32(frame, 1)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
@@ -208,6 +211,9 @@ def sample_handler(frame):
     key data); attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = SAMPLE_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     nodes, key = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_u32(frame, 1)
     found, priorities = numba_ffi.ret_i32(frame, 0), numba_ffi.ret_f32(frame, 1)
     layout = numba_ffi.attr_i64(frame)
@@ -277,6 +283,9 @@ def set_handler(frame):
     ``indices [..., K] int32``, ``values [..., K] float32``; attribute ``[capacity, branching, *level offsets]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
+    error = SET_CHECK(frame)
+    if numba_ffi.failed(error):
+        return error
     nodes, indices, values = numba_ffi.arg_f32(frame, 0), numba_ffi.arg_i32(frame, 1), numba_ffi.arg_f32(frame, 2)
     out = numba_ffi.ret_f32(frame, 0)
     layout = numba_ffi.attr_i64(frame)
@@ -294,6 +303,10 @@ def set_handler(frame):
     return numba_ffi.ok()
 
 
+F32, S32, U32 = numba_ffi.F32, numba_ffi.S32, numba_ffi.U32
+FIND_CHECK = numba_ffi.call_check("jaxdqn_sum_tree_find", ((F32, 1, 0), (F32, 1, 0)), ((S32, 1, 0), (F32, 1, 0)))
+SAMPLE_CHECK = numba_ffi.call_check("jaxdqn_sum_tree_sample", ((F32, 1, 0), (U32, 1, 0)), ((S32, 1, 0), (F32, 1, 0)))
+SET_CHECK = numba_ffi.call_check("jaxdqn_sum_tree_set", ((F32, 1, 0), (S32, 1, 0), (F32, 1, 0)), ((F32, 1, 0),))
 FIND = numba_ffi.Target("jaxdqn_sum_tree_find", find_handler)
 SAMPLE = numba_ffi.Target("jaxdqn_sum_tree_sample", sample_handler)
 SET = numba_ffi.Target("jaxdqn_sum_tree_set", set_handler)

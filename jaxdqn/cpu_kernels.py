@@ -1,0 +1,185 @@
+"""Whether the CPU kernels run: the switch, the checks, the fallback and the kernels' disk cache.
+
+The sum tree's and the replay's CPU kernels (``jaxdqn.sum_tree_kernels``,
+``jaxdqn.replay_kernels``: numba-compiled XLA FFI handlers, ``jaxdqn.numba_ffi``) may only ever
+be wrong in speed: their jnp definitions are the specification, and wherever a kernel cannot
+run, its definition runs instead. ``kernel_or_definition`` is the one place that decides, when
+a program is traced:
+
+- ``JAXDQN_CPU_KERNELS=0`` turns every kernel off, and numba is then never imported; ``1`` (the
+  default) lets them run. It is read whenever a program is traced, so set it before a run.
+- numba must import, and the XLA FFI C API of the installed jaxlib (the version in the
+  ``c_api.h`` it ships, ``jax.ffi.include_dir()``) must be one whose call-frame layout the
+  handlers were written for (``KNOWN_FFI_API``).
+- A kernel whose compilation or registration fails raises ``KernelUnavailable`` while its
+  program is traced, and that program runs the definition.
+
+Each reason warns once per process (a ``RuntimeWarning`` that names it). At run time a handler
+checks the call frame it is given (sizes, argument and result counts, dtypes, ranks) and fails
+the call with an XLA error instead of reading a layout it does not know.
+
+numba caches a compiled handler on disk keyed on its own source file only, but the handlers
+inline helpers and constants of other modules; so the cache lives in a folder named by a hash of
+every module the kernels are compiled from (``kernel_sources``) and numba's version, and an
+edit anywhere in them compiles afresh instead of serving stale code.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import hashlib
+import os
+import re
+import shutil
+import threading
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+
+SWITCH = "JAXDQN_CPU_KERNELS"
+KERNEL_MODULES = ("sum_tree_kernels", "replay_kernels")  # the modules whose handlers run as kernels
+# XLA FFI C API versions (major, minor) whose call frame, buffers, attributes, metadata query and
+# XLA_FFI_Error_Create the handlers read as jaxdqn.numba_ffi lays them out; the structs only grow
+# at their ends, so a later minor version is added here once checked against its c_api.h
+KNOWN_FFI_API = ((0, 1), (0, 2), (0, 3))
+PACKAGE = Path(__file__).parent
+
+_lock = threading.Lock()  # registration and warnings (compile_ahead traces in a background thread)
+_warned: set[str] = set()
+
+
+class KernelUnavailable(RuntimeError):
+    """A CPU kernel could not be compiled or registered; its program runs the jnp definition."""
+
+
+def warn_once(reason: str) -> None:
+    """Warn that the CPU kernels (or one of them) do not run, once per ``reason``."""
+    with _lock:
+        if reason in _warned:
+            return
+        _warned.add(reason)
+    message = f"jaxdqn's CPU kernels: {reason}; the jnp definitions run instead (same results, slower)."
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def switched_on() -> bool:
+    """``JAXDQN_CPU_KERNELS``: unset or ``1`` -> on, ``0`` -> off; anything else is refused."""
+    value = os.environ.get(SWITCH, "1").strip()
+    if value not in ("0", "1"):
+        raise ValueError(f"{SWITCH}={value!r} is invalid: set it to 1 (CPU kernels on, the default) or 0 (off).")
+    return value == "1"
+
+
+def ffi_api_version(include_dir: str | None = None) -> tuple[int, int] | None:
+    """``(major, minor)`` of the XLA FFI C API in jaxlib's ``xla/ffi/api/c_api.h``, or ``None``
+    when the header is missing or names none."""
+    try:
+        header = Path(include_dir or jax.ffi.include_dir()) / "xla" / "ffi" / "api" / "c_api.h"
+        text = header.read_text()
+    except (OSError, AttributeError):
+        return None
+    found = [re.search(rf"#define XLA_FFI_API_{part}\s+(\d+)", text) for part in ("MAJOR", "MINOR")]
+    if found[0] is None or found[1] is None:
+        return None
+    return int(found[0].group(1)), int(found[1].group(1))
+
+
+@functools.cache
+def _why_not_loadable() -> str | None:
+    """Why the kernels cannot load in this process (numba, the FFI API), or ``None``."""
+    version = ffi_api_version()
+    if version not in KNOWN_FFI_API:
+        return (
+            f"jaxlib {jax.lib.__version__} has XLA FFI API {version}, not one the handlers were written for "
+            f"({', '.join(f'{a}.{b}' for a, b in KNOWN_FFI_API)})"
+        )
+    try:
+        import numba  # noqa: F401
+    except Exception as error:  # an ImportError, or a numba that fails on this numpy
+        return f"numba cannot be imported ({type(error).__name__}: {error})"
+    return None
+
+
+def enabled() -> bool:
+    """Whether programs traced now use the CPU kernels (warns once where they cannot)."""
+    if not switched_on():
+        return False
+    reason = _why_not_loadable()
+    if reason is not None:
+        warn_once(reason)
+        return False
+    return True
+
+
+def kernel_or_definition(kernel: Callable, definition: Callable, *operands):
+    """``kernel(*operands)`` when the program runs on CPU and the kernels are ``enabled``, else
+    ``definition(*operands)`` (the jnp program, which every other platform runs;
+    ``jax.lax.platform_dependent`` picks at lowering time). A kernel that raises
+    ``KernelUnavailable`` while traced is replaced by its definition there too."""
+    if not enabled():
+        return definition(*operands)
+
+    def on_cpu(*values):
+        try:
+            return kernel(*values)
+        except KernelUnavailable:
+            return definition(*values)
+
+    return jax.lax.platform_dependent(*operands, cpu=on_cpu, default=definition)
+
+
+def kernel_sources(package: Path = PACKAGE) -> list[Path]:
+    """The kernel modules and every ``jaxdqn`` module they import, transitively: the code and
+    constants numba compiles into the handlers."""
+    seen: set[str] = set()
+    pending = ["numba_ffi", *KERNEL_MODULES]
+    while pending:
+        name = pending.pop()
+        if name in seen or not (package / f"{name}.py").exists():
+            continue
+        seen.add(name)
+        for node in ast.walk(ast.parse((package / f"{name}.py").read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "jaxdqn":
+                pending += [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("jaxdqn."):
+                pending.append(node.module.split(".")[1])
+            elif isinstance(node, ast.Import):
+                pending += [alias.name.split(".")[1] for alias in node.names if alias.name.startswith("jaxdqn.")]
+    return sorted(package / f"{name}.py" for name in seen)
+
+
+def cache_key(sources: list[Path], numba_version: str) -> str:
+    """A hash of ``sources``' names and bytes and of numba's version."""
+    digest = hashlib.sha256(numba_version.encode())
+    for path in sources:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+@functools.cache
+def cache_dir() -> Path | None:
+    """The folder numba caches the handlers in: ``jaxdqn/__pycache__/kernels-KEY`` (older
+    ``kernels-*`` folders there are removed), else ``$XDG_CACHE_HOME/jaxdqn/kernels-KEY``, else
+    ``None`` (no disk cache: they compile in every process)."""
+    import numba
+
+    name = f"kernels-{cache_key(kernel_sources(), numba.__version__)}"
+    in_tree = PACKAGE / "__pycache__"
+    user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxdqn"
+    for base in (in_tree, user):
+        try:
+            (base / name).mkdir(parents=True, exist_ok=True)
+            probe = base / name / f".probe-{os.getpid()}"
+            probe.touch()
+            probe.unlink()
+        except OSError:
+            continue
+        if base == in_tree:
+            for old in base.glob("kernels-*"):
+                if old.name != name:
+                    shutil.rmtree(old, ignore_errors=True)
+        return base / name
+    return None
