@@ -221,3 +221,41 @@ def test_the_kernel_cache_is_keyed_on_every_module_the_kernels_compile_from(tmp_
     helper.write_text(helper.read_text().replace("def set_in_tree(", "def set_in_tree(  "))
     assert cpu_kernels.cache_key(cpu_kernels.kernel_sources(copy), "0.60.0") != before
     assert cpu_kernels.cache_dir().name.startswith("kernels-")
+
+
+STALE_PROBE = """
+import jax.numpy as jnp
+from jaxdqn.replay import make_replay
+replay = make_replay(capacity=8, num_envs=1, prioritized=True)
+buffer = replay.init(jnp.zeros(2))
+for t in range(4):
+    buffer = replay.add(buffer, obs=jnp.zeros((1, 2)), action=jnp.zeros(1, jnp.int32), reward=jnp.zeros(1),
+                        terminated=jnp.zeros(1, bool), truncated=jnp.zeros(1, bool), reset=jnp.zeros(1, bool))
+buffer = replay.update_priorities(replay.sync(buffer, whole=True), jnp.arange(2), jnp.array([1.0, 3.0]))
+print(float(buffer.priority_nodes[:3].sum()))
+"""
+
+
+@pytest.mark.slow
+def test_editing_an_inlined_helper_compiles_the_kernels_that_inline_it_afresh(tmp_path):
+    """replay_kernels' refresh handler inlines sum_tree_kernels.set_in_tree: numba's own cache,
+    keyed on the handler's file, would keep serving the old code after an edit of the helper."""
+    shutil.copytree(cpu_kernels.PACKAGE, tmp_path / "jaxdqn", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+
+    def probe() -> float:
+        run = {"env": env, "cwd": tmp_path, "capture_output": True, "text": True, "timeout": 600}
+        done = subprocess.run([sys.executable, "-c", STALE_PROBE], **run)  # cwd: import the copy
+        assert done.returncode == 0, done.stderr[-3000:]
+        return float(done.stdout.split()[-1])
+
+    before = probe()  # compiles and caches
+    assert probe() == before  # from the cache
+    helper = tmp_path / "jaxdqn" / "sum_tree_kernels.py"
+    code = helper.read_text()
+    edited = code.replace(
+        "            out[base + index] = values[entry]\n", "            out[base + index] = 2 * values[entry]\n"
+    )
+    assert edited != code
+    helper.write_text(edited)
+    assert probe() != before
