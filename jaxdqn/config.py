@@ -159,7 +159,8 @@ class ExplorationConfig:
     end_e: float = 0.05
     """Epsilon after the decay."""
     exploration_fraction: float = 0.5
-    """Fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``."""
+    """Fraction of the schedule horizon (``schedule_steps``, or ``total_steps`` when that is unset)
+    over which epsilon decays from ``start_e`` to ``end_e``."""
     schedule: Literal["linear", "exponential"] = "linear"
     """Shape of the decay; ``exponential`` needs ``end_e > 0``."""
 

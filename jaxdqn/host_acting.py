@@ -65,7 +65,7 @@ class HostQ:
             )
         shapes = param_shapes(network, jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype))
         self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
-        positions = params_tree(np.arange(self.num_params, dtype=np.float32), example_obs[None])  # exact below 2**24
+        positions = params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None])  # each leaf's indices
         self.layout: dict[tuple[str, ...], tuple[int, tuple[int, ...]]] = {  # path -> (offset, shape)
             tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
             for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]

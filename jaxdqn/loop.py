@@ -9,7 +9,8 @@ row in numpy (``RowStage``). The staged rows reach the device inside the next ``
 (or one ``add_rows`` when the stage fills up before learning starts, and before a checkpoint),
 so writing the replay costs one call per update instead of one per step; when the rows are
 written changes no result, since sampling only ever follows a write of all staged rows.
-Training metrics stay on device and are fetched every ``log_every`` steps; episode
+Training metrics (whatever the agent's update returns) stay on device and are fetched every
+``log_every`` steps, each checked for NaN/Inf; episode
 statistics are kept in numpy. The generator yields a ``Progress`` at every log or evaluation,
 so callers decide what to print or write; at a checkpoint period it also hands over the
 ``LoopState`` (iteration, pending outcome, running episodes, counters) to save.
@@ -195,6 +196,17 @@ def check_td_errors(nonfinite: np.ndarray, step: int) -> None:
         )
 
 
+def check_metrics(metrics: dict[str, np.ndarray], step: int) -> None:
+    """Raise ``NonFiniteError`` for whichever metrics the agent returned ``{name: [S]}`` hold
+    NaN/Inf, or for a positive ``td_nonfinite`` count (the core's, checked first: it names the
+    cause)."""
+    if "td_nonfinite" in metrics:
+        check_td_errors(metrics["td_nonfinite"], step)
+    for name, values in metrics.items():
+        if name != "td_nonfinite":
+            check_finite(f"training {name}", values, step)
+
+
 def evaluate(greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, seed: int) -> np.ndarray:
     """One episode in each of the E eval envs of every seed -> returns ``[S, E]``.
 
@@ -299,9 +311,7 @@ def training_loop(
             state = core.add_rows(state, *stage.take())
         if log_now and host.metrics is not None:
             fetched = jax.tree.map(np.asarray, host.metrics)
-            for name in ("loss", "q_mean"):
-                check_finite(f"training {name}", fetched[name], step)
-            check_td_errors(fetched["td_nonfinite"], step)
+            check_metrics(fetched, step)
             rows += [
                 {
                     "step": step,

@@ -181,6 +181,19 @@ def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
     return np.repeat(np.stack(vectors), cfg.num_seeds, axis=0)
 
 
+def program_config(cfg: TrainConfig, settings: list[dict]) -> TrainConfig:
+    """The config whose program serves every member: the first setting's (they differ in
+    ``Hyper`` values only), clipping gradients if any setting clips. Members without clipping
+    then clip at an infinite norm, which ``optax.clip_by_global_norm`` leaves unchanged, so each
+    member still trains as its plain run."""
+    program = with_hyper(cfg, settings[0])
+    norms = [with_hyper(cfg, values).optim.max_grad_norm for values in settings]
+    clipping = [norm for norm in norms if norm is not None]
+    if program.optim.max_grad_norm is None and clipping:
+        program = dataclasses.replace(program, optim=dataclasses.replace(program.optim, max_grad_norm=clipping[0]))
+    return program
+
+
 def label_members(rows: list[dict], num_seeds: int, first_seed: int, is_sweep: bool) -> list[dict]:
     """The loop's member index ``seed`` (of this process's ``num_seeds`` seeds from
     ``first_seed``, setting-major) becomes the seed's index in the run and, in a sweep,
@@ -267,8 +280,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     last_eval: dict[int, float] = {}
     try:
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
-        # the program of the first setting serves all (they differ in Hyper values only)
-        setting = with_hyper(local, settings[0])
+        setting = program_config(local, settings)
         core = build_core(setting, envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)
         keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(first_seed, first_seed + num_seeds), groups))
         init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)

@@ -59,6 +59,22 @@ def test_host_q_scales_compact_inputs_as_the_network_does(dtype):
     np.testing.assert_allclose(host_q(obs), expected, rtol=1e-5, atol=1e-6)
 
 
+def test_layer_offsets_are_exact_past_float32_integers():
+    """A float32 ``arange`` rounds positions above 2**24: the head of this 16.8M-parameter MLP
+    would be read from the wrong place."""
+    network = make_network(NetworkConfig(hidden_sizes=(4097, 4097, 3)), 2)
+    obs = np.zeros(3, np.float32)
+    host_q = host_q_of(network, obs)
+    assert host_q.num_params > 2**24
+    shapes = jax.eval_shape(lambda: network.init(jax.random.key(0), obs[None]))
+    leaves = jax.tree_util.tree_flatten_with_path(shapes)[0]  # in ravel_pytree's order
+    sizes = [int(np.prod(leaf.shape)) for _, leaf in leaves]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    expected = {tuple(key.key for key in path): (int(at), leaf.shape) for (path, leaf), at in zip(leaves, offsets)}
+    assert any(at > 2**24 and at % 2 for at, _ in expected.values())  # a float32 could not hold it
+    assert host_q.layout == expected
+
+
 def test_cnn_networks_act_on_device_and_host_q_says_why():
     network = make_network(NetworkConfig(), 4, obs_shape=(10, 10, 4))
     assert not supports(network) and supports(make_network(NetworkConfig(), 4))

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxdqn.replay import CANDIDATES, RESET, make_replay
 
@@ -217,3 +219,44 @@ def test_n_step_one_is_one_step():
 def test_make_replay_rejects_n_step_at_capacity():
     with pytest.raises(ValueError, match="n_step=4 must be smaller than capacity=4"):
         make_replay(capacity=4, num_envs=1, n_step=4)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(
+    steps=st.integers(2, 60),
+    p_end=st.floats(0.0, 0.6),
+    seed=st.integers(0, 2**16),
+    prioritized=st.booleans(),
+)
+def test_any_episode_stream_samples_its_numpy_reference_windows(steps, p_end, seed, prioritized):
+    """Windows over wrapped rings, back-to-back episode ends and reset rows, whatever the stream
+    (one shape, so one compilation for every example)."""
+    capacity, num_envs, n_step, gamma = 16, 2, 3, 0.9
+    replay, state, history = fill(
+        capacity, num_envs, steps, n_step=n_step, gamma=gamma, p_end=p_end, seed=seed, prioritized=prioritized
+    )
+    expected = {
+        (t, e) for t in range(steps) for e in range(num_envs) if reference(history, capacity, n_step, gamma, t, e)[0]
+    }
+    if not expected:
+        return
+    if prioritized:
+        state = replay.sync(state)
+    batch = sample_256(replay, state, jax.random.key(seed))
+    for b in np.flatnonzero(np.asarray(batch.weight) > 0):
+        t, env = int(batch.obs_tm1[b, 0]), int(batch.obs_tm1[b, 1])
+        valid, ret, disc, boot = reference(history, capacity, n_step, gamma, t, env)
+        assert valid and float(batch.r_t[b]) == pytest.approx(ret, abs=1e-5)
+        assert float(batch.discount_t[b]) == pytest.approx(disc, abs=1e-6)
+        assert disc == 0 or int(batch.obs_t[b, 0]) == boot
+
+
+_SAMPLERS: dict = {}
+
+
+def sample_256(replay, state, key):
+    """256 draws through one jitted program per kind of replay, reused by every example (their
+    replays differ in the rows they hold, not in their configuration)."""
+    if replay.prioritized not in _SAMPLERS:
+        _SAMPLERS[replay.prioritized] = jax.jit(replay.sample, static_argnums=2)
+    return _SAMPLERS[replay.prioritized](state, key, 256)

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from jaxdqn import sum_tree
@@ -259,3 +261,41 @@ def test_kernel_wrappers_reject_nodes_of_the_wrong_length():
 
     with pytest.raises(ValueError, match=r"nodes of shape \(4, 112\) do not fit .*capacity=100.*need \[\.\.\., 128\]"):
         set_leaves(jnp.zeros((4, 112)), jnp.zeros((4, 2), jnp.int32), jnp.zeros((4, 2)), 100, 16)
+
+
+SET_BOTH = jax.jit(lambda tree, i, v: (sum_tree.set(tree, i, v), sum_tree.set_jnp(tree, i, v)))
+FIND_BOTH = jax.jit(lambda tree, t: (sum_tree.find(tree, t), sum_tree.find_jnp(tree, t)))
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    writes=st.lists(st.tuples(st.integers(-3, 302), st.floats(0.0, 5.0, width=32)), min_size=24, max_size=24),
+    fill=st.floats(0.0, 2.0, width=32),
+    fractions=st.lists(st.floats(0.0, 1.0, exclude_max=True), min_size=16, max_size=16),
+)
+def test_any_batch_of_writes_is_applied_in_order_and_found_as_the_inverse_cdf(writes, fill, fractions):
+    """Duplicates (the last wins), skipped out-of-range indices and zero priorities, in the CPU
+    kernel and in the jnp definition alike, against a sequential numpy reference."""
+    capacity = 300
+    start = np.full(capacity, fill, np.float32)
+    tree = sum_tree.rebuild(sum_tree.init(capacity), start)
+    indices = np.array([i for i, _ in writes], np.int32)
+    values = np.array([v for _, v in writes], np.float32)
+    expected = start.copy()
+    for index, value in zip(indices, values):
+        if 0 <= index < capacity:
+            expected[index] = value
+    for updated in SET_BOTH(tree, indices, values):
+        np.testing.assert_array_equal(np.asarray(updated.nodes[:capacity]), expected)
+        check_parents(updated)
+    kernel_tree = SET_BOTH(tree, indices, values)[0]
+    if expected.sum() <= 0:
+        return
+    targets = np.asarray(fractions, np.float32) * np.float32(sum_tree.total(kernel_tree))
+    found, found_jnp = (np.asarray(items) for items in FIND_BOTH(kernel_tree, targets))
+    np.testing.assert_array_equal(found, found_jnp)
+    assert (expected[found] > 0).all()  # a zero-priority leaf is never found
+    below = np.concatenate([[0.0], np.cumsum(expected, dtype=np.float64)])
+    assert np.all(below[found] <= targets * (1 + 1e-5) + 1e-6) and np.all(
+        targets <= below[found + 1] * (1 + 1e-5) + 1e-6
+    )

@@ -200,3 +200,14 @@ def test_sweeping_the_clip_norm_clips_even_when_the_base_does_not(tmp_path):
     np.testing.assert_allclose(np.asarray(swept.state.agent.params), np.asarray(plain.state.agent.params), rtol=1e-6)
     unclipped = train(base, progress=False)
     assert not np.allclose(np.asarray(swept.state.agent.params), np.asarray(unclipped.state.agent.params))
+
+
+def test_a_sweep_mixing_no_clipping_and_a_clip_norm_clips_only_the_members_that_ask():
+    base = counting_config(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_episodes=1))
+    swept = sweep(base, [{"max_grad_norm": None}, {"max_grad_norm": 1e-3}], progress=False)
+    params = np.asarray(swept.state.agent.params).reshape(2, base.num_seeds, -1)
+    plain = [np.asarray(train(with_hyper(base, {"max_grad_norm": norm}), progress=False).state.agent.params)
+             for norm in (None, 1e-3)]  # fmt: skip
+    assert np.abs(plain[0] - plain[1]).max() > 1e-3  # clipping at 1e-3 changes the run
+    for member, alone in zip(params, plain, strict=True):  # 4 members share one program: rounding only
+        np.testing.assert_allclose(member, alone, rtol=1e-4, atol=1e-7)

@@ -287,3 +287,43 @@ def test_compilation_cache_can_be_turned_off_and_leaves_jaxs_own_folder(tmp_path
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "theirs")
     finally:
         jax.config.update("jax_compilation_cache_dir", None)
+
+
+@pytest.mark.parametrize("spread_value", [1.0, float("nan")], ids=["finite", "nan"])
+def test_the_loop_logs_and_checks_whatever_metrics_the_agent_returns(monkeypatch, tmp_path, spread_value):
+    from jaxdqn import training
+
+    real = training.make_agent
+
+    def renamed(*args, **kwargs):
+        agent = real(*args, **kwargs)
+
+        def update(state, batch, weights):
+            state, td, metrics = agent.update(state, batch, weights)
+            return state, td, {"objective": metrics["loss"], "spread": metrics["q_max"] * 0 + spread_value}
+
+        return agent._replace(update=update)
+
+    monkeypatch.setattr(training, "make_agent", renamed)
+    cfg = dataclasses.replace(small(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=50)), out=str(tmp_path))
+    if spread_value != spread_value:
+        with pytest.raises(NonFiniteError, match=r"non-finite training spread at env step 50 in seed 0"):
+            train(cfg, progress=False)
+        return
+    train(cfg, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    logged = [r for r in rows if "objective" in r]
+    assert logged and all(r["spread"] == 1.0 and r["td_nonfinite"] == 0 and "loss" not in r for r in logged)
+
+
+def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_schedule_horizon(capsys):
+    from jaxdqn.training import build_core
+
+    cli.main(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert "Fraction of the schedule horizon (``schedule_steps``, or ``total_steps`` when that is unset)" in help_text
+    cfg = small(total_steps=1_000, schedule_steps=10_000, explore=ExplorationConfig(exploration_fraction=0.5))
+    core = build_core(cfg, num_actions=2, obs_shape=(1,))
+    state = core.init(core_lib.member_keys(0, np.arange(cfg.num_seeds)), np.zeros(1, np.float32))
+    _, _, epsilon = core.exploration(state, 2_000)  # vector step 2,000 of the 2 envs: env step 4,000
+    assert float(epsilon[0, 0]) > cfg.explore.end_e + 0.05  # over total_steps the decay would have ended
