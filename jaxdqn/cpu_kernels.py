@@ -29,6 +29,7 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
+import importlib.metadata
 import os
 import re
 import shutil
@@ -92,10 +93,9 @@ def _why_not_loadable() -> str | None:
     """Why the kernels cannot load in this process (numba, the FFI API), or ``None``."""
     version = ffi_api_version()
     if version not in KNOWN_FFI_API:
-        return (
-            f"jaxlib {jax.lib.__version__} has XLA FFI API {version}, not one the handlers were written for "
-            f"({', '.join(f'{a}.{b}' for a, b in KNOWN_FFI_API)})"
-        )
+        known = ", ".join(f"{major}.{minor}" for major, minor in KNOWN_FFI_API)
+        jaxlib = importlib.metadata.version("jaxlib")
+        return f"jaxlib {jaxlib} has XLA FFI API {version}, not one the handlers were written for ({known})"
     try:
         import numba  # noqa: F401
     except Exception as error:  # an ImportError, or a numba that fails on this numpy
