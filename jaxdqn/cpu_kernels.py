@@ -161,12 +161,14 @@ def cache_key(sources: list[Path], numba_version: str) -> str:
 
 @functools.cache
 def cache_dir() -> Path | None:
-    """The folder numba caches the handlers in: ``jaxdqn/__pycache__/kernels-KEY`` (older
-    ``kernels-*`` folders there are removed), else ``$XDG_CACHE_HOME/jaxdqn/kernels-KEY``, else
-    ``None`` (no disk cache: they compile in every process)."""
+    """The folder numba caches the handlers in: ``jaxdqn/__pycache__/kernels-numbaV-KEY`` (the
+    folders of older sources for the same numba are removed), else
+    ``$XDG_CACHE_HOME/jaxdqn/kernels-numbaV-KEY``, else ``None`` (no disk cache: they compile in
+    every process)."""
     import numba
 
-    name = f"kernels-{cache_key(kernel_sources(), numba.__version__)}"
+    prefix = f"kernels-numba{numba.__version__}-"  # another numba (another venv) keeps its own
+    name = prefix + cache_key(kernel_sources(), numba.__version__)
     in_tree = PACKAGE / "__pycache__"
     user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxdqn"
     for base in (in_tree, user):
@@ -178,7 +180,7 @@ def cache_dir() -> Path | None:
         except OSError:
             continue
         if base == in_tree:
-            for old in base.glob("kernels-*"):
+            for old in base.glob(prefix + "*"):
                 if old.name != name:
                     shutil.rmtree(old, ignore_errors=True)
         return base / name
