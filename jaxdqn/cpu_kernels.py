@@ -43,9 +43,11 @@ import jax
 SWITCH = "JAXDQN_CPU_KERNELS"
 KERNEL_MODULES = ("sum_tree_kernels", "replay_kernels")  # the modules whose handlers run as kernels
 # XLA FFI C API versions (major, minor) whose call frame, buffers, attributes, metadata query and
-# XLA_FFI_Error_Create the handlers read as jaxdqn.numba_ffi lays them out; the structs only grow
-# at their ends, so a later minor version is added here once checked against its c_api.h
-KNOWN_FFI_API = ((0, 1), (0, 2), (0, 3))
+# XLA_FFI_Error_Create the handlers read as jaxdqn.numba_ffi lays them out (checked against the
+# c_api.h of jaxlib 0.8.1-0.10.2). 0.1 (jaxlib 0.7) has the same structs, but its metadata query
+# carries no api for the handler to read the version from, so registration fails there. A later
+# minor version is added here once checked against its c_api.h.
+KNOWN_FFI_API = ((0, 2), (0, 3))
 PACKAGE = Path(__file__).parent
 
 _lock = threading.Lock()  # registration and warnings (compile_ahead traces in a background thread)
