@@ -206,7 +206,7 @@ def test_compile_ahead_failures_surface_at_the_first_train_step():
     wrong_rows = RowStage(1, STAGE, NUM_ENVS, (OBS_DIM + 1,), np.float32).spec()  # obs of the wrong width
     core.compile_ahead((keys, np.zeros(OBS_DIM, np.float32)), wrong_rows)
     state = core.init(keys, np.zeros(OBS_DIM, np.float32))
-    with pytest.raises(ValueError, match="Incompatible types for broadcasting"):
+    with pytest.raises(ValueError, match=r"Incompatible (types|shapes) for broadcasting"):
         core.train_step(state, *no_rows(1), 1)
     core.train_step(state, *no_rows(1), 1)  # the error was handed over once; the real rows compile
 

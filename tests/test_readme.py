@@ -10,8 +10,9 @@ def test_readme_first_screen_commands():
     text = README.read_text()
     first_block = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
     assert 'python -m pip install -e ".[test]" && jaxdqn train --preset cartpole-fast' in first_block
-    ci_test_command = (README.parent / ".ci" / "run").read_text().strip().splitlines()[-1]
-    assert ci_test_command.startswith("python -m pytest") and ci_test_command in first_block.splitlines()
+    ci_lines = (README.parent / ".ci" / "run").read_text().splitlines()
+    ci_test_command = next(line for line in ci_lines if line.startswith("python -m pytest"))  # the first stage's
+    assert ci_test_command in first_block.splitlines()
 
 
 def test_readme_library_snippet_runs():

@@ -263,14 +263,17 @@ def test_kernel_wrappers_reject_nodes_of_the_wrong_length():
         set_leaves(jnp.zeros((4, 112)), jnp.zeros((4, 2), jnp.int32), jnp.zeros((4, 2)), 100, 16)
 
 
+PRIORITIES = st.one_of(st.just(0.0), st.floats(2.0**-20, 5.0, width=32))
 SET_BOTH = jax.jit(lambda tree, i, v: (sum_tree.set(tree, i, v), sum_tree.set_jnp(tree, i, v)))
 FIND_BOTH = jax.jit(lambda tree, t: (sum_tree.find(tree, t), sum_tree.find_jnp(tree, t)))
 
 
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(
-    writes=st.lists(st.tuples(st.integers(-3, 302), st.floats(0.0, 5.0, width=32)), min_size=24, max_size=24),
-    fill=st.floats(0.0, 2.0, width=32),
+    # priorities are 0 or normal floats (the replay's are >= priority_eps ** alpha): XLA:CPU
+    # flushes subnormals to zero, so a parent of a 1e-45 leaf would read 0 in either path
+    writes=st.lists(st.tuples(st.integers(-3, 302), PRIORITIES), min_size=24, max_size=24),
+    fill=PRIORITIES,
     fractions=st.lists(st.floats(0.0, 1.0, exclude_max=True), min_size=16, max_size=16),
 )
 def test_any_batch_of_writes_is_applied_in_order_and_found_as_the_inverse_cdf(writes, fill, fractions):
