@@ -51,7 +51,7 @@ BUFFER_BYTES = 6 * 8  # XLA_FFI_Buffer up to its dims
 BUFFER_KIND = ARRAY_KIND = 1  # XLA_FFI_ArgType_BUFFER, XLA_FFI_RetType_BUFFER, XLA_FFI_AttrType_ARRAY
 INVALID_ARGUMENT = 3  # XLA_FFI_Error_Code
 # XLA_FFI_DataType codes of the operands the handlers read; ANY: a buffer read as raw bytes
-PRED, S32, S64, U8, U32, F32, ANY = 1, 4, 5, 6, 8, 11, -1
+S32, S64, U32, F32, ANY = 4, 5, 8, 11, -1
 
 
 def _pointer_from_address(typingctx, address):
