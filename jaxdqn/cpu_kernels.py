@@ -8,7 +8,7 @@ a program is traced:
 
 - ``JAXDQN_CPU_KERNELS=0`` turns every kernel off, and numba is then never imported; ``1`` (the
   default) lets them run. It is read whenever a program is traced, so set it before a run.
-- numba must import, and the XLA FFI C API of the installed jaxlib (the version in the
+- numba and the kernel modules must import, and the XLA FFI C API of the installed jaxlib (the version in the
   ``c_api.h`` it ships, ``jax.ffi.include_dir()``) must be one whose call-frame layout the
   handlers were written for (``KNOWN_FFI_API``).
 - A kernel whose compilation or registration fails raises ``KernelUnavailable`` while its
@@ -29,6 +29,7 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
+import importlib
 import importlib.metadata
 import os
 import re
@@ -92,16 +93,17 @@ def ffi_api_version(include_dir: str | None = None) -> tuple[int, int] | None:
 
 @functools.cache
 def _why_not_loadable() -> str | None:
-    """Why the kernels cannot load in this process (numba, the FFI API), or ``None``."""
+    """Why the kernels cannot load in this process (the FFI API, numba), or ``None``."""
     version = ffi_api_version()
     if version not in KNOWN_FFI_API:
         known = ", ".join(f"{major}.{minor}" for major, minor in KNOWN_FFI_API)
         jaxlib = importlib.metadata.version("jaxlib")
         return f"jaxlib {jaxlib} has XLA FFI API {version}, not one the handlers were written for ({known})"
-    try:
-        import numba  # noqa: F401
-    except Exception as error:  # an ImportError, or a numba that fails on this numpy
-        return f"numba cannot be imported ({type(error).__name__}: {error})"
+    try:  # the kernel modules import numba and build their handlers' checks (nothing compiles yet)
+        for module in KERNEL_MODULES:
+            importlib.import_module(f"jaxdqn.{module}")
+    except Exception as error:  # no numba, a numba that fails on this numpy, or one whose API moved
+        return f"numba or the kernel modules cannot be imported ({type(error).__name__}: {error})"
     return None
 
 

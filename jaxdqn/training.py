@@ -173,8 +173,8 @@ def replay_bytes(state: TrainState) -> int:
 
 def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
     """``[K * S, len(Hyper)]`` packed hyperparameters, setting-major; each setting is validated
-    as a ``TrainConfig``, and all must name the same fields (so that they share one program:
-    e.g. ``max_grad_norm`` decides whether the optimiser clips at all)."""
+    as a ``TrainConfig``, and all must name the same fields (they share one program,
+    ``program_config``)."""
     if len({frozenset(values) for values in settings}) > 1:
         raise ValueError(f"settings={settings!r}: every setting must name the same hyperparameters.")
     vectors = [np.asarray(hyper_of(with_hyper(cfg, values)).pack()) for values in settings]

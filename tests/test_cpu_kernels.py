@@ -124,7 +124,9 @@ def test_the_ffi_api_version_is_read_from_jaxlibs_header(tmp_path):
 
 def test_numba_that_cannot_import_falls_back(monkeypatch, fresh_checks):
     monkeypatch.setitem(sys.modules, "numba", None)  # import numba now raises ImportError
-    with pytest.warns(RuntimeWarning, match=r"numba cannot be imported \(ModuleNotFoundError"):
+    for module in ("jaxdqn.numba_ffi", "jaxdqn.sum_tree_kernels", "jaxdqn.replay_kernels"):
+        monkeypatch.delitem(sys.modules, module, raising=False)  # imported afresh (restored after)
+    with pytest.warns(RuntimeWarning, match=r"numba or the kernel modules cannot be imported \(ModuleNotFoundError"):
         assert not cpu_kernels.enabled()
 
 
