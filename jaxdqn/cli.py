@@ -14,8 +14,8 @@
   one process of a multi-host run (``jaxdqn.distributed``).
 
 Every command splits the CPU into two JAX devices (``use_two_cpu_devices``) and keeps compiled
-XLA programs on disk (``use_compilation_cache``): a run starts by compiling ~3.5 s of programs
-on CartPole, which a repeated configuration then reads back instead.
+XLA programs on disk (``use_compilation_cache``): a run starts by compiling seconds of
+programs, which a repeated configuration then reads back instead.
 """
 
 from __future__ import annotations
@@ -223,9 +223,8 @@ def use_two_cpu_devices() -> None:
         pass
 
 
-# Every program is cached: reading one from disk beats compiling it even for the ~20 small
-# programs of a CartPole run (a few to ~20 ms each; caching them too made a warm run's setup
-# ~0.4 s shorter here than a 0.1 s threshold). The update program takes ~1.7 s, init ~0.5 s.
+# Every program is cached: reading one from disk beats compiling it even for the small
+# programs of a CartPole run (benchmarks/RESULTS.md has the measurement).
 CACHE_MIN_COMPILE_SECONDS = 0.0
 # Past this size JAX deletes the least recently read programs (a CartPole run stores ~0.4 MB
 # in ~50 programs).
@@ -234,8 +233,8 @@ CACHE_MAX_BYTES = 2**30
 
 def use_compilation_cache() -> None:
     """Keep the compiled XLA programs on disk, so that a run whose programs were compiled
-    before (the same network, batch, seeds and envs) starts without compiling them: ~3 s of a
-    100k-step CartPole run here. The folder is ``JAXDQN_COMPILATION_CACHE`` (default
+    before (the same network, batch, seeds and envs) starts without compiling them.
+    The folder is ``JAXDQN_COMPILATION_CACHE`` (default
     ``$XDG_CACHE_HOME/jaxdqn/xla``, i.e. ``~/.cache/jaxdqn/xla``); ``JAXDQN_COMPILATION_CACHE=off``
     turns the cache off. It holds at most ``CACHE_MAX_BYTES``, the least recently used programs
     going first. A cache folder set for JAX itself (``JAX_COMPILATION_CACHE_DIR``) is left as

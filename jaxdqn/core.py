@@ -4,7 +4,8 @@ Step cycle (``jaxdqn.loop``): the host acts, steps the envs and stages each comp
 in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
 in one program, dispatched asynchronously while the host goes on stepping. So the only device
 work per env step is acting itself, and MLP networks act in numpy (``jaxdqn.host_acting``): no
-jitted call at all per env step, where a jitted act with its replay writes cost 70-100 us. Other
+jitted call at all per env step (a jitted act with its replay writes costs more than the env
+step itself). Other
 networks compute their greedy actions with ``greedy_actions`` on the actor device. Either way
 the host's exploration block (``jaxdqn.loop.ExplorationBlock``) makes the epsilon-greedy choice,
 so only the observations cross per step, and acting uses
@@ -17,7 +18,7 @@ jitted calls run SPMD, with the same per-member results. Exploration randomness 
 ``exploration`` draws the uniforms and epsilons of the next ``noise_block`` steps in one call,
 because a per-step program that contains device RNG costs several times more than one that only
 reads an array. XLA:CPU's dispatch of an update waits while the previous update still runs (a
-16-seed CartPole update, ~5 ms, outlasts its ten vector steps on the host), so with many seeds
+many-seed update outlasts its ``train_freq`` vector steps on the host), so with many seeds
 the update's own compute sets the pace; acting and env stepping overlap it all the same.
 
 With prioritised replay, ``train_step`` first syncs the priorities with the rows added since the
@@ -31,11 +32,10 @@ learner state but its parameters, which acting still reads), so no buffer is cop
 dtypes are fixed at ``init``, and the count of staged rows is an array, so each entry point
 compiles once.
 
-The update's program is the largest of a run (on CartPole ~1-2 s of XLA compilation, after
-~0.9 s of loading numba and its replay kernels), and it is not needed until learning starts, so
+The update's program is the largest of a run (seconds of XLA compilation, after loading
+numba and its replay kernels), and it is not needed until learning starts, so
 ``compile_ahead`` compiles it in a background thread from the shapes ``init`` will make, while
-the main thread compiles ``init`` and the exploration block and steps the first envs; a cold
-CartPole run of 20k steps took 6.3 s instead of 7.3 s (mean of five interleaved pairs).
+the main thread compiles ``init`` and the exploration block and steps the first envs.
 """
 
 from __future__ import annotations
@@ -56,8 +56,8 @@ from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.replay import Replay
 from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
 
-# For programs that run once (``init``): unoptimised code generation compiles the 120-84 MLP's
-# init for 16 seeds in 0.48 s instead of 1.66 s here, out of a few seconds of compilation per run.
+# For programs that run once (``init``): unoptimised code generation compiles several times
+# faster, and a program that runs once gains nothing from optimisation.
 ONE_SHOT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 

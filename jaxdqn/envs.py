@@ -67,8 +67,8 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
         )
 
 
-# Measured here on CartPole: the numpy-vectorised env costs ~40 us per call for 1-64 envs,
-# SyncVectorEnv ~16 us for 1 env and ~36 us for 4, so below 4 envs the sync form is cheaper.
+# The numpy-vectorised CartPole's cost per call is nearly flat in the number of envs, while
+# SyncVectorEnv's grows with it; they break even at about 4 envs (benchmarks/vector_envs.py).
 NUMPY_VECTOR_MIN_ENVS = 4
 
 
@@ -92,8 +92,8 @@ def make_env(env_id: str, training: bool = True, **kwargs) -> gym.Env:
 
 class OneEnv(gym.vector.VectorEnv):
     """One env as a NEXT_STEP vector env of size 1: ``SyncVectorEnv``'s observations, rewards,
-    flags and seeding for one env, without its per-step batching of one env's results (a
-    CartPole step cost 12.8 us through ``SyncVectorEnv`` and 8.3 us through this)."""
+    flags and seeding for one env, without its per-step batching of one env's results, which
+    costs about half as much again as the env step itself."""
 
     def __init__(self, env: gym.Env):
         self.envs = [env]  # as SyncVectorEnv names them (HostEnvs.get_state looks at them)
@@ -121,7 +121,7 @@ class OneEnv(gym.vector.VectorEnv):
             obs, reward, terminated, truncated, info = self.envs[0].step(actions[0])
         self.needs_reset = bool(terminated or truncated)
         flags = np.array([terminated]), np.array([truncated])
-        # [None] rather than np.expand_dims, which took 2.3 of a step's 9 us here
+        # [None] rather than np.expand_dims, whose Python wrapper is a sizeable part of a step
         return np.asarray(obs)[None], np.array([reward], np.float64), *flags, info
 
     def close_extras(self, **kwargs):
@@ -140,7 +140,7 @@ def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vecto
             vec = OneEnv(make_env(env_id, training))
         else:
             # copy=False: it hands out its own observation buffer, which HostEnvs copies once
-            # (its deepcopy cost ~11 us a step, 40% of a 1-env step here)
+            # (its deepcopy is a large part of a small env's step)
             vec = gym.vector.SyncVectorEnv(
                 [lambda: make_env(env_id, training) for _ in range(total)],
                 autoreset_mode=AutoresetMode.NEXT_STEP,

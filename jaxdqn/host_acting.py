@@ -1,8 +1,8 @@
 """Q-values of MLP networks on the host, in numpy: the acting path of the step cycle for vectors.
 
-At batch 1 a jitted call of the 120-84 MLP costs ~45 us on this CPU (XLA's per-kernel latency,
-~12-15 us per tiny layer) plus ~25-40 us to fetch its result, while the same three numpy matmuls
-take ~7 us with no round trip at all. So for ``QNetwork(MLP, QHead | DuelingHead)`` the loop acts
+At batch 1 a jitted call of a small MLP pays XLA's per-kernel latency for every tiny layer
+plus a round trip to fetch its result, while the same numpy matmuls cost a fraction of that
+with no round trip at all. So for ``QNetwork(MLP, QHead | DuelingHead)`` the loop acts
 in numpy on a host copy of the acting parameters, made once per update (they are one update old,
 so copying them never waits for the update in flight); other networks (CNNs) act on device.
 

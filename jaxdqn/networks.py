@@ -22,8 +22,8 @@ from jaxdqn.config import NetworkConfig
 def relu(x):
     """``max(x, 0)`` written as a select: the values and gradient of ``flax.linen.relu`` (0 at 0),
     NaN passed on. XLA:CPU's YNN fusions take a select as it is but materialise ``max``'s
-    broadcast zero (a ``[B, width]`` array per layer): a 16-seed CartPole update took 11% less
-    this way (same-process A/B; one seed: the same)."""
+    broadcast zero (a ``[B, width]`` array per layer), so a many-seed update is cheaper this
+    way."""
     return jnp.where(x <= 0, jnp.zeros_like(x), x)
 
 

@@ -26,7 +26,7 @@ def epsilon_greedy(q, epsilon, u_explore, u_action, xp=jnp):
 def greedy_actions(q, xp=jnp):
     """``argmax_a q [..., A] -> [...]`` int32 (the first of tied actions): what
     ``epsilon_greedy`` picks where it does not explore."""
-    return q.argmax(axis=-1).astype(xp.int32)  # the method: numpy's np.argmax wrapper costs 1.4 us more
+    return q.argmax(axis=-1).astype(xp.int32)  # the method: numpy's np.argmax wrapper adds Python overhead
 
 
 def random_actions(u_action, num_actions: int, xp=jnp):

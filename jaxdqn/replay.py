@@ -18,20 +18,20 @@ RESET row normally follows an episode end anyway, but a run resumed without env 
 step it lost RESET in the middle of an episode (see ``jaxdqn.training``).
 Uniform sampling: each draw takes the first valid row among 4 candidates drawn uniformly over
 the written rows that have a successor, which is exactly uniform over valid rows, in O(B) work
-whatever the capacity (a prefix sum over the valid mask cost ~0.1 ms per 10k rows here). If all 4
+whatever the capacity (a prefix sum over the valid mask would cost O(capacity)). If all 4
 candidates are invalid (RESET rows, or with stacked frames rows whose history was overwritten:
 probability p**4 for a share p of such rows, below 1e-4 for episodes of 10 steps or more), the
 draw gets ``weight = 0`` and adds nothing to the loss. Four rather than eight, because the
-candidates' random bits (XLA:CPU runs threefry as a rolled loop) were ~8% of a CartPole update:
-the update took 4-6% less with four (same-process A/B, S = 1 and 16).
+candidates' random bits (XLA:CPU runs threefry as a rolled loop) are a noticeable part of a
+small update.
 
 Prioritised sampling (Schaul et al. 2016) keeps one sum-tree leaf per row, ``P(i) = p_i / sum p``
 with ``p_i = (|delta_i| + eps)**alpha``. A leaf is positive exactly while its row is valid, so the
 tree itself is the valid mask and sampling never sees a row without a successor. ``add`` leaves
 the tree alone: ``sync`` (once per update, in ``train_step``) gives the rows added since the last
 sync the running max priority (0 for RESET rows and the newest row), because tree work inside the
-per-step call costs ~5 us of latency per dependent kernel, ~180 us a step, against ~30 us once per
-update. Importance weights are ``(N * P(i))**-beta`` over the ``N`` valid rows, divided by the
+per-step call costs XLA:CPU's latency for every dependent kernel on every step, against once
+per update. Importance weights are ``(N * P(i))**-beta`` over the ``N`` valid rows, divided by the
 batch's largest (computed as ``(p_i / min_j p_j)**-beta``, the same number with ``N`` cancelled);
 ``update_priorities`` ignores non-finite TD errors and rows whose leaf is 0 (a row that the ring
 overwrote with a valid one since it was drawn, one update ago, takes the error of the row it
@@ -40,9 +40,9 @@ replaced: rare, and harmless beyond one stale priority).
 CPU kernels: on CPU the transitions of a sample (n-step windows, importance weights, both
 observations; with prioritised sampling the sum tree's stratified draw too),
 ``update_priorities`` and the windowed ``sync`` each run as one kernel call
-(``jaxdqn.replay_kernels``), because XLA:CPU pays ~3-6 us per dependent kernel and the jnp
-programs chain about a dozen (and it splits a small fusion that reads a large buffer into
-thread-pool tasks, ~10-20 us a fork-join on a 2-core machine). The
+(``jaxdqn.replay_kernels``), because XLA:CPU pays a fixed latency per dependent kernel and the
+jnp programs chain about a dozen (and it splits a small fusion that reads a large buffer into
+thread-pool tasks, a fork-join each). The
 jnp programs stay the definition: they run on every other platform and with ``kernels=False``,
 and the tests hold the kernels to them. Frame-stacked buffers sample in jnp.
 
@@ -441,8 +441,8 @@ def make_replay(
         ``kernels`` is off (``jaxdqn.replay_kernels``).
 
         Validity is read from the tree itself (once synced, a leaf is positive exactly on valid
-        rows): the refresh then touches only the leaves' cache lines, not the flags' too
-        (~2 us of ~10 per 256 rows at 2**20 rows here). ``train_step`` syncs first, so there
+        rows): the refresh then touches only the leaves' cache lines, not the flags' too.
+        ``train_step`` syncs first, so there
         that is exactly the rows sampleable now; a row whose validity changed since the last
         sync is one that the next sync sets anew.
         """

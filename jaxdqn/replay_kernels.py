@@ -5,11 +5,10 @@ windowed ``sync``, one call each.
 ``jaxdqn.replay`` builds each sampled transition from 1-step rows: the window's info records
 (action, reward, flag bits: one 12-byte record a row, so one cache line), its return and
 discount, the observations at both of its ends and the importance weights. In jnp that is a
-chain of about a dozen dependent gathers and fusions, and XLA:CPU pays ~3-6 us of latency for
+chain of about a dozen dependent gathers and fusions, and XLA:CPU pays a fixed latency for
 each whatever its size, so on CPU ``transitions_handler`` does the whole walk in one FFI call
 (``jaxdqn.numba_ffi``), and ``prioritized_sample_handler`` first draws the rows from the sum
-tree in the same call (``sum_tree_kernels.sample_tree``: ~5 us less work per sample of 256 at
-2**20 rows than two calls, measured in a jitted loop here). ``refresh_handler`` likewise
+tree in the same call (``sum_tree_kernels.sample_tree``; one call does less work than two). ``refresh_handler`` likewise
 computes the new priorities, keeps those of rows whose leaf is positive (valid as of the last
 sync), writes the sum tree in place (``sum_tree_kernels``) and the running max; ``sync_handler``
 gives the newest rows the running max (0 where not sampleable) the same way. All loop over any
@@ -50,7 +49,7 @@ def record(info, row, field):
 def wrap(position, size):
     """``position % size`` for ``0 <= position < 2 * size``, without a division: a window's
     rows step ``E`` rows on from their start, and with every ``%`` and ``//`` of a draw but one
-    written this way a sample of 256 at 2**20 rows took ~1.3 us less here."""
+    written this way a sample spends less time in integer division."""
     return position - size if position >= size else position
 
 

@@ -15,7 +15,7 @@ of the range where float rounding would otherwise run past the last child.
 
 On CPU, ``set``, ``find`` and ``sample`` (its uniforms included) run as one kernel call each
 (``jaxdqn.sum_tree_kernels``: the same descent and the same in-place update, compiled with
-numba), because XLA:CPU pays ~3-6 us per dependent kernel and the jnp versions chain one or two
+numba), because XLA:CPU pays a fixed latency per dependent kernel and the jnp versions chain one or two
 per level; elsewhere (GPU, TPU) the jnp versions ``set_jnp`` and ``find_jnp`` run.
 ``jax.lax.platform_dependent`` picks at lowering time, so one traced program serves either, and
 where the kernels cannot run (or ``JAXDQN_CPU_KERNELS=0``) the jnp versions run on CPU too

@@ -1,7 +1,7 @@
 """CPU kernels of the sum tree: the whole ``find`` descent, the whole stratified ``sample``
 (uniforms included) and the whole ``set``, each one call.
 
-On XLA:CPU every dependent kernel of a program costs ~3-6 us of latency whatever its size, so
+On XLA:CPU every dependent kernel of a program costs a fixed latency whatever its size, so
 the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
 scatter and a gather per level). These kernels do the same work as one FFI call each
 (``jaxdqn.numba_ffi``), looping over the trees of any leading batch axes, so they work under
@@ -18,16 +18,16 @@ counting the running sums below its target without a branch (draws that share a 
 its sums), and where a level has more parents than there are draws, each draw's children are
 prefetched a few draws ahead, so the cache misses of a large tree overlap. ``sample``
 computes ``jax.random.uniform``'s numbers itself (the Threefry-2x32 hash of a threefry key's
-data), because XLA:CPU runs threefry as a rolled loop of ~5 dependent kernels per round
-(~10 us); it then draws exactly what the jnp path draws. ``set`` updates the tree in place (its
+data), because XLA:CPU runs threefry as a rolled loop of dependent kernels per round; it then draws
+exactly what the jnp path draws. ``set`` updates the tree in place (its
 output aliases the input: XLA copies only if the caller keeps the old tree alive); it writes the
 leaves in order (the last duplicate wins), then recomputes each touched parent, level by level,
 as a fresh sum of its children. The sums may round differently from the jnp path's reductions,
 within float32 rounding.
 
 The descent and ``set`` get the default branching (16) as a compile-time constant, so LLVM
-unrolls their loops over children and divides by shifts (at 2**20 leaves: a descent ~10% and a
-``set`` of 256 sorted leaves ~40% faster here); other branchings run the same code with a
+unrolls their loops over children and divides by shifts (both faster, ``set`` most); other
+branchings run the same code with a
 runtime value.
 
 Each kernel is compiled (cached on disk by numba) and registered the first time a program uses
@@ -103,9 +103,8 @@ def descend_levels(nodes, base, offsets, branching, targets, found, priorities):
     Breadth-first: all draws descend one level before any goes deeper. At each draw its
     children's running sums are computed (once for a run of draws that share a parent: a
     stratified sample's targets are sorted, so on the top levels they often do) and the draw
-    counts the sums below its target, without the early exit whose branch mispredicts (2**20
-    leaves, 256 draws, uniforms included: ~14 us here, ~17 with the early exit on the levels
-    of more parents than draws, measured directly in a loop of fresh keys). Where a level has
+    counts the sums below its target, without the early exit whose branch mispredicts (slower
+    on the levels of more parents than draws). Where a level has
     more parents than there are draws, each draw's children are prefetched ``LOOKAHEAD`` draws
     ahead, so the cache misses of a large tree (a random leaf row of 2**20 is one) overlap
     instead of queueing one after another."""

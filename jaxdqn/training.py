@@ -48,9 +48,8 @@ class TrainResult(NamedTuple):
     settings: list  # the sweep's settings (dicts of Hyper field -> value); [{}] for a plain run
 
 
-# Sharding the members over the two CPU devices runs their update on both cores: per update of
-# the cartpole preset, S = 8: 2.9 -> 1.8 ms, S = 16: 4.7 -> 3.0 ms, S = 64: 17.4 -> 11.0 ms; at
-# S = 4 it was slower (1.2 -> 1.8 ms), the update being too small to pay for the split.
+# Sharding the members over the two CPU devices runs their update on both cores: it pays from
+# 8 members of the cartpole preset on; at 4 the update is too small to pay for the split.
 SHARD_MIN_MEMBERS = 8
 
 

@@ -91,8 +91,8 @@ class ReplayState(NamedTuple):
     """Ring buffer of one seed: one row per env per step, stored ``[C, E, ...]``.
 
     A row's action, reward and flags are one ``info`` record, ``Rows.info``'s layout: one
-    array instead of three, so a separate call passes fewer leaves (each costs ~1 us of dispatch
-    here) and a sampled row's record is one cache line instead of three. ``action``, ``reward``
+    array instead of three, so a separate call passes fewer leaves (each costs dispatch time)
+    and a sampled row's record is one cache line instead of three. ``action``, ``reward``
     and ``flags`` read it back as arrays of their own type. For the same reason the write count
     and, with prioritised replay, the count at the last priority sync and the running max
     priority (its float32 bits) share one int32 ``cursor`` (``count``, ``synced``,
@@ -101,8 +101,7 @@ class ReplayState(NamedTuple):
     With prioritised replay, ``priorities`` holds one leaf per row (flat index ``slot * E + env``),
     0 for every row that cannot be sampled; uniform replay leaves the priority fields ``None``.
     The state keeps the tree's flat ``nodes`` array (``priority_nodes``) rather than the
-    ``SumTree`` itself, whose flattening runs Python code on every call (~1.5 us of a
-    separate priority update here); ``priorities`` views it as the tree.
+    ``SumTree`` itself, whose flattening runs Python code on every call; ``priorities`` views it as the tree.
     """
 
     obs: jax.Array  # [C, E, *obs_shape] obs dtype
@@ -159,7 +158,7 @@ class Rows(NamedTuple):
     (``jaxdqn.replay.pack_info``), the action, the reward the env answered with and the flags
     (TERMINATED, TRUNCATED, and RESET for a gymnasium NEXT_STEP reset step, whose action was
     ignored). Two arrays instead of six, because every array passed into a jitted call costs
-    host time (~2 us, ~50 us when it is split over two devices). Leaves are ``[F, E, ...]`` per
+    host time (much more when it is split over two devices). Leaves are ``[F, E, ...]`` per
     seed (``[S, F, E, ...]`` in ``jaxdqn.core``).
     """
 
