@@ -19,11 +19,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.core import seed_keys
-from jaxdqn.loop import LoopState
+from jaxdqn.host.checkpoint import RunCheckpoints
+from jaxdqn.host.loop import LoopState
+from jaxdqn.host.training import build_core
 from jaxdqn.presets import get_preset
-from jaxdqn.training import build_core
 
 
 def filled_state(capacity: int, seeds: int):

@@ -21,8 +21,8 @@ from pathlib import Path
 
 from returns import curves_png
 
-from jaxdqn.metrics import iqm
-from jaxdqn.plots import load_curves
+from jaxdqn.host.metrics import iqm
+from jaxdqn.host.plots import load_curves
 
 GAMES = ("Breakout-v1", "SpaceInvaders-v1")
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from returns import curves_png, train_preset
 
-from jaxdqn.plots import load_curves
+from jaxdqn.host.plots import load_curves
 
 PAIRS = {
     "cartpole": (("cartpole-fast", "cartpole-per"), ["--total-steps", "100000", "--loop.eval-every", "5000"]),

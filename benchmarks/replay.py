@@ -36,7 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import numba_ffi, replay_kernels
+from jaxdqn.kernels import numba_ffi
+from jaxdqn.kernels import replay as replay_kernels
 from jaxdqn.replay import make_replay
 
 ENVS, BATCH, OBS = 16, 256, 8

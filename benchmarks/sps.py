@@ -48,8 +48,8 @@ def run_jaxdqn(num_seeds: int, steps: int) -> dict:
 
     use_two_cpu_devices()  # as `jaxdqn train` does: the learner gets its own CPU device
     use_compilation_cache()  # off unless measure() names a folder (--cache warm)
+    from jaxdqn.host.training import train
     from jaxdqn.presets import get_preset
-    from jaxdqn.training import train
 
     preset = get_preset("cartpole")
     loop = dataclasses.replace(preset.loop, eval_every=0, eval_episodes=1, log_every=steps)

@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdqn.core import seed_keys
-from jaxdqn.envs import HostEnvs
-from jaxdqn.loop import ExplorationBlock, RowStage
+from jaxdqn.host.envs import HostEnvs
+from jaxdqn.host.loop import ExplorationBlock, RowStage
+from jaxdqn.host.training import build_core
 from jaxdqn.presets import get_preset
-from jaxdqn.training import build_core
 
 
 def per_call_us(fn, calls: int) -> float:

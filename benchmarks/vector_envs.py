@@ -1,6 +1,6 @@
 """Cost of one CartPole vector step: jaxdqn's per-env-seeded numpy CartPole against gymnasium's.
 
-``jaxdqn.vector_cartpole.SeededCartPoleVectorEnv`` keeps gymnasium's ``CartPoleVectorEnv``
+``jaxdqn.host.vector_cartpole.SeededCartPoleVectorEnv`` keeps gymnasium's ``CartPoleVectorEnv``
 physics and gives every env its own generator (so a seed's episodes do not depend on the envs
 beside it); this measures what that costs per ``step`` call, and what ``SyncVectorEnv`` of
 ``gym.make`` envs (the other way to seed envs one by one) would cost instead. Random actions,
@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from jaxdqn.vector_cartpole import make as seeded_cartpole
+from jaxdqn.host.vector_cartpole import make as seeded_cartpole
 
 
 def builders(num_envs: int) -> dict:

@@ -22,7 +22,7 @@ def __getattr__(name: str):
     """``train``, ``sweep``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on first use, so
     importing the pure core does not."""
     if name in ("train", "sweep", "resume", "TrainResult"):
-        from jaxdqn import training
+        from jaxdqn.host import training
 
         return getattr(training, name)
     raise AttributeError(f"module 'jaxdqn' has no attribute {name!r}")

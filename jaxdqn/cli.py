@@ -7,11 +7,11 @@
   the defaults that the other flags then override.
 - ``jaxdqn train --resume DIR [--total-steps N]``: continue a saved run (or sweep).
 - ``jaxdqn sweep [train flags] --grid lr=1e-4,1e-3 gamma=0.98,0.99 [--random N]``: every
-  setting x ``--num-seeds`` seeds in one process (``jaxdqn.sweeps``).
+  setting x ``--num-seeds`` seeds in one process (``jaxdqn.host.sweeps``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
 - ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
-  one process of a multi-host run (``jaxdqn.distributed``).
+  one process of a multi-host run (``jaxdqn.host.distributed``).
 
 Every command splits the CPU into two JAX devices (``use_two_cpu_devices``) and keeps compiled
 XLA programs on disk (``use_compilation_cache``): a run starts by compiling seconds of
@@ -79,7 +79,7 @@ def parse_resume(argv: list[str]) -> argparse.Namespace | None:
 
 
 def train_command(argv: list[str]) -> int:
-    from jaxdqn.training import resume, train
+    from jaxdqn.host.training import resume, train
 
     try:
         resumed = parse_resume(argv)
@@ -104,7 +104,7 @@ def train_command(argv: list[str]) -> int:
 def parse_sweep(argv: list[str]):
     """``(TrainConfig, settings)`` from sweep flags: ``--grid SPEC ...`` and ``--random N`` are the
     sweep's own, everything else is a ``jaxdqn train`` flag."""
-    from jaxdqn.sweeps import grid, random_settings
+    from jaxdqn.host.sweeps import grid, random_settings
 
     pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
     pre.add_argument("--grid", nargs="+", default=None)
@@ -123,8 +123,8 @@ def parse_sweep(argv: list[str]):
 
 
 def sweep_command(argv: list[str]) -> int:
-    from jaxdqn.sweeps import setting_label
-    from jaxdqn.training import sweep
+    from jaxdqn.host.sweeps import setting_label
+    from jaxdqn.host.training import sweep
 
     try:
         cfg, settings = parse_sweep(argv)
@@ -156,8 +156,8 @@ def parse_eval(argv: list[str]) -> argparse.Namespace:
 
 
 def eval_command(argv: list[str]) -> int:
-    from jaxdqn.evaluation import evaluate_run
-    from jaxdqn.sweeps import setting_label
+    from jaxdqn.host.evaluation import evaluate_run
+    from jaxdqn.host.sweeps import setting_label
 
     args = parse_eval(argv)
     try:
@@ -191,7 +191,7 @@ def eval_command(argv: list[str]) -> int:
 
 
 def plot_command(argv: list[str]) -> int:
-    from jaxdqn.plots import plot_runs
+    from jaxdqn.host.plots import plot_runs
 
     parser = argparse.ArgumentParser(
         prog="jaxdqn plot", description="Learning curves (eval and training returns) of one or more runs."
@@ -252,7 +252,7 @@ def use_compilation_cache() -> None:
 
 def join_processes(argv: list[str]) -> list[str]:
     """Strip ``--coordinator HOST:PORT --num-processes N --process-id I`` (a multi-host run,
-    ``jaxdqn.distributed``) from ``argv`` and join the other processes; the rest of ``argv``."""
+    ``jaxdqn.host.distributed``) from ``argv`` and join the other processes; the rest of ``argv``."""
     pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
     pre.add_argument("--coordinator", default=None)
     pre.add_argument("--num-processes", type=int, default=None)
@@ -262,7 +262,7 @@ def join_processes(argv: list[str]) -> list[str]:
     if any(given) and not all(given):
         raise ValueError("a multi-host run needs all of --coordinator HOST:PORT --num-processes N --process-id I")
     if all(given):
-        from jaxdqn import distributed
+        from jaxdqn.host import distributed
 
         distributed.initialize(known.coordinator, known.num_processes, known.process_id)
     return rest

@@ -1,13 +1,13 @@
 """The only module that jits: per-seed pure functions vmapped over a leading seed axis ``S``.
 
-Step cycle (``jaxdqn.loop``): the host acts, steps the envs and stages each completed replay row
+Step cycle (``jaxdqn.host.loop``): the host acts, steps the envs and stages each completed replay row
 in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
 in one program, dispatched asynchronously while the host goes on stepping. So the only device
 work per env step is acting itself, and MLP networks act in numpy (``jaxdqn.host_acting``): no
 jitted call at all per env step (a jitted act with its replay writes costs more than the env
 step itself). Other
 networks compute their greedy actions with ``greedy_actions`` on the actor device. Either way
-the host's exploration block (``jaxdqn.loop.ExplorationBlock``) makes the epsilon-greedy choice,
+the host's exploration block (``jaxdqn.host.loop.ExplorationBlock``) makes the epsilon-greedy choice,
 so only the observations cross per step, and acting uses
 ``TrainState.acting_params``, the parameters from before the latest update (one update old), so
 acting never waits for the update in flight; with an ``actor_placement`` and a
@@ -141,7 +141,7 @@ def per_shard(learn: Callable, placement) -> Callable:
     axis (``jax.shard_map``), else ``learn`` itself.
 
     Members never communicate, so this changes no result; it keeps the replay's CPU kernels
-    (``jaxdqn.replay_kernels``, ``jaxdqn.sum_tree_kernels``) on local arrays, where XLA, which
+    (``jaxdqn.kernels.replay``, ``jaxdqn.kernels.sum_tree``) on local arrays, where XLA, which
     cannot partition a custom call, would gather every member's buffer onto each device around
     each kernel (a CartPole run of 16 sharded seeds: 22-24k SPS that way, ~37k this way). The
     last two arguments (row count and env step) are the same for all members.

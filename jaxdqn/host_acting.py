@@ -111,5 +111,5 @@ class HostQ:
 
     def greedy(self, obs: np.ndarray) -> np.ndarray:
         """``[S, N]`` int32 greedy actions for ``obs [S, N, ...]`` (the exploring ones come from
-        ``jaxdqn.loop.ExplorationBlock``)."""
+        ``jaxdqn.host.loop.ExplorationBlock``)."""
         return policy.greedy_actions(self(obs), xp=np)

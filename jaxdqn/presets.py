@@ -102,7 +102,7 @@ PRESETS["minatar"] = paper_dqn(
     train_freq=1,
     eval_every=100_000,
 )
-# The Nature DQN (Mnih et al. 2015) on Atari, with jaxdqn.atari's preprocessing: the Nature CNN,
+# The Nature DQN (Mnih et al. 2015) on Atari, with jaxdqn.host.atari's preprocessing: the Nature CNN,
 # buffer 1M (each frame stored once), replay start 50k, an update every 4 steps, target copy every
 # 10k updates (Nature counts C in parameter updates), epsilon decay over the first 1M steps;
 # evaluation on full, unclipped games.

@@ -15,7 +15,7 @@ refilling and the same path serves uniform and prioritised sampling. A window fr
 the next row) row, and never reaches past the newest written row, so it cannot cross the cursor.
 It also stops before a RESET row, bootstrapping from its observation (the true successor): a
 RESET row normally follows an episode end anyway, but a run resumed without env state marks the
-step it lost RESET in the middle of an episode (see ``jaxdqn.training``).
+step it lost RESET in the middle of an episode (see ``jaxdqn.host.training``).
 Uniform sampling: each draw takes the first valid row among 4 candidates drawn uniformly over
 the written rows that have a successor, which is exactly uniform over valid rows, in O(B) work
 whatever the capacity (a prefix sum over the valid mask would cost O(capacity)). If all 4
@@ -40,7 +40,7 @@ replaced: rare, and harmless beyond one stale priority).
 CPU kernels: on CPU the transitions of a sample (n-step windows, importance weights, both
 observations; with prioritised sampling the sum tree's stratified draw too),
 ``update_priorities`` and the windowed ``sync`` each run as one kernel call
-(``jaxdqn.replay_kernels``), because XLA:CPU pays a fixed latency per dependent kernel and the
+(``jaxdqn.kernels.replay``), because XLA:CPU pays a fixed latency per dependent kernel and the
 jnp programs chain about a dozen (and it splits a small fusion that reads a large buffer into
 thread-pool tasks, a fork-join each). The
 jnp programs stay the definition: they run on every other platform and with ``kernels=False``,
@@ -66,7 +66,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import cpu_kernels, sum_tree
+from jaxdqn import sum_tree
+from jaxdqn.kernels import dispatch
+from jaxdqn.kernels.layout import RESET, TERMINATED, TRUNCATED
 from jaxdqn.types import (
     CURSOR_COUNT,
     CURSOR_MAX_PRIORITY,
@@ -79,9 +81,6 @@ from jaxdqn.types import (
     Rows,
 )
 
-TERMINATED = 1
-TRUNCATED = 2
-RESET = 4
 CANDIDATES = 4  # candidates per draw; all 4 are invalid with probability p**4
 
 
@@ -170,7 +169,7 @@ def make_replay(
     ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
     their last axis; each row then stores its newest frame only (see the module docstring).
     ``kernels``: on CPU, run the assembly of sampled transitions and the priority update as one
-    kernel call each (``jaxdqn.replay_kernels``); ``False`` runs the jnp programs every other
+    kernel call each (``jaxdqn.kernels.replay``); ``False`` runs the jnp programs every other
     platform runs.
     """
     if n_step >= capacity:
@@ -184,13 +183,13 @@ def make_replay(
     history = frame_stack - 1  # earlier rows a row's stack reads
 
     def kernel_or_jnp(kernel, definition, *operands, supported: bool = True):
-        """``kernel(*operands)`` (a ``jaxdqn.replay_kernels`` call) on CPU when ``kernels`` is on,
+        """``kernel(*operands)`` (a ``jaxdqn.kernels.replay`` call) on CPU when ``kernels`` is on,
         the kernel ``supported`` this case and the CPU kernels can run
-        (``cpu_kernels.kernel_or_definition``), else ``definition(*operands)``, the jnp program
+        (``dispatch.kernel_or_definition``), else ``definition(*operands)``, the jnp program
         every other platform runs."""
         if not (kernels and supported):
             return definition(*operands)
-        return cpu_kernels.kernel_or_definition(kernel, definition, *operands)
+        return dispatch.kernel_or_definition(kernel, definition, *operands)
 
     def init(example_obs) -> ReplayState:
         example_obs = jnp.asarray(example_obs)
@@ -324,8 +323,8 @@ def make_replay(
         return obs[:batch_size], action, ret, discount, obs[batch_size:], weight
 
     def window_kernel(state: ReplayState, rows, priority, beta, gamma):
-        """``window_jnp`` as one CPU kernel call (``jaxdqn.replay_kernels``)."""
-        from jaxdqn.replay_kernels import n_step_transitions
+        """``window_jnp`` as one CPU kernel call (``jaxdqn.kernels.replay``)."""
+        from jaxdqn.kernels.replay import n_step_transitions
 
         return n_step_transitions(state.obs, state.info, state.cursor, rows, priority, beta, gamma, n_step)
 
@@ -362,7 +361,7 @@ def make_replay(
             return transitions(state, index, priority, beta, gamma)
 
         def in_one_kernel(state, key, beta, gamma):
-            from jaxdqn.replay_kernels import prioritized_transitions
+            from jaxdqn.kernels.replay import prioritized_transitions
 
             storage = (state.obs, state.info, state.cursor, tree_of(state))
             obs_tm1, a_tm1, r_t, discount_t, obs_t, index, weight = prioritized_transitions(
@@ -413,7 +412,7 @@ def make_replay(
                 return sum_tree.set(tree, index, fresh)
 
             def in_kernel(tree, index):
-                from jaxdqn.replay_kernels import sync_priorities
+                from jaxdqn.kernels.replay import sync_priorities
 
                 nodes = sync_priorities(tree, state.info, state.cursor, index, history)
                 return tree.replace(nodes=nodes)
@@ -438,7 +437,7 @@ def make_replay(
         """Leaves ``index [K]`` <- ``(|td| + eps)**alpha``, except for non-finite ``td [K]`` and
         rows whose leaf is 0 (not sampleable as of the last ``sync``); the running max follows.
         ``alpha`` defaults to the one the replay was built with. On CPU one kernel call unless
-        ``kernels`` is off (``jaxdqn.replay_kernels``).
+        ``kernels`` is off (``jaxdqn.kernels.replay``).
 
         Validity is read from the tree itself (once synced, a leaf is positive exactly on valid
         rows): the refresh then touches only the leaves' cache lines, not the flags' too.
@@ -463,7 +462,7 @@ def make_replay(
 
     def refresh_kernel(state: ReplayState, index, td, alpha):
         """``refresh_jnp`` as one CPU kernel call."""
-        from jaxdqn.replay_kernels import refresh_priorities
+        from jaxdqn.kernels.replay import refresh_priorities
 
         return refresh_priorities(tree_of(state), state.cursor, index, td, alpha, priority_eps)
 

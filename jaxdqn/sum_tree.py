@@ -14,45 +14,25 @@ so a zero-priority or never-written leaf is never returned, not even for a draw 
 of the range where float rounding would otherwise run past the last child.
 
 On CPU, ``set``, ``find`` and ``sample`` (its uniforms included) run as one kernel call each
-(``jaxdqn.sum_tree_kernels``: the same descent and the same in-place update, compiled with
+(``jaxdqn.kernels.sum_tree``: the same descent and the same in-place update, compiled with
 numba), because XLA:CPU pays a fixed latency per dependent kernel and the jnp versions chain one or two
 per level; elsewhere (GPU, TPU) the jnp versions ``set_jnp`` and ``find_jnp`` run.
 ``jax.lax.platform_dependent`` picks at lowering time, so one traced program serves either, and
 where the kernels cannot run (or ``JAXDQN_CPU_KERNELS=0``) the jnp versions run on CPU too
-(``jaxdqn.cpu_kernels``).
+(``jaxdqn.kernels.dispatch``).
 
 Shapes are for one tree; ``jax.vmap`` batches trees (e.g. one per seed) with no change.
 """
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 from jax.typing import ArrayLike
 
-from jaxdqn import cpu_kernels
-
-BRANCHING = 16
-
-
-@functools.cache
-def level_layout(capacity: int, branching: int) -> tuple[tuple[int, int], ...]:
-    """``(offset, size)`` of every level in the flat array, leaves first, top level last.
-
-    Every level's size is a multiple of ``branching``; level ``l + 1`` has one node per
-    ``branching`` nodes of level ``l``; the top level has exactly ``branching`` nodes.
-    """
-    levels, offset = [], 0
-    size = -(-capacity // branching) * branching
-    while True:
-        levels.append((offset, size))
-        offset += size
-        if size == branching:
-            return tuple(levels)
-        size = -(-(size // branching) // branching) * branching
+from jaxdqn.kernels import dispatch
+from jaxdqn.kernels.layout import BRANCHING, level_layout
 
 
 @struct.dataclass
@@ -110,14 +90,14 @@ def set(tree: SumTree, indices: ArrayLike, values: ArrayLike) -> SumTree:  # noq
     indices, values = jnp.asarray(indices, jnp.int32), jnp.asarray(values, jnp.float32)
 
     def on_cpu(nodes, indices, values):
-        from jaxdqn.sum_tree_kernels import set_leaves
+        from jaxdqn.kernels.sum_tree import set_leaves
 
         return set_leaves(nodes, indices, values, tree.capacity, tree.branching)
 
     def portable(nodes, indices, values):
         return set_jnp(SumTree(nodes, tree.capacity, tree.branching), indices, values).nodes
 
-    nodes = cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, indices, values)
+    nodes = dispatch.kernel_or_definition(on_cpu, portable, tree.nodes, indices, values)
     return SumTree(nodes, tree.capacity, tree.branching)
 
 
@@ -182,7 +162,7 @@ def find_with_priorities(tree: SumTree, targets: ArrayLike) -> tuple[jax.Array, 
     targets = jnp.asarray(targets, jnp.float32)
 
     def on_cpu(nodes, targets):
-        from jaxdqn.sum_tree_kernels import find_leaves
+        from jaxdqn.kernels.sum_tree import find_leaves
 
         return find_leaves(nodes, targets, tree.capacity, tree.branching)
 
@@ -190,7 +170,7 @@ def find_with_priorities(tree: SumTree, targets: ArrayLike) -> tuple[jax.Array, 
         items = find_jnp(SumTree(nodes, tree.capacity, tree.branching), targets)
         return items, nodes[items]
 
-    return cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, targets)
+    return dispatch.kernel_or_definition(on_cpu, portable, tree.nodes, targets)
 
 
 def find_jnp(tree: SumTree, targets: ArrayLike) -> jax.Array:
@@ -268,8 +248,8 @@ def sample_with_priorities(tree: SumTree, key: jax.Array, batch_size: int) -> tu
         return portable(tree.nodes, key)
 
     def on_cpu(nodes, key):
-        from jaxdqn.sum_tree_kernels import sample_leaves
+        from jaxdqn.kernels.sum_tree import sample_leaves
 
         return sample_leaves(nodes, jax.random.key_data(key), batch_size, tree.capacity, tree.branching)
 
-    return cpu_kernels.kernel_or_definition(on_cpu, portable, tree.nodes, key)
+    return dispatch.kernel_or_definition(on_cpu, portable, tree.nodes, key)

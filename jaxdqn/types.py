@@ -13,11 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdqn import sum_tree
-
-# the fields of a replay row's info record (``Rows.info``, ``ReplayState.info``) and of a
-# prioritised ``ReplayState.cursor``: one definition for the properties, the jnp code and the kernels
-INFO_ACTION, INFO_REWARD, INFO_FLAGS, INFO_FIELDS = 0, 1, 2, 3
-CURSOR_COUNT, CURSOR_SYNCED, CURSOR_MAX_PRIORITY = 0, 1, 2
+from jaxdqn.kernels.layout import CURSOR_COUNT, CURSOR_MAX_PRIORITY, CURSOR_SYNCED, INFO_ACTION, INFO_FLAGS, INFO_REWARD
 
 
 class Hyper(NamedTuple):
@@ -176,7 +172,7 @@ class TDErrors(NamedTuple):
 class TrainState(NamedTuple):
     """Everything one seed's training needs on device.
 
-    Acting lives on the host side of the step cycle (``jaxdqn.loop``): its exploration noise and
+    Acting lives on the host side of the step cycle (``jaxdqn.host.loop``): its exploration noise and
     epsilons come in blocks from ``noise_key``, and its replay rows are staged there and written
     in bulk. ``acting_params`` lags ``agent.params`` by one update so that acting never waits for
     the update.

@@ -8,11 +8,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from jaxdqn import atari
-from jaxdqn.envs import HostEnvs, make_env
+from jaxdqn.host import atari
+from jaxdqn.host.envs import HostEnvs, make_env
+from jaxdqn.host.training import train
 from jaxdqn.networks import NatureCNN, make_network
 from jaxdqn.presets import get_preset
-from jaxdqn.training import train
 
 
 def wrappers_of(env):
@@ -161,7 +161,7 @@ def test_vector_envs_of_any_size_get_the_preprocessing_of_a_single_env():
 def test_atari_evaluation_with_many_envs_runs_the_nature_cnn(tmp_path):
     """The preset's first evaluation (10 eval envs, 4 seeds) used to die inside the CNN."""
     from jaxdqn.core import member_keys
-    from jaxdqn.training import build_core
+    from jaxdqn.host.training import build_core
 
     cfg = dataclasses.replace(pong_config(tmp_path, total_steps=400, learning_starts=300), num_seeds=4)
     envs = HostEnvs("ALE/Pong-v5", num_seeds=4, num_envs=10, seed=0, training=False)
@@ -176,7 +176,7 @@ def test_atari_evaluation_with_many_envs_runs_the_nature_cnn(tmp_path):
 
 
 def test_a_run_refuses_eval_envs_that_observe_differently(monkeypatch, tmp_path):
-    from jaxdqn import envs as envs_module
+    from jaxdqn.host import envs as envs_module
 
     real = envs_module.make_vector_env
 

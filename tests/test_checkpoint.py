@@ -17,12 +17,12 @@ import pytest
 from envs_for_tests import counting_config
 
 from jaxdqn import cli
-from jaxdqn.checkpoint import RunCheckpoints, checkpoint_dir, is_key
 from jaxdqn.config import LoopConfig, ReplayConfig
 from jaxdqn.core import seed_keys
-from jaxdqn.loop import LoopState
+from jaxdqn.host.checkpoint import RunCheckpoints, checkpoint_dir, is_key
+from jaxdqn.host.loop import LoopState
+from jaxdqn.host.training import build_core, resume, train
 from jaxdqn.replay import RESET
-from jaxdqn.training import build_core, resume, train
 
 envs_for_tests.register()
 
@@ -207,7 +207,7 @@ def test_resume_errors_name_the_problem(tmp_path, capsys):
 
 
 def test_a_checkpoint_of_another_layout_is_refused_naming_the_fields(tmp_path, monkeypatch):
-    from jaxdqn import checkpoint
+    from jaxdqn.host import checkpoint
 
     result = train(counting_config(out=str(tmp_path)), progress=False)
 

@@ -10,7 +10,7 @@ from jaxdqn import core as core_lib
 from jaxdqn import sum_tree
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
-from jaxdqn.loop import ExplorationBlock, RowStage
+from jaxdqn.host.loop import ExplorationBlock, RowStage
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import RESET, make_replay
@@ -85,7 +85,7 @@ STAGE = 4  # vector steps staged between writes
 
 
 def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
-    """The host step cycle of ``jaxdqn.loop`` on a fake env; returns the final state (every row
+    """The host step cycle of ``jaxdqn.host.loop`` on a fake env; returns the final state (every row
     written), actions [T,S,E] and the metrics of each update. ``host``: act with ``core.host_q``."""
     num_seeds = keys.shape[0]
     state = core.init(keys, np.zeros(OBS_DIM, np.float32))

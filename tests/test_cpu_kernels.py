@@ -14,16 +14,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdqn import cpu_kernels, numba_ffi, sum_tree, sum_tree_kernels
+from jaxdqn import sum_tree
+from jaxdqn.kernels import dispatch, numba_ffi
+from jaxdqn.kernels import sum_tree as sum_tree_kernels
 
 
 @pytest.fixture
 def fresh_checks(monkeypatch):
     """Forget the process's verdict and warnings, and restore them after the test."""
-    cpu_kernels._why_not_loadable.cache_clear()
-    monkeypatch.setattr(cpu_kernels, "_warned", set())
+    dispatch._why_not_loadable.cache_clear()
+    monkeypatch.setattr(dispatch, "_warned", set())
     yield
-    cpu_kernels._why_not_loadable.cache_clear()
+    dispatch._why_not_loadable.cache_clear()
 
 
 def tree_and_update():
@@ -39,7 +41,7 @@ def lowered_text(fn, *args) -> str:
 
 def test_on_by_default_a_program_calls_the_kernel():
     tree, indices, values = tree_and_update()
-    assert cpu_kernels.enabled()
+    assert dispatch.enabled()
     assert "jaxdqn_sum_tree_set" in lowered_text(lambda n, i, v: sum_tree.set(tree.replace(nodes=n), i, v).nodes,
                                                  tree.nodes, indices, values)  # fmt: skip
 
@@ -78,7 +80,7 @@ def test_switched_off_the_replay_programs_call_no_kernel(monkeypatch, fresh_chec
 def test_the_switch_refuses_other_values(monkeypatch):
     monkeypatch.setenv("JAXDQN_CPU_KERNELS", "off")
     with pytest.raises(ValueError, match=r"JAXDQN_CPU_KERNELS='off' is invalid: set it to 1 .* or 0 \(off\)"):
-        cpu_kernels.enabled()
+        dispatch.enabled()
 
 
 def test_switched_off_a_run_trains_without_importing_numba(tmp_path):
@@ -101,10 +103,10 @@ print(json.dumps({{"numba": "numba" in sys.modules, "steps": int(result.state.ag
 
 
 def test_an_ffi_api_it_was_not_written_for_falls_back_with_one_warning(monkeypatch, fresh_checks):
-    monkeypatch.setattr(cpu_kernels, "ffi_api_version", lambda include_dir=None: (0, 99))
+    monkeypatch.setattr(dispatch, "ffi_api_version", lambda include_dir=None: (0, 99))
     tree, indices, values = tree_and_update()
     with pytest.warns(RuntimeWarning, match=r"XLA FFI API \(0, 99\), not one the handlers were written for"):
-        assert not cpu_kernels.enabled()
+        assert not dispatch.enabled()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # once is enough
         nodes = sum_tree.set(tree, indices, values).nodes
@@ -112,22 +114,22 @@ def test_an_ffi_api_it_was_not_written_for_falls_back_with_one_warning(monkeypat
 
 
 def test_the_ffi_api_version_is_read_from_jaxlibs_header(tmp_path):
-    found = cpu_kernels.ffi_api_version()
-    assert found is not None and found in cpu_kernels.KNOWN_FFI_API
+    found = dispatch.ffi_api_version()
+    assert found is not None and found in dispatch.KNOWN_FFI_API
     header = tmp_path / "xla" / "ffi" / "api" / "c_api.h"
     header.parent.mkdir(parents=True)
     header.write_text("#define XLA_FFI_API_MAJOR 1\n#define XLA_FFI_API_MINOR 7\n")
-    assert cpu_kernels.ffi_api_version(str(tmp_path)) == (1, 7)
+    assert dispatch.ffi_api_version(str(tmp_path)) == (1, 7)
     header.write_text("nothing here")
-    assert cpu_kernels.ffi_api_version(str(tmp_path)) is None
+    assert dispatch.ffi_api_version(str(tmp_path)) is None
 
 
 def test_numba_that_cannot_import_falls_back(monkeypatch, fresh_checks):
     monkeypatch.setitem(sys.modules, "numba", None)  # import numba now raises ImportError
-    for module in ("jaxdqn.numba_ffi", "jaxdqn.sum_tree_kernels", "jaxdqn.replay_kernels"):
+    for module in ("jaxdqn.kernels.numba_ffi", "jaxdqn.kernels.sum_tree", "jaxdqn.kernels.replay"):
         monkeypatch.delitem(sys.modules, module, raising=False)  # imported afresh (restored after)
     with pytest.warns(RuntimeWarning, match=r"numba or the kernel modules cannot be imported \(ModuleNotFoundError"):
-        assert not cpu_kernels.enabled()
+        assert not dispatch.enabled()
 
 
 def test_a_kernel_that_cannot_register_falls_back_to_its_definition(monkeypatch, fresh_checks):
@@ -137,13 +139,13 @@ def test_a_kernel_that_cannot_register_falls_back_to_its_definition(monkeypatch,
     monkeypatch.setattr(jax.ffi, "register_ffi_target", refuse)
     target = numba_ffi.Target("jaxdqn_test_unregistrable", sum_tree_kernels.find_handler)
     warns = pytest.warns(RuntimeWarning, match=r"jaxdqn_test_unregistrable could not be compiled or registered")
-    with warns, pytest.raises(cpu_kernels.KernelUnavailable):
+    with warns, pytest.raises(dispatch.KernelUnavailable):
         target.name  # noqa: B018 - reading it registers
 
     def kernel(x):
         return jax.ffi.ffi_call(target.name, jax.ShapeDtypeStruct(x.shape, x.dtype))(x)
 
-    out = cpu_kernels.kernel_or_definition(kernel, lambda x: x + 1.0, jnp.ones(3))
+    out = dispatch.kernel_or_definition(kernel, lambda x: x + 1.0, jnp.ones(3))
     np.testing.assert_array_equal(out, 2.0 * np.ones(3))
 
 
@@ -211,18 +213,20 @@ def test_a_handler_refuses_a_call_it_cannot_read_with_an_xla_error(call, problem
 
 
 def test_the_kernel_cache_is_keyed_on_every_module_the_kernels_compile_from(tmp_path):
-    sources = {path.name for path in cpu_kernels.kernel_sources()}
-    # the kernels, the frame readers, and the modules whose helpers and constants they inline
-    assert {"sum_tree_kernels.py", "replay_kernels.py", "numba_ffi.py", "sum_tree.py", "types.py"} <= sources
+    sources = {str(path.relative_to(dispatch.PACKAGE)) for path in dispatch.kernel_sources()}
+    # the kernels, the frame readers, and the modules whose helpers and constants they inline;
+    # they read nothing of the pure core but the shared layouts
+    assert {"kernels/sum_tree.py", "kernels/replay.py", "kernels/numba_ffi.py", "kernels/layout.py"} <= sources
+    assert all(source.startswith("kernels/") for source in sources)
     copy = tmp_path / "jaxdqn"
-    shutil.copytree(cpu_kernels.PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
-    before = cpu_kernels.cache_key(cpu_kernels.kernel_sources(copy), "0.60.0")
-    assert before == cpu_kernels.cache_key(cpu_kernels.kernel_sources(copy), "0.60.0")
-    assert before != cpu_kernels.cache_key(cpu_kernels.kernel_sources(copy), "0.61.0")
-    helper = copy / "sum_tree_kernels.py"  # replay_kernels inlines its set_in_tree
+    shutil.copytree(dispatch.PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    before = dispatch.cache_key(dispatch.kernel_sources(copy), "0.60.0")
+    assert before == dispatch.cache_key(dispatch.kernel_sources(copy), "0.60.0")
+    assert before != dispatch.cache_key(dispatch.kernel_sources(copy), "0.61.0")
+    helper = copy / "kernels" / "sum_tree.py"  # kernels.replay inlines its set_in_tree
     helper.write_text(helper.read_text().replace("def set_in_tree(", "def set_in_tree(  "))
-    assert cpu_kernels.cache_key(cpu_kernels.kernel_sources(copy), "0.60.0") != before
-    assert cpu_kernels.cache_dir().name.startswith("kernels-")
+    assert dispatch.cache_key(dispatch.kernel_sources(copy), "0.60.0") != before
+    assert dispatch.cache_dir().name.startswith("kernels-")
 
 
 STALE_PROBE = """
@@ -240,9 +244,9 @@ print(float(buffer.priority_nodes[:3].sum()))
 
 @pytest.mark.slow
 def test_editing_an_inlined_helper_compiles_the_kernels_that_inline_it_afresh(tmp_path):
-    """replay_kernels' refresh handler inlines sum_tree_kernels.set_in_tree: numba's own cache,
+    """kernels.replay's refresh handler inlines kernels.sum_tree.set_in_tree: numba's own cache,
     keyed on the handler's file, would keep serving the old code after an edit of the helper."""
-    shutil.copytree(cpu_kernels.PACKAGE, tmp_path / "jaxdqn", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(dispatch.PACKAGE, tmp_path / "jaxdqn", ignore=shutil.ignore_patterns("__pycache__"))
     env = {**os.environ, "PYTHONPATH": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
 
     def probe() -> float:
@@ -253,7 +257,7 @@ def test_editing_an_inlined_helper_compiles_the_kernels_that_inline_it_afresh(tm
 
     before = probe()  # compiles and caches
     assert probe() == before  # from the cache
-    helper = tmp_path / "jaxdqn" / "sum_tree_kernels.py"
+    helper = tmp_path / "jaxdqn" / "kernels" / "sum_tree.py"
     code = helper.read_text()
     edited = code.replace(
         "            out[base + index] = values[entry]\n", "            out[base + index] = 2 * values[entry]\n"

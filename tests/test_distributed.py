@@ -10,10 +10,10 @@ import jax
 import numpy as np
 import pytest
 
-from jaxdqn import distributed
 from jaxdqn.cli import main
-from jaxdqn.evaluation import evaluate_run
-from jaxdqn.training import label_members
+from jaxdqn.host import distributed
+from jaxdqn.host.evaluation import evaluate_run
+from jaxdqn.host.training import label_members
 
 FLAGS = [
     "--env-id",

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
-from jaxdqn.envs import HostEnvs, OneEnv, make_env
+from jaxdqn.host.envs import HostEnvs, OneEnv, make_env
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])
@@ -43,8 +43,8 @@ def test_a_single_env_is_one_env_and_its_state_resumes_the_stream():
 
 
 def test_numpy_cartpole_gives_each_env_the_episodes_of_a_cartpole_seeded_alone():
-    from jaxdqn.vector_cartpole import SeededCartPoleVectorEnv
-    from jaxdqn.vector_cartpole import make as make_cartpole
+    from jaxdqn.host.vector_cartpole import SeededCartPoleVectorEnv
+    from jaxdqn.host.vector_cartpole import make as make_cartpole
 
     vec = make_cartpole("CartPole-v1", 6)
     assert isinstance(vec, SeededCartPoleVectorEnv) and vec.max_episode_steps == 500

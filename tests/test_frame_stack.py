@@ -1,6 +1,6 @@
 """Frame-efficient replay: stacks rebuilt at sample time equal the stacks the env produced.
 
-The env is gymnasium's ``FrameStackObservation`` (through ``jaxdqn.atari.stack_frames``) over a
+The env is gymnasium's ``FrameStackObservation`` (through ``jaxdqn.host.atari.stack_frames``) over a
 tiny env whose every frame names its env, episode and step, in a NEXT_STEP vector env; the
 rows are written exactly as ``core`` writes them.
 """
@@ -13,7 +13,7 @@ from gymnasium.vector import AutoresetMode
 from test_replay import reference
 
 from jaxdqn import sum_tree
-from jaxdqn.atari import stack_frames
+from jaxdqn.host.atari import stack_frames
 from jaxdqn.replay import make_replay
 
 K = 4

@@ -10,10 +10,10 @@ from jax.flatten_util import ravel_pytree
 from jaxdqn import host_acting, policy
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.host.loop import ExplorationBlock
+from jaxdqn.host.training import train
 from jaxdqn.host_acting import HostQ, supports
-from jaxdqn.loop import ExplorationBlock
 from jaxdqn.networks import make_network
-from jaxdqn.training import train
 
 envs_for_tests.register()
 
@@ -101,7 +101,7 @@ def test_training_acts_the_same_on_the_host_and_on_device():
 def test_host_acting_shards_enough_members_over_the_two_cpu_devices():
     import jax
 
-    from jaxdqn import training
+    from jaxdqn.host import training
 
     split = (jax.devices()[0], jax.devices()[1])
     assert training.placements(8, acts_on_host=False) == split  # device acting: actor and learner apart
@@ -112,7 +112,7 @@ def test_host_acting_shards_enough_members_over_the_two_cpu_devices():
 
 
 def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
-    from jaxdqn import training
+    from jaxdqn.host import training
 
     cfg = counting_config(num_seeds=8, explore=ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3))
     sharded = train(cfg, progress=False)

@@ -1,5 +1,16 @@
-"""The layer rules of the design as tests: the pure core stays free of host packages, only
-``core`` jits, and the agent never imports the replay."""
+"""The layer rules of the design as tests.
+
+The package has four layers, each allowed to import only itself and the layers below it:
+
+- ``jaxdqn.kernels``: the optional CPU kernels (numba), and the array layouts they share;
+- the pure core, the modules at the top of ``jaxdqn``: jax, flax and optax only, no files;
+- ``jaxdqn.host``: gymnasium, the loop, runs, checkpoints, metrics, plots;
+- ``jaxdqn.cli``: the command line.
+
+Also: the pure core loads no host package, only ``core`` jits, the agent never imports the
+replay, no two modules import each other (through any chain, lazy imports included), and no
+function is longer than ``MAX_FUNCTION_LINES``.
+"""
 
 import ast
 import subprocess
@@ -9,8 +20,73 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "jaxdqn"
-PURE_CORE = ["config", "types", "networks", "targets", "policy", "sum_tree", "replay", "agent", "host_acting", "core"]
 HOST_PACKAGES = ["gymnasium", "orbax", "matplotlib"]
+MAX_FUNCTION_LINES = 100
+LAYERS = ["kernels", "pure", "host", "cli"]  # bottom to top
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {module_name(path): path for path in sorted(PACKAGE.rglob("*.py"))}
+
+
+def layer_of(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) > 1 and parts[1] in ("kernels", "host", "cli"):
+        return parts[1]
+    return "pure"
+
+
+PURE_CORE = sorted(m for m in MODULES if layer_of(m) == "pure" and m != "jaxdqn")
+
+
+def imports_of(module: str) -> set[str]:
+    """The ``jaxdqn`` modules that ``module`` imports anywhere in its code (lazy imports too)."""
+    found = set()
+    for node in ast.walk(ast.parse(MODULES[module].read_text())):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+            found |= {f"{node.module}.{alias.name}" for alias in node.names}
+    return {name for name in found if name in MODULES and name != module}
+
+
+def test_the_parser_sees_the_imports():
+    assert "jaxdqn.kernels.dispatch" in imports_of("jaxdqn.sum_tree")
+    assert "jaxdqn.host.loop" in imports_of("jaxdqn.host.training")
+    assert {"kernels", "pure", "host", "cli"} == {layer_of(m) for m in MODULES}
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_a_module_imports_only_its_layer_and_the_layers_below(module):
+    allowed = LAYERS[: LAYERS.index(layer_of(module)) + 1]
+    above = {name for name in imports_of(module) if layer_of(name) not in allowed}
+    if module == "jaxdqn":  # the package's lazy ``train``/``sweep``/``resume`` (see its __getattr__)
+        above -= {"jaxdqn.host", "jaxdqn.host.training"}
+    assert above == set()
+
+
+def test_no_import_cycles():
+    graph = {module: imports_of(module) - {"jaxdqn"} for module in MODULES}
+    state: dict[str, str] = {}
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = "open"
+        for name in sorted(graph[module]):
+            if state.get(name) == "open":
+                raise AssertionError(" -> ".join([*path[path.index(name) :], name]))
+            if name not in state:
+                visit(name, [*path, name])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+
 
 BLOCKER = """
 import importlib.abc, sys
@@ -21,40 +97,34 @@ class Block(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Block())
 import importlib
 for module in {modules!r}:
-    importlib.import_module("jaxdqn." + module)
+    importlib.import_module(module)
 loaded = sorted(m for m in sys.modules if m.split(".")[0] in {blocked!r})
 print("loaded:", loaded)
 """
 
 
-def imports_of(path: Path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names |= {alias.name for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-            names |= {f"{node.module}.{alias.name}" for alias in node.names}
-    return names
-
-
 def test_pure_core_imports_with_host_packages_blocked():
-    code = BLOCKER.format(blocked=HOST_PACKAGES, modules=PURE_CORE)
+    code = BLOCKER.format(blocked=HOST_PACKAGES, modules=["jaxdqn", *PURE_CORE])
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "loaded: []" in result.stdout
 
 
 def test_the_blocker_does_block_a_host_module():
-    code = BLOCKER.format(blocked=HOST_PACKAGES, modules=["envs"])
+    code = BLOCKER.format(blocked=HOST_PACKAGES, modules=["jaxdqn.host.envs"])
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode != 0 and "blocked host package gymnasium" in result.stderr
 
 
 @pytest.mark.parametrize("module", PURE_CORE)
 def test_pure_core_modules_name_no_host_package(module):
-    imported = imports_of(PACKAGE / f"{module}.py")
-    assert not {name for name in imported if name.split(".")[0] in HOST_PACKAGES}
+    names = set()
+    for node in ast.walk(ast.parse(MODULES[module].read_text())):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    assert not {name for name in names if name.split(".")[0] in HOST_PACKAGES}
 
 
 def calls_jit(path: Path) -> list[int]:
@@ -69,12 +139,33 @@ def calls_jit(path: Path) -> list[int]:
 
 
 def test_only_core_calls_jax_jit():
-    offenders = {p.name: calls_jit(p) for p in PACKAGE.glob("*.py") if p.name != "core.py" and calls_jit(p)}
+    offenders = {m: calls_jit(p) for m, p in MODULES.items() if m != "jaxdqn.core" and calls_jit(p)}
     assert offenders == {}
-    assert calls_jit(PACKAGE / "core.py"), "the check must see core's own jit calls"
+    assert calls_jit(MODULES["jaxdqn.core"]), "the check must see core's own jit calls"
 
 
-def test_agent_does_not_import_replay():
-    imported = imports_of(PACKAGE / "agent.py")
-    assert not {name for name in imported if "replay" in name}
-    assert "jaxdqn.targets" in imported or "jaxdqn" in imported  # the parser does see its imports
+def test_agent_and_learners_do_not_import_replay():
+    for module in ("jaxdqn.agent", "jaxdqn.learners"):
+        assert not {name for name in imports_of(module) if "replay" in name or "sampler" in name}
+    assert "jaxdqn.learners" in imports_of("jaxdqn.agent")  # the parser does see its imports
+
+
+def long_functions(path: Path) -> list[str]:
+    tree = ast.parse(path.read_text())
+    return [
+        f"{node.name} ({node.end_lineno - node.lineno + 1} lines, line {node.lineno})"
+        for node in ast.walk(tree)
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+        and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
+    ]
+
+
+def test_no_function_is_longer_than_the_limit():
+    offenders = {m: long_functions(p) for m, p in MODULES.items() if long_functions(p)}
+    assert offenders == {}
+
+
+def test_the_length_check_sees_a_long_function(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    (tmp_path / "long.py").write_text(f"def long():\n{body}\n")
+    assert long_functions(tmp_path / "long.py") == [f"long ({MAX_FUNCTION_LINES + 1} lines, line 1)"]

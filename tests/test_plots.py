@@ -1,4 +1,4 @@
-"""Learning-curve plots (``jaxdqn.plots``) of small synthetic run directories."""
+"""Learning-curve plots (``jaxdqn.host.plots``) of small synthetic run directories."""
 
 import json
 import subprocess
@@ -10,8 +10,8 @@ import pytest
 from matplotlib.colors import to_rgba
 from PIL import Image
 
-from jaxdqn import plots
-from jaxdqn.metrics import bootstrap_ci, iqm
+from jaxdqn.host import plots
+from jaxdqn.host.metrics import bootstrap_ci, iqm
 
 
 def write_run(path, rows, config=None, env_id="CartPole-v1", total_steps=1000):
@@ -237,9 +237,9 @@ def test_importing_plots_loads_no_matplotlib_and_plotting_no_pyplot(tmp_path):
     run = learning_run(tmp_path / "a")
     code = f"""
 import sys
-import jaxdqn.plots
+import jaxdqn.host.plots
 assert "matplotlib" not in sys.modules
-jaxdqn.plots.plot_runs([{str(run)!r}], {str(tmp_path / "out.png")!r})
+jaxdqn.host.plots.plot_runs([{str(run)!r}], {str(tmp_path / "out.png")!r})
 assert "matplotlib" in sys.modules and "matplotlib.pyplot" not in sys.modules
 """
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

@@ -7,7 +7,7 @@ import pytest
 from test_replay import fill
 
 from jaxdqn import sum_tree
-from jaxdqn.loop import NonFiniteError, check_td_errors
+from jaxdqn.host.loop import NonFiniteError, check_td_errors
 
 
 def leaves(state):

@@ -100,7 +100,7 @@ def test_priority_refresh_equals_the_jnp_program(frame_stack):
 
 
 def test_kernel_wrappers_name_the_misfit_argument():
-    from jaxdqn.replay_kernels import n_step_transitions, prioritized_transitions, refresh_priorities, sync_priorities
+    from jaxdqn.kernels.replay import n_step_transitions, prioritized_transitions, refresh_priorities, sync_priorities
 
     obs, info, cursor = jnp.zeros((4, 2, 3)), jnp.zeros((4, 2, 3)), jnp.zeros(3, jnp.int32)
     rows, priority = jnp.zeros(5, jnp.int32), jnp.ones(5)

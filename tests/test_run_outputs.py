@@ -14,7 +14,7 @@ from tensorboardX.proto import event_pb2
 from tensorboardX.record_writer import masked_crc32c
 
 from jaxdqn import cli
-from jaxdqn.metrics import iqm
+from jaxdqn.host.metrics import iqm
 
 TRAIN_FLAGS = [
     "train",

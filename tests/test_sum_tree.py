@@ -257,7 +257,7 @@ def test_kernels_take_empty_batches():
 
 
 def test_kernel_wrappers_reject_nodes_of_the_wrong_length():
-    from jaxdqn.sum_tree_kernels import set_leaves
+    from jaxdqn.kernels.sum_tree import set_leaves
 
     with pytest.raises(ValueError, match=r"nodes of shape \(4, 112\) do not fit .*capacity=100.*need \[\.\.\., 128\]"):
         set_leaves(jnp.zeros((4, 112)), jnp.zeros((4, 2), jnp.int32), jnp.zeros((4, 2)), 100, 16)

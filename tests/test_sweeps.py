@@ -15,10 +15,10 @@ from envs_for_tests import counting_config
 
 from jaxdqn import cli
 from jaxdqn.config import LoopConfig, with_hyper
-from jaxdqn.plots import make_figure
+from jaxdqn.host.plots import make_figure
+from jaxdqn.host.sweeps import grid, random_settings, resolve, setting_label
+from jaxdqn.host.training import resume, sweep, train
 from jaxdqn.presets import get_preset
-from jaxdqn.sweeps import grid, random_settings, resolve, setting_label
-from jaxdqn.training import resume, sweep, train
 
 envs_for_tests.register()
 
@@ -150,7 +150,7 @@ import jax, numpy as np
 sys.path.insert(0, {tests!r})
 import envs_for_tests
 from envs_for_tests import counting_config
-from jaxdqn.training import sweep
+from jaxdqn.host.training import sweep
 envs_for_tests.register()
 result = sweep(counting_config(), [{{"learning_rate": 1e-3}}, {{"learning_rate": 1e-2}}], progress=False)
 params = result.state.agent.params
@@ -184,7 +184,7 @@ def test_members_are_sharded_over_devices_with_the_results_of_one_device():
 def test_members_that_do_not_divide_over_the_devices_are_refused(monkeypatch):
     import jax
 
-    from jaxdqn import training
+    from jaxdqn.host import training
 
     devices = [jax.devices()[0]] * 3
     monkeypatch.setattr(training.jax, "local_devices", lambda: devices)

@@ -14,10 +14,10 @@ from envs_for_tests import counting_config as small
 from jaxdqn import cli, sum_tree
 from jaxdqn import core as core_lib
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
-from jaxdqn.loop import NonFiniteError
+from jaxdqn.host.loop import NonFiniteError
+from jaxdqn.host.training import train
 from jaxdqn.presets import get_preset
 from jaxdqn.replay import RESET
-from jaxdqn.training import train
 
 envs_for_tests.register()
 
@@ -291,7 +291,7 @@ def test_compilation_cache_can_be_turned_off_and_leaves_jaxs_own_folder(tmp_path
 
 @pytest.mark.parametrize("spread_value", [1.0, float("nan")], ids=["finite", "nan"])
 def test_the_loop_logs_and_checks_whatever_metrics_the_agent_returns(monkeypatch, tmp_path, spread_value):
-    from jaxdqn import training
+    from jaxdqn.host import training
 
     real = training.make_agent
 
@@ -317,7 +317,7 @@ def test_the_loop_logs_and_checks_whatever_metrics_the_agent_returns(monkeypatch
 
 
 def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_schedule_horizon(capsys):
-    from jaxdqn.training import build_core
+    from jaxdqn.host.training import build_core
 
     cli.main(["train", "--help"])
     help_text = " ".join(capsys.readouterr().out.replace("│", " ").split())

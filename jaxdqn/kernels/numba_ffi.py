@@ -10,10 +10,10 @@ makes it an FFI target for the CPU, which ``jax.ffi.ffi_call`` then calls as one
 any jitted program.
 
 Why numba instead of a C++ extension: the kernels then compile on the user's machine at first
-use (and are cached on disk, ``jaxdqn.cpu_kernels.cache_dir``), so installing jaxdqn needs no
+use (and are cached on disk, ``jaxdqn.kernels.dispatch.cache_dir``), so installing jaxdqn needs no
 compiler and no platform wheels. The frame layout is the C API's
 (``jax.ffi.include_dir()``/xla/ffi/api/c_api.h, 64-bit), whose structs only grow at their ends;
-``jaxdqn.cpu_kernels`` registers the handlers only for the API versions this layout was checked
+``jaxdqn.kernels.dispatch`` registers the handlers only for the API versions this layout was checked
 against, a handler reports the runtime's own API version when XLA asks, and every execution
 first checks the frame it is given (``call_check``), failing the call with an XLA error
 (``INVALID_ARGUMENT``, naming the target and the problem) rather than reading past a layout it
@@ -41,7 +41,7 @@ from numba import carray, cfunc, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from jaxdqn import cpu_kernels
+from jaxdqn.kernels import dispatch
 
 HANDLER = types.voidptr(types.voidptr)  # XLA_FFI_Error* (XLA_FFI_CallFrame*)
 METADATA_EXTENSION = 1  # XLA_FFI_Extension_Metadata
@@ -374,10 +374,10 @@ def _numba_cache_in(folder):
 
 class Target:
     """The CPU FFI target ``name``, served by ``handler`` (a Python function of the call frame,
-    see the module docstring). It is compiled (cached on disk in ``cpu_kernels.cache_dir``) and
+    see the module docstring). It is compiled (cached on disk in ``dispatch.cache_dir``) and
     registered the first time ``Target.name`` is read, as ``jax.ffi.ffi_call`` needs it, so a
     run compiles only the kernels its programs use; where that fails, reading ``name`` warns
-    once and raises ``cpu_kernels.KernelUnavailable`` (``cpu_kernels.kernel_or_definition``
+    once and raises ``dispatch.KernelUnavailable`` (``dispatch.kernel_or_definition``
     then runs the jnp definition).
 
     XLA has no partitioning rule for it: in a program sharded over members, XLA gathers its
@@ -396,13 +396,13 @@ class Target:
                 if self._compiled is None and self._failure is None:
                     self._register()
             if self._failure is not None:
-                cpu_kernels.warn_once(self._failure)
-                raise cpu_kernels.KernelUnavailable(self._failure)
+                dispatch.warn_once(self._failure)
+                raise dispatch.KernelUnavailable(self._failure)
         return self._name
 
     def _register(self) -> None:
         try:
-            folder = cpu_kernels.cache_dir()
+            folder = dispatch.cache_dir()
             with _numba_cache_in(folder) if folder else contextlib.nullcontext():
                 compiled = cfunc(HANDLER, cache=folder is not None)(self._handler)  # kept alive: XLA calls it
             jax.ffi.register_ffi_target(self._name, _capsule(compiled.address, None, None), platform="cpu")

@@ -3,7 +3,7 @@ from a ``TrainConfig``, run the loop, write the output folder and return the sum
 
 Output contract (``cfg.out``): ``config.json`` (the resolved config), ``metrics.jsonl`` (one
 object per event, always with ``step`` and ``seed``), ``summary.json``, ``checkpoints/STEP/``
-(see ``jaxdqn.checkpoint``) and, with ``tensorboard``, ``tensorboard/``.
+(see ``jaxdqn.host.checkpoint``) and, with ``tensorboard``, ``tensorboard/``.
 
 Resuming restores the latest checkpoint (train state, loop state, envs) and cuts
 ``metrics.jsonl`` back to the bytes it had when that checkpoint was saved before appending, so a
@@ -28,13 +28,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
-from jaxdqn import distributed, host_acting
+from jaxdqn import host_acting
 from jaxdqn.agent import make_agent, make_optimizer
-from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
-from jaxdqn.envs import HostEnvs, check_same_observations
-from jaxdqn.loop import LoopState, run_stage, training_loop
-from jaxdqn.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
+from jaxdqn.host import distributed
+from jaxdqn.host.checkpoint import RunCheckpoints
+from jaxdqn.host.envs import HostEnvs, check_same_observations
+from jaxdqn.host.loop import LoopState, run_stage, training_loop
+from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import make_replay
@@ -242,7 +243,7 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
 
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
     """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
-    ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.distributed``)
+    ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.host.distributed``)
     this process runs its block of the seeds into ``cfg.out/process-P/`` and process 0 writes
     the merged outputs."""
     is_sweep = settings is not None

@@ -1,7 +1,7 @@
 """Host side: S seeds x E envs of one gymnasium id (per sweep setting), stepped outside ``jit``.
 
 All envs of a run live in ONE gymnasium vector env: jaxdqn's per-env-seeded numpy CartPole
-(``jaxdqn.vector_cartpole``) for CartPole ids with at least 4 envs, since its cost per call is
+(``jaxdqn.host.vector_cartpole``) for CartPole ids with at least 4 envs, since its cost per call is
 nearly flat in the number of envs; ``OneEnv`` for a single env (the step without
 ``SyncVectorEnv``'s batching of one result); ``SyncVectorEnv`` otherwise. Arrays are reshaped to
 ``[S, E, ...]``. Env ``j`` of member ``(setting k, seed i)`` is seeded with ``seed + i * E + j``
@@ -9,7 +9,7 @@ whatever the other members, so a seed's env stream is a function of ``(seed, i)`
 same in a run of 2 seeds or 64, in a sweep, and in a multi-host run. The autoreset mode is fixed
 to NEXT_STEP: the step after an episode end is a reset step whose action is ignored, and the
 core marks that row RESET so it is never stored as a transition (see ``jaxdqn.replay``). Atari
-ids get the Nature-DQN preprocessing of ``jaxdqn.atari`` in every env (training envs: a life
+ids get the Nature-DQN preprocessing of ``jaxdqn.host.atari`` in every env (training envs: a life
 loss ends the episode but not the game, rewards clipped; evaluation envs: full games, raw
 score) and ``frame_stack = 4``; ale-py's own vector env (which skips that preprocessing) is
 never used.
@@ -27,7 +27,7 @@ from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from jaxdqn import atari, vector_cartpole
+from jaxdqn.host import atari, vector_cartpole
 
 
 def check_env_id(env_id: str) -> None:
@@ -132,7 +132,7 @@ def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vecto
     """``total`` envs of ``env_id`` as one NEXT_STEP vector env whose env ``j`` is seeded by
     ``reset(seed=[...])``'s entry ``j`` alone (the numpy CartPole where it pays, ``OneEnv`` for one
     env, else ``SyncVectorEnv``; Atari envs preprocessed for ``training`` or evaluation, see
-    ``jaxdqn.atari``)."""
+    ``jaxdqn.host.atari``)."""
     try:
         if vector_cartpole.is_cartpole(env_id) and total >= NUMPY_VECTOR_MIN_ENVS:
             vec = vector_cartpole.make(env_id, total)

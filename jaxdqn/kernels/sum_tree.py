@@ -4,7 +4,7 @@
 On XLA:CPU every dependent kernel of a program costs a fixed latency whatever its size, so
 the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
 scatter and a gather per level). These kernels do the same work as one FFI call each
-(``jaxdqn.numba_ffi``), looping over the trees of any leading batch axes, so they work under
+(``jaxdqn.kernels.numba_ffi``), looping over the trees of any leading batch axes, so they work under
 ``jax.vmap`` and inside any jitted program. The read-only ``find`` and ``sample`` broadcast
 unbatched operands themselves (``vmap_method="expand_dims"``), so many queries of one tree read
 it in place; ``set`` gets every operand batched (a shared tree updated per query is a copy per
@@ -42,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 from numba import njit
 
-from jaxdqn import numba_ffi
-from jaxdqn.sum_tree import BRANCHING, level_layout
+from jaxdqn.kernels import numba_ffi
+from jaxdqn.kernels.layout import BRANCHING, level_layout
 
 LOOKAHEAD = 16  # draws between the prefetch of a node's children and the draw that reads them
 
@@ -313,7 +313,7 @@ SET = numba_ffi.Target("jaxdqn_sum_tree_set", set_handler)
 
 def tree_layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: int) -> np.ndarray:
     """The kernels' attribute ``[capacity, branching, offset of each level]`` (leaves first, as
-    ``sum_tree.level_layout``), once the shapes are checked: the kernels trust them, and a wrong
+    ``layout.level_layout``), once the shapes are checked: the kernels trust them, and a wrong
     length would read or write outside the buffers."""
     levels = level_layout(capacity, branching)
     offset, size = levels[-1]

@@ -5,7 +5,7 @@ A run directory is what ``jaxdqn train --out DIR`` writes: ``config.json`` and `
 the greedy evaluation return (``eval_return``, at the evaluation steps) and the training episodic
 return (``episodic_return``, averaged per seed in bins of env steps). Each run is one line, the
 mean over seeds (``use_iqm``: the interquartile mean), in a shaded 95% percentile bootstrap band
-of that same statistic across seeds (``jaxdqn.metrics``); each step uses the seeds that have a
+of that same statistic across seeds (``jaxdqn.host.metrics``); each step uses the seeds that have a
 value there, and a step with fewer than two has no band. The title names the env id(s). A sweep's
 folder (``jaxdqn sweep``) draws one line per setting.
 
@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxdqn.metrics import bootstrap_ci, iqm
-from jaxdqn.sweeps import setting_label
+from jaxdqn.host.metrics import bootstrap_ci, iqm
+from jaxdqn.host.sweeps import setting_label
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

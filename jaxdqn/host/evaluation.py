@@ -10,12 +10,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from jaxdqn.checkpoint import RunCheckpoints
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
-from jaxdqn.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
-from jaxdqn.loop import evaluate
-from jaxdqn.metrics import summarize
-from jaxdqn.training import build_core
+from jaxdqn.host.checkpoint import RunCheckpoints
+from jaxdqn.host.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
+from jaxdqn.host.loop import evaluate
+from jaxdqn.host.metrics import summarize
+from jaxdqn.host.training import build_core
 
 
 def check_video_path(video) -> None:

@@ -1,7 +1,7 @@
 """Whether the CPU kernels run: the switch, the checks, the fallback and the kernels' disk cache.
 
-The sum tree's and the replay's CPU kernels (``jaxdqn.sum_tree_kernels``,
-``jaxdqn.replay_kernels``: numba-compiled XLA FFI handlers, ``jaxdqn.numba_ffi``) may only ever
+The sum tree's and the replay's CPU kernels (``jaxdqn.kernels.sum_tree``,
+``jaxdqn.kernels.replay``: numba-compiled XLA FFI handlers, ``jaxdqn.kernels.numba_ffi``) may only ever
 be wrong in speed: their jnp definitions are the specification, and wherever a kernel cannot
 run, its definition runs instead. ``kernel_or_definition`` is the one place that decides, when
 a program is traced:
@@ -42,14 +42,14 @@ from pathlib import Path
 import jax
 
 SWITCH = "JAXDQN_CPU_KERNELS"
-KERNEL_MODULES = ("sum_tree_kernels", "replay_kernels")  # the modules whose handlers run as kernels
+KERNEL_MODULES = ("kernels.sum_tree", "kernels.replay")  # the modules whose handlers run as kernels (in jaxdqn)
 # XLA FFI C API versions (major, minor) whose call frame, buffers, attributes, metadata query and
-# XLA_FFI_Error_Create the handlers read as jaxdqn.numba_ffi lays them out (checked against the
+# XLA_FFI_Error_Create the handlers read as jaxdqn.kernels.numba_ffi lays them out (checked against the
 # c_api.h of jaxlib 0.8.1-0.10.2). 0.1 (jaxlib 0.7) has the same structs, but its metadata query
 # carries no api for the handler to read the version from, so registration fails there. A later
 # minor version is added here once checked against its c_api.h.
 KNOWN_FFI_API = ((0, 2), (0, 3))
-PACKAGE = Path(__file__).parent
+PACKAGE = Path(__file__).parents[1]  # the jaxdqn folder
 
 _lock = threading.Lock()  # registration and warnings (compile_ahead traces in a background thread)
 _warned: set[str] = set()
@@ -138,28 +138,31 @@ def kernel_or_definition(kernel: Callable, definition: Callable, *operands):
 def kernel_sources(package: Path = PACKAGE) -> list[Path]:
     """The kernel modules and every ``jaxdqn`` module they import, transitively: the code and
     constants numba compiles into the handlers."""
+
+    def path_of(name: str) -> Path:  # "kernels.replay" -> package/kernels/replay.py
+        return package.joinpath(*name.split(".")).with_suffix(".py")
+
     seen: set[str] = set()
-    pending = ["numba_ffi", *KERNEL_MODULES]
+    pending = ["kernels.numba_ffi", *KERNEL_MODULES]
     while pending:
         name = pending.pop()
-        if name in seen or not (package / f"{name}.py").exists():
+        if name in seen or not path_of(name).exists():
             continue
         seen.add(name)
-        for node in ast.walk(ast.parse((package / f"{name}.py").read_text())):
-            if isinstance(node, ast.ImportFrom) and node.module == "jaxdqn":
-                pending += [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("jaxdqn."):
-                pending.append(node.module.split(".")[1])
+        for node in ast.walk(ast.parse(path_of(name).read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "jaxdqn":
+                module = node.module.partition(".")[2]
+                pending += [f"{module}.{alias.name}".lstrip(".") for alias in node.names] + [module]
             elif isinstance(node, ast.Import):
-                pending += [alias.name.split(".")[1] for alias in node.names if alias.name.startswith("jaxdqn.")]
-    return sorted(package / f"{name}.py" for name in seen)
+                pending += [alias.name.partition(".")[2] for alias in node.names if alias.name.startswith("jaxdqn.")]
+    return sorted(path_of(name) for name in seen)
 
 
 def cache_key(sources: list[Path], numba_version: str) -> str:
-    """A hash of ``sources``' names and bytes and of numba's version."""
+    """A hash of ``sources``' names (with their folder) and bytes and of numba's version."""
     digest = hashlib.sha256(numba_version.encode())
     for path in sources:
-        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+        digest.update("/".join(path.parts[-2:]).encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
 
 

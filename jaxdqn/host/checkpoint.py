@@ -6,12 +6,12 @@
   priority; actor and noise block; pending TD errors). RNG keys are saved as
   ``jax.random.key_data`` and both items are restored onto the devices and key types of a
   template state.
-- ``loop``: the host loop's arrays (``jaxdqn.loop.LoopState``) and the latest update's metrics.
+- ``loop``: the host loop's arrays (``jaxdqn.host.loop.LoopState``) and the latest update's metrics.
 - ``meta`` (JSON): step, vector-step iteration, evaluations done, bytes of ``metrics.jsonl``
   written, wall time so far, and the envs' pickled state (base64) or ``null``.
 - ``config`` (JSON): the resolved ``TrainConfig``.
 
-In a multi-host run (``jaxdqn.distributed``) all processes save one checkpoint together: the
+In a multi-host run (``jaxdqn.host.distributed``) all processes save one checkpoint together: the
 member-axis leaves become global arrays whose member axis spans the processes, and ``meta``
 holds one entry per process; each process restores its own members and entry.
 
@@ -32,8 +32,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jaxdqn import distributed
-from jaxdqn.loop import LoopState
+from jaxdqn.host import distributed
+from jaxdqn.host.loop import LoopState
 from jaxdqn.types import TrainState
 
 CHECKPOINTS = "checkpoints"

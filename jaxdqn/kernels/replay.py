@@ -7,7 +7,7 @@ windowed ``sync``, one call each.
 discount, the observations at both of its ends and the importance weights. In jnp that is a
 chain of about a dozen dependent gathers and fusions, and XLA:CPU pays a fixed latency for
 each whatever its size, so on CPU ``transitions_handler`` does the whole walk in one FFI call
-(``jaxdqn.numba_ffi``), and ``prioritized_sample_handler`` first draws the rows from the sum
+(``jaxdqn.kernels.numba_ffi``), and ``prioritized_sample_handler`` first draws the rows from the sum
 tree in the same call (``sum_tree_kernels.sample_tree``; one call does less work than two). ``refresh_handler`` likewise
 computes the new priorities, keeps those of rows whose leaf is positive (valid as of the last
 sync), writes the sum tree in place (``sum_tree_kernels``) and the running max; ``sync_handler``
@@ -30,18 +30,27 @@ import jax.numpy as jnp
 import numpy as np
 from numba import njit
 
-from jaxdqn import numba_ffi, sum_tree_kernels
-from jaxdqn.types import CURSOR_COUNT, CURSOR_MAX_PRIORITY, INFO_ACTION, INFO_FIELDS, INFO_FLAGS, INFO_REWARD
+from jaxdqn.kernels import numba_ffi
+from jaxdqn.kernels import sum_tree as sum_tree_kernels
+from jaxdqn.kernels.layout import (
+    CURSOR_COUNT,
+    CURSOR_MAX_PRIORITY,
+    INFO_ACTION,
+    INFO_FIELDS,
+    INFO_FLAGS,
+    INFO_REWARD,
+    RESET,
+    TERMINATED,
+    TRUNCATED,
+)
 
-# the flag bits of jaxdqn.replay (restated: this module must not import it, it imports this one)
-TERMINATED, TRUNCATED, RESET = 1, 2, 4
 LOOKAHEAD = 16  # draws between the prefetch of a draw's rows and the draw that reads them
 INFO_BYTES = 4 * INFO_FIELDS  # one row's info record: action, reward, flag bits (float32 each)
 
 
 @njit(inline="always")
 def record(info, row, field):
-    """Field ``field`` (``jaxdqn.types.INFO_*``) of row ``row``'s record in ``info [C*E*3]``."""
+    """Field ``field`` (``jaxdqn.kernels.layout.INFO_*``) of row ``row``'s record in ``info [C*E*3]``."""
     return info[INFO_FIELDS * row + field]
 
 

@@ -28,7 +28,7 @@ import numpy as np
 from jaxdqn import policy
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
-from jaxdqn.envs import HostEnvs
+from jaxdqn.host.envs import HostEnvs
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
