@@ -1,8 +1,10 @@
-"""The DQN agent as pure functions: ``make_agent(cfg, network, optimizer) -> Agent``.
+"""The agent as pure functions: ``make_agent(cfg, network, optimizer, learner=None) -> Agent``.
 
-Variants are chosen by Python ``if`` when the functions are built (double or not, Huber or L2);
-dueling lives in the network's head and n-step in the batch (``r_t``/``discount_t`` arrive
-folded by the replay), so one update serves every combination. Parameters are stored flat
+An agent is a network, an optimiser and a learner (``jaxdqn.learners``: the loss). ``update`` is
+the one gradient step every learner shares: the weighted loss, the optimiser, the target sync.
+Variants are chosen by Python ``if`` when the functions are built (the learner: double or not,
+Huber or L2); dueling lives in the network's head and n-step in the batch (``r_t``/``discount_t``
+arrive folded by the replay), so one update serves every combination. Parameters are stored flat
 (``[P]``): per-step calls then pass one parameter array, and the optimiser state stays a few
 leaves. The flax structure is rebuilt at trace time from the observation's feature shape.
 """
@@ -21,8 +23,9 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from jaxdqn import policy, targets
+from jaxdqn import policy
 from jaxdqn.config import AgentConfig, OptimizerConfig
+from jaxdqn.learners import Learner, make_learner
 from jaxdqn.networks import param_shapes
 from jaxdqn.types import AgentState, Batch, Hyper
 
@@ -32,15 +35,17 @@ class Agent(NamedTuple):
 
     - ``init(key, example_obs [*obs_shape], hyper=None) -> AgentState``
     - ``act(state, obs [N, *obs_shape], epsilon []) -> (state, actions [N])``
-    - ``update(state, batch, weights [B]) -> (state, td_error [B], metrics)``
+    - ``update(state, batch, weights [B]) -> (state, priority [B], metrics)``: ``update`` with
+      this agent's learner (``priority``: the learner's, ``|td|`` for Q-learning)
 
     ``hyper`` (a ``jaxdqn.types.Hyper`` of one member) overrides the learning rate and clipping
     norm in the optimiser state, and is kept packed in ``AgentState.hyper`` for ``update``'s
-    ``tau``, ``target_update_period`` and ``huber_delta``; ``None`` keeps the values the agent and
-    optimiser were built with.
+    ``tau`` and ``target_update_period`` and the learner's own values (``huber_delta``); ``None``
+    keeps the values the agent and optimiser were built with.
     - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
     - ``params_tree(params [P], obs [N, *obs_shape]) -> flax params pytree``
     - ``network``: the flax module, ``network.apply(params_tree, obs) -> [N, A]``
+    - ``learner``: the ``jaxdqn.learners.Learner`` that ``update`` minimises
     """
 
     init: Callable
@@ -49,6 +54,7 @@ class Agent(NamedTuple):
     q_values: Callable
     params_tree: Callable
     network: nn.Module
+    learner: Learner
 
 
 def unravel(shapes, flat):
@@ -88,13 +94,75 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
     return optax.inject_hyperparams(build)(learning_rate=cfg.learning_rate, max_grad_norm=max_grad_norm)
 
 
-def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTransformation) -> Agent:
-    """Bind the learning rule in ``cfg`` to a Q-network ``[B, *obs] -> [B, A]`` and an optimiser.
+def init_state(key, example_obs, hyper: Hyper | None = None, *, network: nn.Module, optimizer) -> AgentState:
+    """One member's ``AgentState``: fresh flat parameters ``[P]`` (the target a copy), the
+    optimiser's state and, given ``hyper``, its learning rate and clipping norm in the optimiser
+    state (an ``optax.inject_hyperparams`` state, ``make_optimizer``) and ``hyper`` packed."""
+    example_obs = jnp.asarray(example_obs)[None]
+    net_key, key = jax.random.split(key)
+    params, _ = ravel_pytree(network.init(net_key, example_obs))
+    opt_state = optimizer.init(params)
+    if hyper is not None:
+        for name in ("learning_rate", "max_grad_norm"):
+            opt_state.hyperparams[name] = jnp.asarray(getattr(hyper, name), jnp.float32)
+    return AgentState(
+        params=params,
+        target_params=params,
+        opt_state=opt_state,
+        hyper=None if hyper is None else hyper.pack(),
+        step=jnp.zeros((), jnp.int32),
+        key=key,
+    )
 
-    The update minimises ``mean_b weights[b] * loss(td[b])`` with ``td`` from
-    ``targets.q_learning`` (or ``double_q_learning`` when ``cfg.double``), then every
-    ``cfg.target_update_period`` updates sets ``target <- tau * online + (1 - tau) * target``
-    (``optax.incremental_update``; ``tau = 1`` is the hard copy).
+
+def update(
+    state: AgentState,
+    batch: Batch,
+    weights,
+    *,
+    learner: Learner,
+    optimizer: optax.GradientTransformation,
+    tau: float,
+    target_update_period: int,
+):
+    """One gradient step of ``learner``'s loss: ``(state, batch, weights [B]) -> (state,
+    priority [B], metrics)``.
+
+    Minimises ``mean_b weights[b] * per_sample[b]``, then every ``target_update_period``
+    updates sets ``target <- tau * online + (1 - tau) * target`` (``optax.incremental_update``;
+    ``tau = 1`` is the hard copy). ``tau`` and the period come from the member's packed
+    ``Hyper`` where the state has one. Metrics: ``loss`` (the weighted mean), the learner's,
+    and ``grad_norm``.
+    """
+    hyper = None if state.hyper is None else Hyper.unpack(state.hyper)
+    if hyper is not None:
+        tau, target_update_period = hyper.tau, hyper.target_update_period.astype(jnp.int32)
+    loss_key = jax.random.fold_in(state.key, state.step) if learner.draws_noise else None
+
+    def objective(params):
+        per_sample, priority, metrics = learner.loss(params, state.target_params, batch, loss_key, hyper)
+        return jnp.mean(weights * per_sample), (priority, metrics)
+
+    (loss, (priority, learner_metrics)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    step = state.step + 1
+    synced = optax.incremental_update(params, state.target_params, tau)
+    target_params = jnp.where(step % target_update_period == 0, synced, state.target_params)
+    metrics = {"loss": loss, **learner_metrics, "grad_norm": optax.tree.norm(grads)}
+    new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
+    return new_state, priority, metrics
+
+
+def make_agent(
+    cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTransformation, learner: Learner | None = None
+) -> Agent:
+    """Bind a Q-network ``[B, *obs] -> [B, A]``, an optimiser and a learner into an ``Agent``.
+
+    ``learner`` defaults to the one ``cfg`` describes (``jaxdqn.learners.make_learner``: DQN or
+    Double DQN, Huber or L2); pass another (built on ``Agent.q_values`` of the same network) to
+    change the learning rule and keep everything else. ``cfg`` also gives the target update's
+    ``tau`` and period.
     """
 
     @functools.cache
@@ -110,74 +178,21 @@ def make_agent(cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTr
     def q_values(params, obs):
         return network.apply(params_tree(params, obs), obs)
 
-    def init(key, example_obs, hyper: Hyper | None = None) -> AgentState:
-        example_obs = jnp.asarray(example_obs)[None]
-        net_key, key = jax.random.split(key)
-        params, _ = ravel_pytree(network.init(net_key, example_obs))
-        opt_state = optimizer.init(params)
-        if hyper is not None:  # an optax.inject_hyperparams state (make_optimizer)
-            for name in ("learning_rate", "max_grad_norm"):
-                opt_state.hyperparams[name] = jnp.asarray(getattr(hyper, name), jnp.float32)
-        return AgentState(
-            params=params,
-            target_params=params,
-            opt_state=opt_state,
-            hyper=None if hyper is None else hyper.pack(),
-            step=jnp.zeros((), jnp.int32),
-            key=key,
-        )
-
     def act(state: AgentState, obs, epsilon):
         key, noise_key = jax.random.split(state.key)
         u = jax.random.uniform(noise_key, (2, obs.shape[0]))
         actions = policy.epsilon_greedy(q_values(state.params, obs), epsilon, u[0], u[1])
         return state._replace(key=key), actions
 
-    td_kernel: Callable = jax.vmap(targets.double_q_learning if cfg.double else targets.q_learning)
-
-    def loss_fn(td, huber_delta):
-        return targets.huber_loss(td, huber_delta) if cfg.loss == "huber" else targets.l2_loss(td)
-
-    def td_errors(params, target_params, batch: Batch):
-        """TD errors ``[B]`` and the online Q of ``obs_tm1`` ``[B, A]``."""
-        q_t_value = q_values(target_params, batch.obs_t)
-        if cfg.double:
-            # One online pass over both observation batches; the selector gets no gradient.
-            both = q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t]))
-            q_tm1, q_t_selector = jnp.split(both, 2)
-            td = td_kernel(
-                q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value, jax.lax.stop_gradient(q_t_selector)
-            )
-        else:
-            q_tm1 = q_values(params, batch.obs_tm1)
-            td = td_kernel(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
-        return td, q_tm1
-
-    def update(state: AgentState, batch: Batch, weights):
-        if state.hyper is None:
-            tau, period, huber_delta = cfg.tau, cfg.target_update_period, cfg.huber_delta
-        else:
-            hyper = Hyper.unpack(state.hyper)
-            tau, period, huber_delta = hyper.tau, hyper.target_update_period.astype(jnp.int32), hyper.huber_delta
-
-        def loss_of(params):
-            td, q_tm1 = td_errors(params, state.target_params, batch)
-            return jnp.mean(weights * loss_fn(td, huber_delta)), (td, q_tm1)
-
-        (loss, (td, q_tm1)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        step = state.step + 1
-        synced = optax.incremental_update(params, state.target_params, tau)
-        target_params = jnp.where(step % period == 0, synced, state.target_params)
-        metrics = {
-            "loss": loss,
-            "q_mean": jnp.mean(q_tm1),
-            "q_max": jnp.max(q_tm1),
-            "td_abs_mean": jnp.mean(jnp.abs(td)),
-            "grad_norm": optax.tree.norm(grads),
-        }
-        new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
-        return new_state, td, metrics
-
-    return Agent(init=init, act=act, update=update, q_values=q_values, params_tree=params_tree, network=network)
+    learner = learner if learner is not None else make_learner(cfg, q_values)
+    return Agent(
+        init=functools.partial(init_state, network=network, optimizer=optimizer),
+        act=act,
+        update=functools.partial(
+            update, learner=learner, optimizer=optimizer, tau=cfg.tau, target_update_period=cfg.target_update_period
+        ),
+        q_values=q_values,
+        params_tree=params_tree,
+        network=network,
+        learner=learner,
+    )
