@@ -24,7 +24,7 @@ import numpy as np
 
 from jaxdqn.core import seed_keys
 from jaxdqn.host.envs import HostEnvs
-from jaxdqn.host.loop import ExplorationBlock, RowStage
+from jaxdqn.host.loop import RowStage
 from jaxdqn.host.training import build_core
 from jaxdqn.presets import get_preset
 
@@ -44,8 +44,8 @@ def step_calls(cfg, num_seeds: int):
     obs = envs.reset()
     core = build_core(cfg, envs.num_actions, num_seeds, envs.obs_shape, envs.frame_stack)
     holder = {"state": core.init(seed_keys(0, num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))}
-    holder["state"], noise, epsilon = core.exploration(holder["state"], 0)
-    block = ExplorationBlock.of(np.asarray(noise), np.asarray(epsilon), envs.num_actions)
+    holder["state"], noise, scheduled = core.exploration(holder["state"], 0)
+    plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), envs.num_actions, np)
     period = cfg.loop.train_freq
     stage = RowStage(num_seeds, period, 1, envs.obs_shape, envs.obs_dtype)
     actions, zeros = np.zeros((num_seeds, 1), np.int32), np.zeros((num_seeds, 1), bool)
@@ -57,7 +57,7 @@ def step_calls(cfg, num_seeds: int):
     envs.close()
 
     def device_act():
-        block.actions(0, np.asarray(core.greedy_actions(holder["state"].acting_params, obs)))
+        core.actor.choose(plan, 0, np.asarray(core.q_values(holder["state"].acting_params, obs)), np)
 
     def train():
         holder["state"], metrics = core.train_step(holder["state"], *staged, 0)
@@ -69,7 +69,7 @@ def step_calls(cfg, num_seeds: int):
     host_q.bind(np.asarray(holder["state"].acting_params))
 
     def host_act():
-        block.actions(0, host_q.greedy(obs))
+        core.actor.choose(plan, 0, host_q(obs), np)
 
     return host_act, device_act, train
 

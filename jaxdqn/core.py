@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
-import operator
 from collections.abc import Callable
 from typing import NamedTuple, cast
 
@@ -50,9 +49,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import policy
+from jaxdqn import members
+from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent
 from jaxdqn.host_acting import HostQ, supports
+from jaxdqn.members import MemberSpec
 from jaxdqn.replay import Replay
 from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
 
@@ -85,9 +86,9 @@ class Core(NamedTuple):
 
     - ``init(keys [S], example_obs [*obs_shape], hyper=None) -> TrainState``; ``hyper [S, K]``
       gives every member its own packed ``Hyper`` (default: ``make_core``'s for all)
-    - ``exploration(state, env_step) -> (state, noise [S, K, E, 2], epsilon [S, K])``: the
-      uniforms (explore?, which action) and each member's epsilon for the ``K = noise_block``
-      vector steps from ``env_step`` on
+    - ``exploration(state, env_step) -> (state, noise [S, K, E, W], values [S, K])``: the
+      actor's uniforms and each member's scheduled value (epsilon) for the ``K = noise_block``
+      vector steps from ``env_step`` on (``jaxdqn.actors``)
     - ``add_rows(state, rows: Rows [S, F, E, ...], num_rows) -> state``: writes the first
       ``num_rows`` staged steps into the replay
     - ``train_step(state, rows, num_rows, env_step) -> (state, metrics {name: [S]})``: writes the
@@ -96,7 +97,10 @@ class Core(NamedTuple):
       become ``acting_params``. ``env_step`` (vector steps acted) drives the beta schedule.
     - ``mark_newest_reset(state) -> state``: every env's newest row becomes a RESET row
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``: argmax of Q, where
-      ``params`` live (device acting passes ``state.acting_params``, evaluation the learner's)
+      ``params`` live (evaluation passes the learner's)
+    - ``q_values(params [S,P], obs [S,N,...]) -> [S,N,A]``: Q where ``params`` live (device
+      acting passes ``state.acting_params``)
+    - ``actor``: the ``jaxdqn.actors.Actor`` that acts on the Q-values and the noise blocks
     - ``host_q``: a ``HostQ`` factory ``(example_obs) -> HostQ`` when the network can act on the
       host in numpy, else ``None``
     - ``compile_ahead(init_args, rows, eval_obs=None)``: compiles, in a background thread,
@@ -112,7 +116,9 @@ class Core(NamedTuple):
     train_step: Callable
     mark_newest_reset: Callable
     greedy_actions: Callable
+    q_values: Callable
     host_q: Callable | None
+    actor: Actor
     noise_block: int
     compile_ahead: Callable
 
@@ -141,25 +147,96 @@ def per_shard(learn: Callable, placement) -> Callable:
     axis (``jax.shard_map``), else ``learn`` itself.
 
     Members never communicate, so this changes no result; it keeps the replay's CPU kernels
-    (``jaxdqn.kernels.replay``, ``jaxdqn.kernels.sum_tree``) on local arrays, where XLA, which
-    cannot partition a custom call, would gather every member's buffer onto each device around
-    each kernel (a CartPole run of 16 sharded seeds: 22-24k SPS that way, ~37k this way). The
-    last two arguments (row count and env step) are the same for all members.
+    (``jaxdqn.kernels``) on local arrays, where XLA, which cannot partition a custom call, would
+    gather every member's buffer onto each device around each kernel. The last two arguments
+    (row count and env step) are the same for all members.
     """
     if not isinstance(placement, jax.sharding.NamedSharding):
         return learn
-    members, shared = placement.spec, jax.sharding.PartitionSpec()
-    in_specs = (members,) * 6 + (shared, shared)
-    return jax.shard_map(learn, mesh=placement.mesh, in_specs=in_specs, out_specs=members, check_vma=False)
+    members_spec, shared = placement.spec, jax.sharding.PartitionSpec()
+    in_specs = (members_spec,) * 6 + (shared, shared)
+    return jax.shard_map(learn, mesh=placement.mesh, in_specs=in_specs, out_specs=members_spec, check_vma=False)
+
+
+def sync_all_members(replay: Replay, replay_states):
+    """The priorities of every member's new rows (``Replay.sync``), with one ``lax.cond`` for all
+    members: a per-member one under vmap would run both paths."""
+    sync, sync_fits = cast(Callable, replay.sync), cast(Callable, replay.sync_fits)
+    return jax.lax.cond(
+        jnp.all(jax.vmap(sync_fits)(replay_states)),
+        jax.vmap(lambda r: sync(r, whole=False)),
+        jax.vmap(lambda r: sync(r, whole=True)),
+        replay_states,
+    )
+
+
+def learn(spec: MemberSpec, params, agent_state, replay_states, sample_keys, pending, rows, num_rows, env_step):
+    """All members' update as one program, so one dispatch per update: write the staged rows,
+    refresh the priorities (prioritised), sample, update. ``agent_state`` comes without its
+    parameters (donated; acting still reads ``params``)."""
+    replay_states = jax.vmap(spec.replay.extend, in_axes=(0, 0, None))(replay_states, rows, num_rows)
+    hyper_vectors = agent_state.hyper
+    if spec.replay.prioritized:
+        refresh = functools.partial(members.refresh_member, spec)
+        replay_states = jax.vmap(refresh)(sync_all_members(spec.replay, replay_states), pending, hyper_vectors)
+    batches, sample_keys = jax.vmap(functools.partial(members.sample_member, spec), in_axes=(0, 0, None, 0))(
+        replay_states, sample_keys, env_step, hyper_vectors
+    )
+    agent_state, metrics, priority = jax.vmap(functools.partial(members.train_member, spec))(
+        params, agent_state, batches
+    )
+    pending = TDErrors(index=batches.index, td=priority) if spec.replay.prioritized else None
+    # the new parameters last: JAX pairs donated inputs with outputs of their shape in order, so
+    # with them first the donated target parameters would become the new parameters' buffer, the
+    # first moments the target's, ..., and XLA would copy each ([S, P] arrays) before writing
+    # over it
+    new_params = agent_state.params
+    return agent_state._replace(params=None), replay_states, sample_keys, pending, metrics, new_params
+
+
+def learn_args(state: TrainState, rows: Rows, num_rows, env_step) -> tuple:
+    """``learn``'s arguments: acting goes on with the parameters while the update runs, so the
+    agent state is donated without them."""
+    without_params = state.agent._replace(params=None)  # type: ignore[arg-type]
+    return (
+        state.agent.params,
+        without_params,
+        state.replay,
+        state.sample_key,
+        state.pending_td,
+        rows,
+        np.int32(num_rows),
+        np.int32(env_step),
+    )
+
+
+class AheadOfTime:
+    """Programs compiling in a background thread (``Core.compile_ahead``): ``submit(name,
+    compile)`` queues one on the single worker (in submission order; its thread is joined at
+    exit, so a run that stops early exits once the compilation in flight is done), and a function
+    wrapped by ``first_waits(fn, name)`` waits for it on its first call and raises what it
+    raised."""
+
+    def __init__(self):
+        self.pending: dict[str, concurrent.futures.Future] = {}
+
+    def submit(self, jobs: dict[str, Callable]) -> None:
+        worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=COMPILE_AHEAD_PREFIX)
+        for name, job in jobs.items():
+            self.pending[name] = worker.submit(job)
+        worker.shutdown(wait=False)
+
+    def first_waits(self, fn: Callable, name: str) -> Callable:
+        return after_compiled(fn, self.pending, name)
 
 
 def make_core(
     *,
     agent: Agent,
     replay: Replay,
+    actor: Actor,
     num_envs: int,
     batch_size: int,
-    epsilon_fn: Callable,
     hyper: Hyper,
     gradient_steps: int = 1,
     noise_block: int = 256,
@@ -168,117 +245,23 @@ def make_core(
     actor_placement: jax.Device | jax.sharding.Sharding | None = None,
     learner_placement: jax.Device | jax.sharding.Sharding | None = None,
 ) -> Core:
-    """Wire agent, replay and exploration schedule into S-member calls.
+    """Wire agent, replay and actor into S-member calls (``members``' functions, vmapped).
 
-    ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` and ``beta_fn(env_step,
+    ``actor`` (``jaxdqn.actors``, e.g. ``epsilon_greedy(epsilon_fn)``) and ``beta_fn(env_step,
     beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
     each member's ``Hyper``; ``hyper`` is the default for every member. ``host_acting`` offers
     ``Core.host_q`` where the network supports it (``jaxdqn.host_acting.supports``).
 
     ``actor_placement`` holds the noise key, the packed ``Hyper`` and, for device acting, the
-    acting parameters; ``learner_placement`` holds the agent and the replay and runs the update (a device, or a
-    sharding of the leading member axis; both default to JAX's default device).
+    acting parameters; ``learner_placement`` holds the agent and the replay and runs the update
+    (a device, or a sharding of the leading member axis; both default to JAX's default device).
     """
+    spec = MemberSpec(agent, replay, actor, num_envs, batch_size, gradient_steps, noise_block, beta_fn)
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
     on_host = host_acting and supports(agent.network)
     # the host reads acting parameters where they are; device acting wants them on its device
     moves_acting_params = not on_host and actor_placement != learner_placement
-
-    def init_one(key, example_obs, hyper_vector) -> TrainState:
-        agent_key, noise_key, sample_key = jax.random.split(key, 3)
-        agent_state = agent.init(agent_key, example_obs, Hyper.unpack(hyper_vector))
-        # NaN TD errors leave their rows alone, so the first refresh is a no-op
-        pending_td = (
-            TDErrors(
-                index=jnp.zeros((gradient_steps, batch_size), jnp.int32),
-                td=jnp.full((gradient_steps, batch_size), jnp.nan, jnp.float32),
-            )
-            if replay.prioritized
-            else None
-        )
-        return TrainState(
-            agent=agent_state,
-            replay=replay.init(example_obs),
-            noise_key=noise_key,
-            sample_key=sample_key,
-            pending_td=pending_td,
-            hyper=hyper_vector,
-            acting_params=agent_state.params,
-        )
-
-    def exploration_one(noise_key, env_step, hyper_vector):
-        h = Hyper.unpack(hyper_vector)
-        key, block_key = jax.random.split(noise_key)
-        noise = jax.random.uniform(block_key, (noise_block, num_envs, 2))
-        epsilon = epsilon_fn(env_step + jnp.arange(noise_block), h.start_e, h.end_e, h.exploration_fraction)
-        return key, noise, epsilon.astype(jnp.float32)
-
-    def greedy_one(params, obs):
-        return policy.greedy_actions(agent.q_values(params, obs))
-
-    def sample_one(replay_state, sample_key, env_step, hyper_vector):
-        """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
-        h = Hyper.unpack(hyper_vector)
-        keys = jax.random.split(sample_key, gradient_steps + 1)
-        beta = beta_fn(env_step, h.beta0) if beta_fn else 1.0
-        batches = jax.vmap(lambda k: replay.sample(replay_state, k, batch_size, beta, h.gamma))(keys[1:])
-        return batches, keys[0]
-
-    update_priorities = cast(Callable, replay.update_priorities)  # both set when prioritised
-    sync, sync_fits = cast(Callable, replay.sync), cast(Callable, replay.sync_fits)
-
-    def sync_all_seeds(replay_states):
-        """One ``lax.cond`` for all seeds (a per-seed one under vmap would run both paths)."""
-        return jax.lax.cond(
-            jnp.all(jax.vmap(sync_fits)(replay_states)),
-            jax.vmap(lambda r: sync(r, whole=False)),
-            jax.vmap(lambda r: sync(r, whole=True)),
-            replay_states,
-        )
-
-    def refresh_one(replay_state, pending: TDErrors, hyper_vector):
-        alpha = Hyper.unpack(hyper_vector).alpha
-        return update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
-
-    def train_one(params, agent_state, batches):
-        """``gradient_steps`` updates on ``batches [G, B, ...]``, one after the other. A Python
-        loop (unrolled when traced): under ``lax.scan`` the same update took 1.5x as long on
-        CPU (MinAtar CNN and MLP alike), and ``G`` is small and fixed."""
-        agent_state = agent_state._replace(params=params)
-        tds, step_metrics = [], []
-        for g in range(gradient_steps):
-            batch = jax.tree.map(operator.itemgetter(g), batches)
-            agent_state, td, metrics = agent.update(agent_state, batch, batch.weight)
-            tds.append(td)
-            step_metrics.append(metrics)
-        td = jnp.stack(tds)
-        metrics = jax.tree.map(lambda *values: jnp.mean(jnp.stack(values)), *step_metrics)
-        metrics["td_nonfinite"] = jnp.sum(~jnp.isfinite(td))  # such errors never reach the priorities
-        return agent_state, metrics, td
-
-    extend_all = jax.vmap(replay.extend, in_axes=(0, 0, None))
-
-    def learn(params, agent_state, replay_states, sample_keys, pending, rows, num_rows, env_step):
-        """Write the staged rows, refresh the priorities (prioritised), sample, update: one
-        program, so one dispatch per update. ``agent_state`` comes without its parameters
-        (donated; acting still reads ``params``)."""
-        replay_states = extend_all(replay_states, rows, num_rows)
-        hyper_vectors = agent_state.hyper
-        if replay.prioritized:
-            replay_states = jax.vmap(refresh_one)(sync_all_seeds(replay_states), pending, hyper_vectors)
-        batches, sample_keys = jax.vmap(sample_one, in_axes=(0, 0, None, 0))(
-            replay_states, sample_keys, env_step, hyper_vectors
-        )
-        agent_state, metrics, td = jax.vmap(train_one)(params, agent_state, batches)
-        pending = TDErrors(index=batches.index, td=td) if replay.prioritized else None
-        # the new parameters last: JAX pairs donated inputs with outputs of their shape in
-        # order, so with them first the donated target parameters would become the new
-        # parameters' buffer, the first moments the target's, ..., and XLA would copy each
-        # ([S, P] arrays) before writing over it
-        new_params = agent_state.params
-        return agent_state._replace(params=None), replay_states, sample_keys, pending, metrics, new_params
-
     learner_sharding = (
         learner_placement
         if isinstance(learner_placement, jax.sharding.Sharding)
@@ -287,15 +270,18 @@ def make_core(
     # made where the learner lives (sharded members are made in place); ``init`` moves the
     # actor's small parts when its placement differs
     init_jit = jax.jit(
-        jax.vmap(init_one, in_axes=(0, None, 0)),
+        jax.vmap(functools.partial(members.init_member, spec), in_axes=(0, None, 0)),
         out_shardings=learner_sharding,
         compiler_options=ONE_SHOT_COMPILER_OPTIONS,
     )
-    exploration_jit = jax.jit(jax.vmap(exploration_one, in_axes=(0, None, 0)), donate_argnums=0)
-    add_rows_jit = jax.jit(extend_all, donate_argnums=0)
-    learn_jit = jax.jit(per_shard(learn, learner_placement), donate_argnums=(1, 2, 3, 4))
+    exploration_jit = jax.jit(
+        jax.vmap(functools.partial(members.exploration_member, spec), in_axes=(0, None, 0)), donate_argnums=0
+    )
+    add_rows_jit = jax.jit(jax.vmap(replay.extend, in_axes=(0, 0, None)), donate_argnums=0)
+    learn_jit = jax.jit(per_shard(functools.partial(learn, spec), learner_placement), donate_argnums=(1, 2, 3, 4))
     mark_jit = jax.jit(jax.vmap(replay.mark_newest_reset), donate_argnums=0)
-    greedy_jit = jax.jit(jax.vmap(greedy_one))
+    greedy_jit = jax.jit(jax.vmap(functools.partial(members.greedy_member, spec)))
+    q_values_jit = jax.jit(jax.vmap(agent.q_values))
 
     def init_inputs(keys, example_obs, hyper_vectors=None) -> tuple:
         if hyper_vectors is None:
@@ -310,41 +296,22 @@ def make_core(
         return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
-        noise_key, noise, epsilon = exploration_jit(state.noise_key, np.int32(env_step), state.hyper)
-        return state._replace(noise_key=noise_key), noise, epsilon
+        noise_key, noise, values = exploration_jit(state.noise_key, np.int32(env_step), state.hyper)
+        return state._replace(noise_key=noise_key), noise, values
 
     def add_rows(state: TrainState, rows: Rows, num_rows):
         return state._replace(replay=add_rows_jit(state.replay, rows, np.int32(num_rows)))
 
-    def learn_args(state: TrainState, rows: Rows, num_rows, env_step) -> tuple:
-        """``learn``'s arguments: acting goes on with the parameters while the update runs, so
-        the agent state is donated without them."""
-        without_params = state.agent._replace(params=None)  # type: ignore[arg-type]
-        return (
-            state.agent.params,
-            without_params,
-            state.replay,
-            state.sample_key,
-            state.pending_td,
-            rows,
-            np.int32(num_rows),
-            np.int32(env_step),
-        )
-
-    pending: dict[str, concurrent.futures.Future] = {}  # programs compiling in the background
+    ahead = AheadOfTime()
 
     def compile_ahead(init_args: tuple, rows: Rows, eval_obs=None) -> None:
         state = init_jit.eval_shape(*init_inputs(*init_args))  # the learner's parts are as init makes them
         learn_inputs = learn_args(state, rows, 0, 0)
-        # one worker, in submission order; its thread is joined at exit, so a run that stops
-        # early (an error, Ctrl-C) exits once the compilation in flight is done
-        worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=COMPILE_AHEAD_PREFIX)
-        pending["learn"] = worker.submit(lambda: learn_jit.lower(*learn_inputs).compile())
+        jobs = {"learn": lambda: learn_jit.lower(*learn_inputs).compile()}
         if eval_obs is not None:
-            pending["greedy"] = worker.submit(lambda: greedy_jit.lower(state.agent.params, eval_obs).compile())
-        worker.shutdown(wait=False)
+            jobs["greedy"] = lambda: greedy_jit.lower(state.agent.params, eval_obs).compile()
+        ahead.submit(jobs)
 
-    @functools.partial(after_compiled, pending=pending, name="learn")
     def train_step(state: TrainState, rows: Rows, num_rows, env_step):
         params = state.agent.params  # the acting parameters from now on
         agent_state, replay_state, sample_key, pending_td, metrics, new_params = learn_jit(
@@ -363,10 +330,12 @@ def make_core(
         init=init,
         exploration=exploration,
         add_rows=add_rows,
-        train_step=train_step,
+        train_step=ahead.first_waits(train_step, "learn"),
         mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
-        greedy_actions=after_compiled(greedy_jit, pending, "greedy"),
+        greedy_actions=ahead.first_waits(greedy_jit, "greedy"),
+        q_values=q_values_jit,
         host_q=functools.partial(HostQ, agent.network, agent.params_tree) if on_host else None,
+        actor=actor,
         noise_block=noise_block,
         compile_ahead=compile_ahead,
     )

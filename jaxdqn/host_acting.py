@@ -1,16 +1,25 @@
-"""Q-values of MLP networks on the host, in numpy: the acting path of the step cycle for vectors.
+"""Q-values on the host, in numpy: the acting path of the step cycle for networks that declare a
+numpy forward.
 
-At batch 1 a jitted call of a small MLP pays XLA's per-kernel latency for every tiny layer
-plus a round trip to fetch its result, while the same numpy matmuls cost a fraction of that
-with no round trip at all. So for ``QNetwork(MLP, QHead | DuelingHead)`` the loop acts
-in numpy on a host copy of the acting parameters, made once per update (they are one update old,
-so copying them never waits for the update in flight); other networks (CNNs) act on device.
+At batch 1 a jitted call of a small network pays XLA's per-kernel latency for every tiny layer
+plus a round trip to fetch its result, while the same numpy matmuls cost a fraction of that with
+no round trip at all. So where every module of a network has a numpy forward (``numpy_forward``)
+the loop acts in numpy on a host copy of the acting parameters, made once per update (they are
+one update old, so copying them never waits for the update in flight); other networks (CNNs)
+act on device.
 
-``HostQ(network, params_tree, example_obs)`` reads where each layer sits in the flat ``[P]``
-parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``) applied to
-the positions ``0 .. P-1``; ``bind(params [S, P])`` slices every member's layers out of it,
-``__call__(obs [S, N, *obs_shape])`` returns ``Q [S, N, A]`` float32, equal to ``network.apply``
-up to float32 rounding, and ``greedy`` its argmax actions.
+``numpy_forward(module)`` returns ``forward(params, x) -> y``, where ``params`` is the module's
+flax parameter subtree with a leading member axis ``S`` (``[S, *shape]``; vectors as ``[S, 1, n]``,
+to broadcast over the batch) and ``x [S, N, ...]``; or ``None`` where the module has none. MLP
+torsos, ``QHead``, ``DuelingHead`` and ``QNetwork`` have one; a new torso or head declares one
+with ``@register_numpy_forward(MyHead)``, a builder ``module -> forward | None``. It must equal
+the flax module up to float32 rounding. The registry matches the exact type, not its bases: a
+subclass that changes ``__call__`` must not act with its parent's arithmetic.
+
+``HostQ(network, params_tree, example_obs)`` reads where each leaf sits in the flat ``[P]``
+parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``) applied to the
+positions ``0 .. P-1``; ``bind(params [S, P])`` slices every member's leaves out of it, and
+``__call__(obs [S, N, *obs_shape])`` returns ``Q [S, N, A]`` float32.
 """
 
 from __future__ import annotations
@@ -22,7 +31,6 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from jaxdqn import policy
 from jaxdqn.networks import MLP, DuelingHead, QHead, QNetwork, param_shapes
 
 
@@ -42,27 +50,97 @@ ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
-def supports(network) -> bool:
-    """Whether ``HostQ`` can evaluate ``network``: an MLP torso with a known activation and a
-    linear or dueling head."""
-    return (
-        isinstance(network, QNetwork)
-        and isinstance(network.torso, MLP)
-        and network.torso.activation in ACTIVATIONS
-        and isinstance(network.head, QHead | DuelingHead)
-    )
+def dense(layer: dict, x):
+    """``x @ kernel + bias`` of a flax ``Dense`` subtree ``{kernel [S, in, out], bias [S, 1, out]}``."""
+    return np.matmul(x, layer["kernel"]) + layer["bias"]
+
+
+NUMPY_FORWARDS: dict[type, Callable] = {}  # module type -> builder (module -> forward | None)
+
+
+def register_numpy_forward(module_type: type) -> Callable:
+    """Declare the numpy forward of ``module_type``: decorates a builder ``module -> forward``
+    (or ``None`` where an instance has none, e.g. an unknown activation)."""
+
+    def register(builder: Callable) -> Callable:
+        NUMPY_FORWARDS[module_type] = builder
+        return builder
+
+    return register
+
+
+def numpy_forward(module: nn.Module) -> Callable | None:
+    """The numpy forward of ``module`` (see the module docstring), or ``None``: none is
+    registered for its type."""
+    builder = NUMPY_FORWARDS.get(type(module))
+    return None if builder is None else builder(module)
+
+
+@register_numpy_forward(MLP)
+def _mlp(module: MLP):
+    activation = ACTIVATIONS.get(module.activation)
+    if activation is None:
+        return None
+    names = [f"Dense_{i}" for i in range(len(module.hidden_sizes))]
+
+    def forward(params, x):
+        x = x.reshape(*x.shape[:2], -1)
+        for name in names:
+            x = activation(dense(params[name], x))
+        return x
+
+    return forward
+
+
+@register_numpy_forward(QHead)
+def _q_head(module: QHead):
+    return lambda params, features: dense(params["Dense_0"], features)
+
+
+@register_numpy_forward(DuelingHead)
+def _dueling_head(module: DuelingHead):
+    def forward(params, features):
+        advantage = dense(params["advantage"], features)
+        return dense(params["value"], features) + advantage - advantage.mean(axis=-1, keepdims=True)
+
+    return forward
+
+
+@register_numpy_forward(QNetwork)
+def _q_network(module: QNetwork):
+    torso, head = numpy_forward(module.torso), numpy_forward(module.head)
+    if torso is None or head is None:
+        return None
+
+    def forward(params, obs):
+        """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
+        x = np.asarray(obs, np.float32)
+        if obs.dtype == np.uint8:
+            x = x / np.float32(255.0)
+        return head(params["head"], torso(params["torso"], x))
+
+    return forward
+
+
+def supports(network: nn.Module) -> bool:
+    """Whether ``HostQ`` can evaluate ``network``: every module of it has a numpy forward."""
+    return numpy_forward(network) is not None
 
 
 class HostQ:
     """Numpy ``Q(obs)`` for the members' acting parameters; see the module docstring."""
 
     def __init__(self, network: nn.Module, params_tree: Callable, example_obs: np.ndarray):
-        if not supports(network):
+        forward = numpy_forward(network)
+        if forward is None:
             parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
             raise ValueError(
-                f"network with {parts}: host acting needs an MLP torso (activation one of {sorted(ACTIVATIONS)}) "
-                "with a QHead or DuelingHead; other networks act on device."
+                f"network with {parts}: host acting needs a numpy forward for each of its modules "
+                f"(jaxdqn.host_acting: MLP torsos with an activation in {sorted(ACTIVATIONS)}, QHead, "
+                "DuelingHead; declare one for another module with register_numpy_forward); other networks "
+                "act on device."
             )
+        self.forward = forward
         shapes = param_shapes(network, jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype))
         self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
         positions = params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None])  # each leaf's indices
@@ -70,46 +148,22 @@ class HostQ:
             tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
             for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
         }
-        self.depth = len(network.torso.hidden_sizes)
-        self.activation = ACTIVATIONS[network.torso.activation]
-        self.dueling = isinstance(network.head, DuelingHead)
-        self.torso: list[tuple[np.ndarray, np.ndarray]] = []  # (kernel, bias) per layer, from bind
-        self.head: list[tuple[np.ndarray, np.ndarray]] = []  # [value, advantage] or [Dense_0]
+        self.params: dict = {}  # the flax tree of [S, ...] leaves, from bind
 
     def bind(self, params: np.ndarray) -> None:
-        """Act with ``params [S, P]`` from now on (each layer copied out contiguous)."""
+        """Act with ``params [S, P]`` from now on (each leaf copied out contiguous)."""
         if params.ndim != 2 or params.shape[1] != self.num_params:
             raise ValueError(f"params of shape {params.shape} do not match [S, {self.num_params}].")
         num_members = params.shape[0]
-        layers = {  # kernels [S, in, out]; biases [S, 1, out], broadcast over the batch
-            path: np.ascontiguousarray(params[:, offset : offset + math.prod(shape)]).reshape(
-                num_members, *(shape if len(shape) > 1 else (1, *shape))
-            )
-            for path, (offset, shape) in self.layout.items()
-        }
-
-        def dense(*path: str) -> tuple[np.ndarray, np.ndarray]:
-            return layers[("params", *path, "kernel")], layers[("params", *path, "bias")]
-
-        self.torso = [dense("torso", f"Dense_{i}") for i in range(self.depth)]
-        self.head = [dense("head", "value"), dense("head", "advantage")] if self.dueling else [dense("head", "Dense_0")]
+        tree: dict = {}
+        for path, (offset, shape) in self.layout.items():
+            leaf = np.ascontiguousarray(params[:, offset : offset + math.prod(shape)])
+            node = tree
+            for key in path[:-1]:
+                node = node.setdefault(key, {})
+            node[path[-1]] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
+        self.params = tree["params"]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32 (inputs scaled as
-        ``jaxdqn.networks.scale_inputs`` does)."""
-        x = np.asarray(obs.reshape(*obs.shape[:2], -1), np.float32)
-        if obs.dtype == np.uint8:
-            x = x / np.float32(255.0)
-        for kernel, bias in self.torso:
-            x = self.activation(np.matmul(x, kernel) + bias)
-        if not self.dueling:
-            ((kernel, bias),) = self.head
-            return np.matmul(x, kernel) + bias
-        (value_kernel, value_bias), (kernel, bias) = self.head
-        advantage = np.matmul(x, kernel) + bias
-        return np.matmul(x, value_kernel) + value_bias + advantage - advantage.mean(axis=-1, keepdims=True)
-
-    def greedy(self, obs: np.ndarray) -> np.ndarray:
-        """``[S, N]`` int32 greedy actions for ``obs [S, N, ...]`` (the exploring ones come from
-        ``jaxdqn.host.loop.ExplorationBlock``)."""
-        return policy.greedy_actions(self(obs), xp=np)
+        """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32."""
+        return self.forward(self.params, obs)

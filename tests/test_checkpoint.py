@@ -58,7 +58,7 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
         episode_length=np.array([[1, 2], [3, 4]]),
         resetting=np.array([[False, True], [False, False]]),
         noise=rng.uniform(size=(2, 256, 2, 2)).astype(np.float32),
-        epsilon=rng.uniform(size=(2, 256)).astype(np.float32),
+        scheduled=rng.uniform(size=(2, 256)).astype(np.float32),
         metrics={"loss": np.array([0.5, 0.25], np.float32), "td_nonfinite": np.array([0, 1], np.int32)},
     )
     meta = {"step": 300, "metrics_bytes": 1234, "wall_s": 1.5, "envs": bytes(range(256))}
@@ -83,7 +83,7 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(restored.state.replay.priorities.nodes, state.replay.priorities.nodes)
     assert np.asarray(state.replay.priorities.nodes).any() and float(state.replay.max_priority[0]) > 0
     assert restored.loop.iteration == 150 and restored.loop.num_evals == 3
-    for field in ("obs", "episode_return", "episode_length", "resetting", "noise", "epsilon"):
+    for field in ("obs", "episode_return", "episode_length", "resetting", "noise", "scheduled"):
         got, want = getattr(restored.loop, field), getattr(loop, field)
         assert got.dtype == want.dtype
         np.testing.assert_array_equal(got, want)

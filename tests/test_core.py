@@ -8,9 +8,10 @@ from compile_logs import compile_records, logs_compiles_in_every_thread
 
 from jaxdqn import core as core_lib
 from jaxdqn import sum_tree
+from jaxdqn.actors import epsilon_greedy
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
-from jaxdqn.host.loop import ExplorationBlock, RowStage
+from jaxdqn.host.loop import RowStage
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule, epsilon_schedule
 from jaxdqn.replay import RESET, make_replay
@@ -57,7 +58,7 @@ def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=F
         replay=replay,
         num_envs=NUM_ENVS,
         batch_size=BATCH,
-        epsilon_fn=epsilon_schedule("linear", 60),
+        actor=epsilon_greedy(epsilon_schedule("linear", 60)),
         hyper=HYPER,
         gradient_steps=gradient_steps,
         noise_block=noise_block,
@@ -96,14 +97,13 @@ def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
     for t, obs, reward, term, trunc in host_stream(seeds or range(num_seeds), steps):
         k = t % core.noise_block
         if k == 0:
-            state, noise, epsilon = core.exploration(state, t)
-            noise, epsilon = np.asarray(noise), np.asarray(epsilon)
-            block = ExplorationBlock.of(noise, epsilon, NUM_ACTIONS)
+            state, noise, scheduled = core.exploration(state, t)
+            plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), NUM_ACTIONS, np)
         if host_q:
             host_q.bind(np.asarray(state.acting_params))
-            a = block.actions(k, host_q.greedy(obs))
+            a = core.actor.choose(plan, k, host_q(obs), np)
         else:
-            a = block.actions(k, np.asarray(core.greedy_actions(state.acting_params, obs)))
+            a = core.actor.choose(plan, k, np.asarray(core.q_values(state.acting_params, obs)), np)
         actions.append(a)
         if t >= train_from and t % 2 == 0:
             state, m = core.train_step(state, *stage.take(), t + 1)
@@ -167,7 +167,7 @@ def test_host_acting_takes_the_device_actions():
     assert len(metrics_host) == len(metrics_device) > 0
 
 
-ENTRY_POINTS = ("greedy_one", "learn", "extend", "exploration_one", "init_one")
+ENTRY_POINTS = ("q_values", "learn", "extend", "exploration_member", "init_member")
 
 
 @pytest.mark.parametrize("prioritized", [False, True])
@@ -177,7 +177,7 @@ def test_entry_points_compile_once(caplog, prioritized):
         run(core, core_lib.seed_keys(0, 2), steps=40, train_from=10)  # many calls of every entry point
     compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     counts = {name: sum(f"Compiling {name}" in m or f"jit({name})" in m for m in compiles) for name in ENTRY_POINTS}
-    assert counts["greedy_one"] == counts["learn"] == counts["extend"] == counts["exploration_one"] == 1, counts
+    assert counts["q_values"] == counts["learn"] == counts["extend"] == counts["exploration_member"] == 1, counts
     assert max(counts.values()) == 1, counts
 
 
@@ -192,12 +192,9 @@ def test_compile_ahead_makes_the_programs_train_step_and_evaluation_run(caplog, 
         run(core, keys, steps=30, train_from=10)
         state = core.init(*init_args)
         core.greedy_actions(state.agent.params, np.zeros(eval_obs.shape, np.float32))
-    for name in ("learn", "greedy_one"):
+    for name in ("learn", "greedy_member"):  # each compiled ahead, and only then
         records = compile_records(caplog, name)
-        # greedy_one: the evaluation's shape ahead, the acting batch's (NUM_ENVS) in the loop
-        ahead = core_lib.COMPILE_AHEAD_THREAD
-        assert [r.threadName for r in records if r.threadName == ahead] == [ahead]
-        assert len(records) == {"learn": 1, "greedy_one": 2}[name], [r.getMessage() for r in records]
+        assert [r.threadName for r in records] == [core_lib.COMPILE_AHEAD_THREAD], [r.getMessage() for r in records]
 
 
 def test_compile_ahead_failures_surface_at_the_first_train_step():
@@ -217,7 +214,7 @@ def test_log_compiles_sees_a_real_recompile(caplog):
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
         core.init(core_lib.seed_keys(0, 1), np.zeros(OBS_DIM, np.float32))
         core.init(core_lib.seed_keys(0, 3), np.zeros(OBS_DIM, np.float32))
-    assert sum("init_one" in r.getMessage() for r in caplog.records) >= 2
+    assert sum("init_member" in r.getMessage() for r in caplog.records) >= 2
 
 
 def test_train_step_learns_and_reports_per_seed_metrics():

@@ -1,19 +1,19 @@
 import dataclasses
 
 import envs_for_tests
+import flax.linen as nn
 import jax
 import numpy as np
 import pytest
 from envs_for_tests import counting_config
 from jax.flatten_util import ravel_pytree
 
-from jaxdqn import host_acting, policy
+from jaxdqn import host_acting
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
-from jaxdqn.host.loop import ExplorationBlock
 from jaxdqn.host.training import train
 from jaxdqn.host_acting import HostQ, supports
-from jaxdqn.networks import make_network
+from jaxdqn.networks import MLP, QHead, QNetwork, make_network
 
 envs_for_tests.register()
 
@@ -78,8 +78,31 @@ def test_layer_offsets_are_exact_past_float32_integers():
 def test_cnn_networks_act_on_device_and_host_q_says_why():
     network = make_network(NetworkConfig(), 4, obs_shape=(10, 10, 4))
     assert not supports(network) and supports(make_network(NetworkConfig(), 4))
-    with pytest.raises(ValueError, match="host acting needs an MLP torso"):
+    with pytest.raises(ValueError, match="host acting needs a numpy forward for each of its modules"):
         host_q_of(network, np.zeros((10, 10, 4), bool))
+
+
+class HalvedQHead(QHead):
+    """A head of its own (a subclass, so it must not inherit QHead's numpy forward)."""
+
+    @nn.compact
+    def __call__(self, features):
+        return 0.5 * nn.Dense(self.num_actions)(features)
+
+
+def test_a_head_that_declares_a_numpy_forward_acts_on_the_host(monkeypatch):
+    network = QNetwork(torso=MLP((8,)), head=HalvedQHead(3))
+    assert not supports(network)  # QHead's forward is not HalvedQHead's
+    monkeypatch.setitem(
+        host_acting.NUMPY_FORWARDS, HalvedQHead, lambda module: lambda p, x: 0.5 * host_acting.dense(p["Dense_0"], x)
+    )
+    assert supports(network)
+    obs = np.random.default_rng(4).normal(size=(2, 5, 6)).astype(np.float32)
+    flat, trees = members(network, obs, 2)
+    host_q = host_q_of(network, obs[0, 0])
+    host_q.bind(flat)
+    expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
+    np.testing.assert_allclose(host_q(obs), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_bind_rejects_parameters_of_another_network():
@@ -124,29 +147,11 @@ def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
     np.testing.assert_allclose(sharded.state.agent.params, single.state.agent.params, rtol=1e-6, atol=1e-7)
 
 
-def test_exploration_block_takes_the_actions_epsilon_greedy_takes():
-    rng = np.random.default_rng(2)
-    noise = rng.uniform(size=(3, 6, 4, 2)).astype(np.float32)  # [S, K, E, 2]
-    epsilon = rng.uniform(size=(3, 6)).astype(np.float32)
-    epsilon[:, [1, 4]] = 1.0  # every env explores at steps 1 and 4
-    block = ExplorationBlock.of(noise, epsilon, num_actions=5)
-    everywhere = (noise[..., 0] < epsilon[..., None]).all(axis=(0, 2))
-    np.testing.assert_array_equal(block.explores_everywhere, everywhere)
-    assert everywhere[[1, 4]].all() and not everywhere.all()
-    q = rng.normal(size=(3, 4, 5)).astype(np.float32)
-    for k in range(6):
-        chosen = policy.epsilon_greedy(q, epsilon[:, k, None], noise[:, k, :, 0], noise[:, k, :, 1], xp=np)
-        np.testing.assert_array_equal(block.actions(k, np.argmax(q, axis=-1)), chosen)
-        if everywhere[k]:  # any Q-values: they do not decide these steps
-            np.testing.assert_array_equal(block.random_actions[:, k], chosen)
-    assert block.random_actions.dtype == np.int32 and block.random_actions.max() < 5
-
-
 @pytest.mark.parametrize("end_e", [1.0, 0.0])
 def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch, end_e):
     calls = []
-    greedy = host_acting.HostQ.greedy
-    monkeypatch.setattr(host_acting.HostQ, "greedy", lambda self, obs: calls.append(1) or greedy(self, obs))
+    forward = host_acting.HostQ.__call__
+    monkeypatch.setattr(host_acting.HostQ, "__call__", lambda self, obs: calls.append(1) or forward(self, obs))
     cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=end_e, exploration_fraction=0.3))
     train(cfg, progress=False)
     vector_steps = cfg.total_steps // cfg.num_envs

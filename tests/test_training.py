@@ -229,7 +229,7 @@ def test_a_run_compiles_its_update_and_evaluation_once_while_it_starts(caplog, p
     cfg = small(replay=ReplayConfig(capacity=100, batch_size=16, prioritized=prioritized))
     with logs_compiles_in_every_thread(), caplog.at_level(logging.WARNING):
         train(cfg, progress=False)
-    for name in ("learn", "greedy_one"):  # a second compile would mean the shapes ahead were wrong
+    for name in ("learn", "greedy_member"):  # a second compile would mean the shapes ahead were wrong
         assert [r.threadName for r in compile_records(caplog, name)] == [core_lib.COMPILE_AHEAD_THREAD], name
 
 

@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from jaxdqn import policy
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.host.envs import HostEnvs
@@ -48,8 +47,8 @@ class LoopState:
     episode_return: np.ndarray  # [S, E] float64 return of the running episodes so far
     episode_length: np.ndarray  # [S, E] int64
     resetting: np.ndarray  # [S, E] bool: the next step is a NEXT_STEP reset step
-    noise: np.ndarray | None  # [S, K, E, 2] float32 exploration uniforms of the current block
-    epsilon: np.ndarray | None  # [S, K] float32 epsilons of the current block
+    noise: np.ndarray | None  # [S, K, E, W] float32 the actor's uniforms of the current block
+    scheduled: np.ndarray | None  # [S, K] float32 the actor's scheduled values (epsilon) of the block
     metrics: dict | None  # the latest update's metrics {name: [S]} (device arrays until fetched)
 
     @classmethod
@@ -64,7 +63,7 @@ class LoopState:
             episode_length=np.zeros(shape, np.int64),
             resetting=np.zeros(shape, bool),
             noise=None,
-            epsilon=None,
+            scheduled=None,
             metrics=None,
         )
 
@@ -138,29 +137,36 @@ def run_stage(cfg: TrainConfig, envs: HostEnvs) -> RowStage:
     return RowStage(envs.shape[0], capacity, cfg.num_envs, envs.obs_shape, envs.obs_dtype)
 
 
-class ExplorationBlock(NamedTuple):
-    """The epsilon-greedy decisions of an exploration block's ``K`` vector steps, made from its
-    uniforms and epsilons at once: ``explores [S, K, E]`` bool, whether an env takes its random
-    action (``u_explore < epsilon``), those actions ``random_actions [S, K, E]`` int32, and
-    ``explores_everywhere [K]``, whether every env of every member explores at step k. Then
-    acting needs no Q-values at all; early in training, at epsilon near 1, that is most steps.
-    The decisions are ``policy.epsilon_greedy``'s, in numpy."""
+class Acting:
+    """Step ``k``'s actions of every member from the actor's block (``jaxdqn.actors``): the plan
+    is made once per block of ``K`` steps, and Q-values are computed only at steps where some env
+    needs them, in numpy on a host copy of the acting parameters where the network has a numpy
+    forward (``jaxdqn.host_acting``), else by one jitted call on the actor's device whose result
+    is the only round trip."""
 
-    explores: np.ndarray
-    random_actions: np.ndarray
-    explores_everywhere: np.ndarray
+    def __init__(self, core: Core, state: TrainState, example_obs: np.ndarray, num_actions: int):
+        self.core, self.num_actions = core, num_actions
+        self.host_q = core.host_q(example_obs) if core.host_q else None
+        self.plan: Any = None
+        self.needs_q = np.ones(0, bool)  # [K], set by new_block
+        self.bind(state)
 
-    @classmethod
-    def of(cls, noise: np.ndarray, epsilon: np.ndarray, num_actions: int) -> ExplorationBlock:
-        """From ``noise [S, K, E, 2]`` and ``epsilon [S, K]`` as ``Core.exploration`` gives them."""
-        explores = noise[..., 0] < epsilon[..., None]
-        random_actions = policy.random_actions(noise[..., 1], num_actions, xp=np)
-        return cls(explores, random_actions, np.all(explores, axis=(0, 2)))
+    def bind(self, state: TrainState) -> None:
+        """Act with ``state.acting_params`` from now on (host acting copies them once)."""
+        if self.host_q:
+            self.host_q.bind(np.asarray(state.acting_params))
 
-    def actions(self, k: int, greedy: np.ndarray) -> np.ndarray:
-        """Step ``k``'s actions ``[S, E]``: the random action where an env explores, else
-        ``greedy [S, E]``."""
-        return np.where(self.explores[:, k], self.random_actions[:, k], greedy)
+    def new_block(self, noise: np.ndarray, scheduled: np.ndarray) -> None:
+        """``noise [S, K, E, W]`` and ``scheduled [S, K]`` as ``Core.exploration`` gives them."""
+        self.plan = self.core.actor.prepare(noise, scheduled, self.num_actions, np)
+        self.needs_q = self.core.actor.needs_q(self.plan)
+
+    def actions(self, state: TrainState, obs: np.ndarray, k: int) -> np.ndarray:
+        """``[S, E]`` actions for ``obs [S, E, ...]`` at step ``k`` of the block."""
+        q = None
+        if self.needs_q[k]:
+            q = self.host_q(obs) if self.host_q else np.asarray(self.core.q_values(state.acting_params, obs))
+        return self.core.actor.choose(self.plan, k, q, np)
 
 
 class Progress(NamedTuple):
@@ -229,6 +235,40 @@ def evaluate(greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, s
     return returns
 
 
+def finished_episodes(host: LoopState, reward, terminated, truncated, step: int) -> list[dict]:
+    """Add one vector step's ``reward [S, E]`` to the running episodes (not to reset steps) and
+    return a row for each episode it ended; those start afresh."""
+    live = ~host.resetting
+    np.add(host.episode_return, reward, out=host.episode_return, where=live)
+    host.episode_length += live
+    host.resetting = terminated | truncated
+    if not host.resetting.any():
+        return []
+    rows = [
+        {
+            "step": step,
+            "seed": int(s),
+            "episodic_return": float(host.episode_return[s, e]),
+            "episodic_length": int(host.episode_length[s, e]),
+        }
+        for s, e in zip(*np.nonzero(host.resetting))
+    ]
+    host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
+    return rows
+
+
+def metric_rows(host: LoopState, value_name: str, step: int, k: int) -> list[dict]:
+    """One row per member of the latest update's metrics (fetched and checked now) and the
+    actor's scheduled value at step ``k`` of the block."""
+    fetched = jax.tree.map(np.asarray, host.metrics)
+    check_metrics(fetched, step)
+    values = np.asarray(host.scheduled)[:, k]
+    return [
+        {"step": step, "seed": s, value_name: float(value), **{n: float(v[s]) for n, v in fetched.items()}}
+        for s, value in enumerate(values)
+    ]
+
+
 def training_loop(
     cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnvs, eval_envs: HostEnvs, start: LoopState | None = None
 ) -> Iterator[Progress]:
@@ -236,7 +276,6 @@ def training_loop(
     reset the envs and begin); yield ``Progress`` at each log, evaluation and checkpoint period,
     and once after the final evaluation, which always ends the run."""
     loop, num_envs = cfg.loop, cfg.num_envs
-    num_members = envs.shape[0]  # cfg.num_seeds, times the settings of a sweep
     host = start if start is not None else LoopState.begin(envs.reset())
     rows: list[dict] = []
     last = cfg.total_steps // num_envs - 1
@@ -250,34 +289,26 @@ def training_loop(
             for s, r in enumerate(returns)
         ]
 
-    block: ExplorationBlock | None = None  # derived from host.noise and host.epsilon
     float_obs = np.issubdtype(envs.obs_dtype, np.floating)
     stage = run_stage(cfg, envs)
-    host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype)) if core.host_q else None
-    if host_q:
-        host_q.bind(np.asarray(state.acting_params))
+    acting = Acting(core, state, np.zeros(envs.obs_shape, envs.obs_dtype), envs.num_actions)
+    if host.noise is not None and host.scheduled is not None:  # a restored run, mid-block
+        acting.new_block(host.noise, host.scheduled)
 
     for it in range(host.iteration, last + 1):
         before, step = it * num_envs, (it + 1) * num_envs
         k = it % core.noise_block
-        if k == 0 or host.noise is None or host.epsilon is None:
-            state, noise, epsilon = core.exploration(state, it - k)
-            host.noise, host.epsilon = np.asarray(noise), np.asarray(epsilon)
-            block = None
-        if block is None:
-            block = ExplorationBlock.of(host.noise, host.epsilon, envs.num_actions)
-        if block.explores_everywhere[k]:  # no Q-values needed: the uniforms pick every action
-            actions = block.random_actions[:, k]
-        elif host_q is None:
-            actions = block.actions(k, np.asarray(core.greedy_actions(state.acting_params, host.obs)))
-        else:
-            actions = block.actions(k, host_q.greedy(host.obs))
+        if k == 0 or host.noise is None or host.scheduled is None:
+            state, noise, scheduled = core.exploration(state, it - k)
+            host.noise, host.scheduled = np.asarray(noise), np.asarray(scheduled)
+            acting.new_block(host.noise, host.scheduled)
+        actions = acting.actions(state, host.obs, k)
         if step > loop.learning_starts:
             updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
             for _ in range(updates):  # dispatched; the envs step meanwhile
                 state, host.metrics = core.train_step(state, *stage.take(), it + 1)
-            if updates and host_q:
-                host_q.bind(np.asarray(state.acting_params))  # ready: the previous update's result
+            if updates:
+                acting.bind(state)  # ready: the previous update's result
         obs, reward, terminated, truncated = envs.step(actions)
         if float_obs:  # uint8 frames and bool grids are finite
             check_finite("observation", obs, step)
@@ -286,22 +317,7 @@ def training_loop(
         if stage.full:
             state = core.add_rows(state, *stage.take())
         host.obs, host.iteration = obs, it + 1
-
-        live = ~host.resetting
-        np.add(host.episode_return, reward, out=host.episode_return, where=live)
-        host.episode_length += live
-        host.resetting = terminated | truncated
-        if host.resetting.any():
-            for s, e in zip(*np.nonzero(host.resetting)):
-                rows.append(
-                    {
-                        "step": step,
-                        "seed": int(s),
-                        "episodic_return": float(host.episode_return[s, e]),
-                        "episodic_length": int(host.episode_length[s, e]),
-                    }
-                )
-            host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
+        rows += finished_episodes(host, reward, terminated, truncated, step)
 
         final = it == last
         log_now = crossings(before, step, loop.log_every) > 0
@@ -310,17 +326,7 @@ def training_loop(
         if checkpoint_now and stage.count:  # a checkpoint holds every row so far
             state = core.add_rows(state, *stage.take())
         if log_now and host.metrics is not None:
-            fetched = jax.tree.map(np.asarray, host.metrics)
-            check_metrics(fetched, step)
-            rows += [
-                {
-                    "step": step,
-                    "seed": s,
-                    "epsilon": float(host.epsilon[s, k]),
-                    **{n: float(v[s]) for n, v in fetched.items()},
-                }
-                for s in range(num_members)
-            ]
+            rows += metric_rows(host, core.actor.value_name, step, k)
         if eval_now:
             rows += eval_rows(step)
         if log_now or eval_now or checkpoint_now:

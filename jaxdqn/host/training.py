@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
 from jaxdqn import host_acting
+from jaxdqn.actors import epsilon_greedy
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.host import distributed
@@ -110,7 +111,7 @@ def build_core(
         replay=replay,
         num_envs=cfg.num_envs,
         batch_size=rc.batch_size,
-        epsilon_fn=epsilon_schedule(cfg.explore.schedule, vector_steps),
+        actor=epsilon_greedy(epsilon_schedule(cfg.explore.schedule, vector_steps)),
         hyper=hyper_of(cfg),
         beta_fn=beta_schedule(vector_steps) if rc.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
@@ -237,7 +238,7 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
     )
     seed = int(np.random.SeedSequence([cfg.seed, loop.iteration]).generate_state(1)[0])
     fresh = LoopState.begin(envs.reset(seed=seed), loop.iteration, loop.num_evals)
-    fresh.metrics, fresh.noise, fresh.epsilon = loop.metrics, loop.noise, loop.epsilon
+    fresh.metrics, fresh.noise, fresh.scheduled = loop.metrics, loop.noise, loop.scheduled
     return core.mark_newest_reset(state), fresh
 
 

@@ -1,0 +1,101 @@
+"""Actors: how a member turns Q-values and random numbers into actions, one seam.
+
+An actor's randomness comes in blocks: ``jaxdqn.core`` draws ``noise [K, E, W]`` uniforms in
+[0, 1) and the scheduled values ``[K]`` (epsilon, a temperature) of the next ``K`` vector steps in
+one call, because a per-step program that contains device RNG costs several times more than one
+that reads an array. The host then acts from them step by step, on Q-values it computed in numpy
+(``jaxdqn.host_acting``) or fetched from the device.
+
+An ``Actor`` bundles:
+
+- ``noise_width``: ``W``, the uniforms each env uses per step;
+- ``value_name``: what the scheduled value is called in the logs (``"epsilon"``);
+- ``schedule(env_step [K] int32, hyper: Hyper) -> [K] float32`` (jnp, traced): the value at
+  each vector step, from the member's hyperparameters;
+- ``prepare(noise [..., K, E, W], value [..., K], num_actions, xp) -> plan``: whatever a block's
+  decisions need that no Q-value changes (a NamedTuple of ``[..., K, E]`` arrays), made once per
+  block;
+- ``needs_q(plan) -> [K] bool`` (numpy): whether step ``k`` needs Q-values at all (any env of any
+  member); where not, ``choose`` gets ``q=None`` and no Q-value is computed;
+- ``choose(plan, k, q [..., E, A] | None, xp) -> actions [..., E] int32``: step ``k``'s actions.
+
+``xp`` is the array namespace: ``numpy`` on the host, ``jax.numpy`` in traced code, with the same
+float32 arithmetic, so the two give the same actions (``act``; the tests hold them equal).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdqn import policy
+from jaxdqn.types import Hyper
+
+
+class Actor(NamedTuple):
+    """An acting rule; see the module docstring."""
+
+    noise_width: int
+    value_name: str
+    schedule: Callable
+    prepare: Callable
+    needs_q: Callable
+    choose: Callable
+
+
+def act(actor: Actor, q, noise, value, xp=jnp):
+    """One step of ``actor``: ``q [..., E, A]``, ``noise [..., E, W]``, ``value [...]`` ->
+    ``actions [..., E]`` int32 (``prepare`` on a block of one step, then ``choose``)."""
+    plan = actor.prepare(noise[..., None, :, :], value[..., None], q.shape[-1], xp)
+    return actor.choose(plan, 0, q, xp)
+
+
+class EpsilonPlan(NamedTuple):
+    """An epsilon-greedy block's decisions: ``explores [..., K, E]`` bool (``u_explore <
+    epsilon``) and the uniform actions ``random_actions [..., K, E]`` int32 taken there."""
+
+    explores: Any
+    random_actions: Any
+
+
+def epsilon_prepare(noise, epsilon, num_actions: int, xp=jnp) -> EpsilonPlan:
+    """``noise[..., 0] < epsilon`` decides exploring, ``floor(noise[..., 1] * A)`` is the action
+    (``policy.epsilon_greedy``'s arithmetic, split so the block is decided once)."""
+    explores = noise[..., 0] < epsilon[..., None]
+    return EpsilonPlan(explores, policy.random_actions(noise[..., 1], num_actions, xp=xp))
+
+
+def epsilon_needs_q(plan: EpsilonPlan) -> np.ndarray:
+    """``[K]``: some env of some member acts greedily at step ``k``. Early in training, at epsilon
+    near 1, most steps need no Q-value at all."""
+    explores = np.asarray(plan.explores)
+    return np.asarray(~explores.all(axis=tuple(i for i in range(explores.ndim) if i != explores.ndim - 2)))
+
+
+def epsilon_choose(plan: EpsilonPlan, k: int, q, xp=jnp):
+    """Step ``k``: the random action where an env explores, else ``argmax_a q``."""
+    if q is None:
+        return plan.random_actions[..., k, :]
+    return xp.where(plan.explores[..., k, :], plan.random_actions[..., k, :], policy.greedy_actions(q, xp))
+
+
+def epsilon_greedy(epsilon_fn: Callable) -> Actor:
+    """Epsilon-greedy (Mnih et al. 2015): the greedy action w.p. ``1 - epsilon``, else a uniform
+    one; ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` is the schedule
+    (``policy.epsilon_schedule``), read from each member's ``Hyper``."""
+
+    def schedule(env_step, hyper: Hyper):
+        epsilon = epsilon_fn(env_step, hyper.start_e, hyper.end_e, hyper.exploration_fraction)
+        return epsilon.astype(jnp.float32)
+
+    return Actor(
+        noise_width=2,
+        value_name="epsilon",
+        schedule=schedule,
+        prepare=epsilon_prepare,
+        needs_q=epsilon_needs_q,
+        choose=epsilon_choose,
+    )

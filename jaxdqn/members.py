@@ -1,0 +1,110 @@
+"""One member's maths: the per-seed pure functions that ``jaxdqn.core`` vmaps over the member
+axis ``S`` and jits.
+
+Each takes the ``MemberSpec`` (the agent, replay and actor it wires, and the static sizes) first,
+so ``make_core`` binds it with ``functools.partial``; a fork replaces one function here, or one
+piece of the spec, and the batching, placement and compilation in ``core`` stay as they are.
+Shapes are for one member.
+"""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Callable
+from typing import NamedTuple, cast
+
+import jax
+import jax.numpy as jnp
+
+from jaxdqn import policy
+from jaxdqn.actors import Actor
+from jaxdqn.agent import Agent
+from jaxdqn.replay import Replay
+from jaxdqn.types import Hyper, TDErrors, TrainState
+
+
+class MemberSpec(NamedTuple):
+    """The pieces and static sizes of one member's programs.
+
+    ``beta_fn(env_step, beta0)``: the importance exponent of prioritised replay (``None``: 1).
+    """
+
+    agent: Agent
+    replay: Replay
+    actor: Actor
+    num_envs: int
+    batch_size: int
+    gradient_steps: int
+    noise_block: int
+    beta_fn: Callable | None
+
+
+def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
+    """A fresh ``TrainState`` from ``key`` and the member's packed ``Hyper`` ``[K]``."""
+    agent_key, noise_key, sample_key = jax.random.split(key, 3)
+    agent_state = spec.agent.init(agent_key, example_obs, Hyper.unpack(hyper_vector))
+    # NaN priorities leave their rows alone, so the first refresh is a no-op
+    shape = (spec.gradient_steps, spec.batch_size)
+    pending_td = (
+        TDErrors(index=jnp.zeros(shape, jnp.int32), td=jnp.full(shape, jnp.nan, jnp.float32))
+        if spec.replay.prioritized
+        else None
+    )
+    return TrainState(
+        agent=agent_state,
+        replay=spec.replay.init(example_obs),
+        noise_key=noise_key,
+        sample_key=sample_key,
+        pending_td=pending_td,
+        hyper=hyper_vector,
+        acting_params=agent_state.params,
+    )
+
+
+def exploration_member(spec: MemberSpec, noise_key, env_step, hyper_vector):
+    """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] uniforms,
+    values [K] float32)`` (``jaxdqn.actors``)."""
+    key, block_key = jax.random.split(noise_key)
+    noise = jax.random.uniform(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
+    values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), Hyper.unpack(hyper_vector))
+    return key, noise, values
+
+
+def greedy_member(spec: MemberSpec, params, obs):
+    """``argmax_a Q(obs [N, ...])`` ``[N]`` int32 of the flat parameters ``params [P]``."""
+    return policy.greedy_actions(spec.agent.q_values(params, obs))
+
+
+def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):
+    """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
+    h = Hyper.unpack(hyper_vector)
+    keys = jax.random.split(sample_key, spec.gradient_steps + 1)
+    beta = spec.beta_fn(env_step, h.beta0) if spec.beta_fn else 1.0
+    sample = spec.replay.sample
+    batches = jax.vmap(lambda k: sample(replay_state, k, spec.batch_size, beta, h.gamma))(keys[1:])
+    return batches, keys[0]
+
+
+def refresh_member(spec: MemberSpec, replay_state, pending: TDErrors, hyper_vector):
+    """The previous update's priorities written into the replay's sum tree."""
+    alpha = Hyper.unpack(hyper_vector).alpha
+    update_priorities = cast(Callable, spec.replay.update_priorities)  # set: the replay is prioritised
+    return update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
+
+
+def train_member(spec: MemberSpec, params, agent_state, batches):
+    """``gradient_steps`` updates on ``batches [G, B, ...]``, one after the other ->
+    ``(agent_state, metrics (means over the updates), priority [G, B])``. A Python loop
+    (unrolled when traced): under ``lax.scan`` the same update took longer on CPU (MinAtar CNN and
+    MLP alike), and ``G`` is small and fixed."""
+    agent_state = agent_state._replace(params=params)
+    priorities, step_metrics = [], []
+    for g in range(spec.gradient_steps):
+        batch = jax.tree.map(operator.itemgetter(g), batches)
+        agent_state, priority, metrics = spec.agent.update(agent_state, batch, batch.weight)
+        priorities.append(priority)
+        step_metrics.append(metrics)
+    priority = jnp.stack(priorities)
+    metrics = jax.tree.map(lambda *values: jnp.mean(jnp.stack(values)), *step_metrics)
+    metrics["td_nonfinite"] = jnp.sum(~jnp.isfinite(priority))  # such values never reach the priorities
+    return agent_state, metrics, priority
