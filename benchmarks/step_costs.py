@@ -1,8 +1,8 @@
 """Per-call cost of the step cycle's entry points on a preset's env shapes (default ``cartpole``).
 
 Prints, for S seeds: acting with its actions in hand, as the loop does where some env acts
-greedily: the greedy actions on the host in numpy (MLP networks, ``HostQ.greedy``) or from the
-jitted ``greedy_actions`` on device, and the exploration block's choice; ``train_step`` (the
+greedily: the Q-values on the host in numpy (MLP networks, ``HostQ``) or from the jitted
+``q_values`` on device, and the actor's choice (``Core.actor.choose``); ``train_step`` (the
 staged rows of one training period written, a batch sampled, one update) waited for; and the floor of this
 machine: a trivial jitted call whose result is fetched, measured in the same run (the peer the
 ratios are taken against). The observations are real ones from the preset's env.
