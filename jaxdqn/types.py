@@ -151,7 +151,7 @@ class Rows(NamedTuple):
     """Complete replay rows of ``F`` vector steps, staged on the host between two writes.
 
     Row ``f`` holds the observation acted on at that step and, packed into one float32 array
-    (``jaxdqn.replay.pack_info``), the action, the reward the env answered with and the flags
+    (``jaxdqn.ring.pack_info``), the action, the reward the env answered with and the flags
     (TERMINATED, TRUNCATED, and RESET for a gymnasium NEXT_STEP reset step, whose action was
     ignored). Two arrays instead of six, because every array passed into a jitted call costs
     host time (much more when it is split over two devices). Leaves are ``[F, E, ...]`` per

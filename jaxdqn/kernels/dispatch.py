@@ -118,12 +118,14 @@ def enabled() -> bool:
     return True
 
 
-def kernel_or_definition(kernel: Callable, definition: Callable, *operands):
-    """``kernel(*operands)`` when the program runs on CPU and the kernels are ``enabled``, else
-    ``definition(*operands)`` (the jnp program, which every other platform runs;
-    ``jax.lax.platform_dependent`` picks at lowering time). A kernel that raises
-    ``KernelUnavailable`` while traced is replaced by its definition there too."""
-    if not enabled():
+def kernel_or_definition(kernel: Callable, definition: Callable, *operands, use_kernel: bool = True):
+    """``kernel(*operands)`` when the program runs on CPU, the kernels are ``enabled`` and the
+    caller offers the kernel for this case (``use_kernel``: e.g. a replay built with
+    ``kernels=False``, or a case the kernel does not cover), else ``definition(*operands)`` (the
+    jnp program, which every other platform runs; ``jax.lax.platform_dependent`` picks at
+    lowering time). A kernel that raises ``KernelUnavailable`` while traced is replaced by its
+    definition there too. The one place the core decides between a kernel and its definition."""
+    if not (use_kernel and enabled()):
         return definition(*operands)
 
     def on_cpu(*values):
