@@ -43,7 +43,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 from collections.abc import Callable
-from typing import NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -230,6 +230,46 @@ class AheadOfTime:
         return after_compiled(fn, self.pending, name)
 
 
+class Programs(NamedTuple):
+    """The jitted, member-batched programs of ``make_core`` (see ``compile_programs``): each a
+    ``jax.jit`` wrapper, so it can also be lowered or shape-evaluated ahead of its first call."""
+
+    init: Any
+    exploration: Any
+    add_rows: Any
+    learn: Any
+    mark_newest_reset: Any
+    greedy: Any
+    q_values: Any
+
+
+def compile_programs(spec: MemberSpec, learner_placement) -> Programs:
+    """``members``' functions vmapped over the member axis and jitted, with the donations that
+    keep the replay and the learner state from being copied: ``init`` makes the state where the
+    learner lives (sharded members in place), once, with unoptimised code generation."""
+    learner_sharding = (
+        learner_placement
+        if isinstance(learner_placement, jax.sharding.Sharding)
+        else jax.sharding.SingleDeviceSharding(learner_placement)
+    )
+    extend_all = jax.vmap(spec.replay.extend, in_axes=(0, 0, None))
+    return Programs(
+        init=jax.jit(
+            jax.vmap(functools.partial(members.init_member, spec), in_axes=(0, None, 0)),
+            out_shardings=learner_sharding,
+            compiler_options=ONE_SHOT_COMPILER_OPTIONS,
+        ),
+        exploration=jax.jit(
+            jax.vmap(functools.partial(members.exploration_member, spec), in_axes=(0, None, 0)), donate_argnums=0
+        ),
+        add_rows=jax.jit(extend_all, donate_argnums=0),
+        learn=jax.jit(per_shard(functools.partial(learn, spec), learner_placement), donate_argnums=(1, 2, 3, 4)),
+        mark_newest_reset=jax.jit(jax.vmap(spec.replay.mark_newest_reset), donate_argnums=0),
+        greedy=jax.jit(jax.vmap(functools.partial(members.greedy_member, spec))),
+        q_values=jax.jit(jax.vmap(spec.agent.q_values)),
+    )
+
+
 def make_core(
     *,
     agent: Agent,
@@ -262,26 +302,7 @@ def make_core(
     on_host = host_acting and supports(agent.network)
     # the host reads acting parameters where they are; device acting wants them on its device
     moves_acting_params = not on_host and actor_placement != learner_placement
-    learner_sharding = (
-        learner_placement
-        if isinstance(learner_placement, jax.sharding.Sharding)
-        else jax.sharding.SingleDeviceSharding(learner_placement)
-    )
-    # made where the learner lives (sharded members are made in place); ``init`` moves the
-    # actor's small parts when its placement differs
-    init_jit = jax.jit(
-        jax.vmap(functools.partial(members.init_member, spec), in_axes=(0, None, 0)),
-        out_shardings=learner_sharding,
-        compiler_options=ONE_SHOT_COMPILER_OPTIONS,
-    )
-    exploration_jit = jax.jit(
-        jax.vmap(functools.partial(members.exploration_member, spec), in_axes=(0, None, 0)), donate_argnums=0
-    )
-    add_rows_jit = jax.jit(jax.vmap(replay.extend, in_axes=(0, 0, None)), donate_argnums=0)
-    learn_jit = jax.jit(per_shard(functools.partial(learn, spec), learner_placement), donate_argnums=(1, 2, 3, 4))
-    mark_jit = jax.jit(jax.vmap(replay.mark_newest_reset), donate_argnums=0)
-    greedy_jit = jax.jit(jax.vmap(functools.partial(members.greedy_member, spec)))
-    q_values_jit = jax.jit(jax.vmap(agent.q_values))
+    jitted = compile_programs(spec, learner_placement)
 
     def init_inputs(keys, example_obs, hyper_vectors=None) -> tuple:
         if hyper_vectors is None:
@@ -289,32 +310,32 @@ def make_core(
         return keys, np.asarray(example_obs), np.asarray(hyper_vectors, np.float32)
 
     def init(keys, example_obs, hyper_vectors=None) -> TrainState:
-        state = init_jit(*init_inputs(keys, example_obs, hyper_vectors))
+        state = jitted.init(*init_inputs(keys, example_obs, hyper_vectors))
         if actor_placement == learner_placement:
             return state
         actor_fields = ("noise_key", "hyper", "acting_params") if moves_acting_params else ("noise_key", "hyper")
         return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
-        noise_key, noise, values = exploration_jit(state.noise_key, np.int32(env_step), state.hyper)
+        noise_key, noise, values = jitted.exploration(state.noise_key, np.int32(env_step), state.hyper)
         return state._replace(noise_key=noise_key), noise, values
 
     def add_rows(state: TrainState, rows: Rows, num_rows):
-        return state._replace(replay=add_rows_jit(state.replay, rows, np.int32(num_rows)))
+        return state._replace(replay=jitted.add_rows(state.replay, rows, np.int32(num_rows)))
 
     ahead = AheadOfTime()
 
     def compile_ahead(init_args: tuple, rows: Rows, eval_obs=None) -> None:
-        state = init_jit.eval_shape(*init_inputs(*init_args))  # the learner's parts are as init makes them
+        state = jitted.init.eval_shape(*init_inputs(*init_args))  # the learner's parts are as init makes them
         learn_inputs = learn_args(state, rows, 0, 0)
-        jobs = {"learn": lambda: learn_jit.lower(*learn_inputs).compile()}
+        jobs = {"learn": lambda: jitted.learn.lower(*learn_inputs).compile()}
         if eval_obs is not None:
-            jobs["greedy"] = lambda: greedy_jit.lower(state.agent.params, eval_obs).compile()
+            jobs["greedy"] = lambda: jitted.greedy.lower(state.agent.params, eval_obs).compile()
         ahead.submit(jobs)
 
     def train_step(state: TrainState, rows: Rows, num_rows, env_step):
         params = state.agent.params  # the acting parameters from now on
-        agent_state, replay_state, sample_key, pending_td, metrics, new_params = learn_jit(
+        agent_state, replay_state, sample_key, pending_td, metrics, new_params = jitted.learn(
             *learn_args(state, rows, num_rows, env_step)
         )
         acting_params = jax.device_put(params, actor_placement) if moves_acting_params else params
@@ -331,9 +352,9 @@ def make_core(
         exploration=exploration,
         add_rows=add_rows,
         train_step=ahead.first_waits(train_step, "learn"),
-        mark_newest_reset=lambda state: state._replace(replay=mark_jit(state.replay)),
-        greedy_actions=ahead.first_waits(greedy_jit, "greedy"),
-        q_values=q_values_jit,
+        mark_newest_reset=lambda state: state._replace(replay=jitted.mark_newest_reset(state.replay)),
+        greedy_actions=ahead.first_waits(jitted.greedy, "greedy"),
+        q_values=jitted.q_values,
         host_q=functools.partial(HostQ, agent.network, agent.params_tree) if on_host else None,
         actor=actor,
         noise_block=noise_block,

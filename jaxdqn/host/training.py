@@ -242,6 +242,99 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
     return core.mark_newest_reset(state), fresh
 
 
+class Outputs:
+    """The sinks of a run's rows: ``metrics.jsonl`` (and ``config.json``, ``sweep.json``) in this
+    process's folder ``out``, TensorBoard, the progress bar; each optional."""
+
+    def __init__(self, cfg: TrainConfig, out: Path | None, settings: list[dict] | None, first_step: int, **kw):
+        self.writer = self.board = self.bar = None
+        if out:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+            if settings is not None:
+                (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
+            self.writer = JsonlWriter(out / "metrics.jsonl", truncate_to=kw["metrics_bytes"])
+            if cfg.tensorboard:
+                self.board = TensorBoardWriter(
+                    out / "tensorboard", purge_step=first_step + 1 if kw["resuming"] else None
+                )
+        if kw["progress"]:
+            self.bar = ProgressBar(cfg.total_steps, kw["num_members"], initial=first_step)
+
+    def write(self, step: int, rows: list[dict]) -> None:
+        for sink in (self.writer, self.board):
+            if sink:
+                sink.write(rows)
+        if self.bar:
+            self.bar.update(step, rows)
+
+    def close(self) -> None:
+        for closable in (self.bar, self.board, self.writer):
+            if closable:
+                closable.close()
+
+
+class Started(NamedTuple):
+    """Where a run's loop starts: the train state, the loop state (``None``: a fresh start), the
+    wall time and ``metrics.jsonl`` bytes of the run before a resume."""
+
+    state: TrainState
+    loop: LoopState | None
+    wall_s: float
+    metrics_bytes: int
+
+
+def start_run(cfg, core, envs, eval_envs, init_args, checkpoints: RunCheckpoints | None, resuming: bool) -> Started:
+    """Initialise the state (the update and the evaluation compiling meanwhile on the other
+    core) and, when ``resuming``, restore the latest checkpoint over it (and the envs' state, or
+    fresh episodes where it was not saved)."""
+    eval_obs = jax.ShapeDtypeStruct((*eval_envs.shape, *envs.obs_shape), envs.obs_dtype)
+    core.compile_ahead(init_args, run_stage(cfg, envs).spec(), eval_obs)
+    state = core.init(*init_args)
+    if not (checkpoints and resuming):
+        return Started(state, None, 0.0, 0)
+    restored = checkpoints.restore(state)
+    state, start = restored.state, restored.loop
+    if restored.meta["envs"] is None:
+        state, start = restart_envs(cfg, core, envs, state, start)
+    else:
+        envs.set_state(restored.meta["envs"])
+    return Started(state, start, restored.meta["wall_s"], restored.meta["metrics_bytes"])
+
+
+def run_summary(cfg: TrainConfig, steps: int, sps: float, wall_s: float, state, final: list, settings, is_sweep):
+    """``summary.json``'s content, with the totals of all processes."""
+    totals = distributed.gather([sps, wall_s, replay_bytes(state)])  # [P, 3], float64
+    summary = {
+        "env_id": cfg.env_id,
+        "num_seeds": cfg.num_seeds,
+        "total_steps": steps,
+        "wall_s": float(totals[:, 1].max()),
+        "sps": float(totals[:, 0].sum()),
+        "final_eval_return": final,
+        "eval_episodes": cfg.loop.eval_episodes,
+        "replay_bytes": int(totals[:, 2].sum()),
+    }
+    if is_sweep:
+        summary.update(sweep_summary(settings, final, cfg.num_seeds))
+    else:
+        summary["final_eval_return_stats"] = summarize(final)
+    return summary
+
+
+def write_run_dir(run_dir: Path, out: Path, summary: dict) -> None:
+    """Process 0's merged outputs: ``metrics.jsonl`` of all processes (a multi-host run),
+    ``summary.json`` and, for a sweep, ``sweep.csv``."""
+    if run_dir != out:  # a multi-host run: the merged folder beside the processes' parts
+        distributed.merge_metrics(run_dir)
+        for name in ("config.json", "sweep.json"):
+            if (out / name).exists():
+                (run_dir / name).write_text((out / name).read_text())
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if "settings" in summary:
+        write_sweep_csv(run_dir / "sweep.csv", summary["settings"])
+
+
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
     """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
     ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.host.distributed``)
@@ -277,88 +370,49 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         training=False,
         first_seed=first_seed,
     )
-    writer = board = bar = None
-    last_eval: dict[int, float] = {}
+    outputs, last_eval = None, {}
     try:
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
-        setting = program_config(local, settings)
-        core = build_core(setting, envs.num_actions, num_members, envs.obs_shape, envs.frame_stack)
+        core = build_core(
+            program_config(local, settings), envs.num_actions, num_members, envs.obs_shape, envs.frame_stack
+        )
         keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(first_seed, first_seed + num_seeds), groups))
         init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
-        # the update (and the evaluation) compile on the other core while init and the first steps run
-        eval_obs = jax.ShapeDtypeStruct((*eval_envs.shape, *envs.obs_shape), envs.obs_dtype)
-        core.compile_ahead(init_args, run_stage(local, envs).spec(), eval_obs)
-        state = core.init(*init_args)
-        start, wall_before, metrics_bytes = None, 0.0, 0
-        if checkpoints and resuming:
-            restored = checkpoints.restore(state)
-            state, start = restored.state, restored.loop
-            if restored.meta["envs"] is None:
-                state, start = restart_envs(cfg, core, envs, state, start)
-            else:
-                envs.set_state(restored.meta["envs"])
-            wall_before, metrics_bytes = restored.meta["wall_s"], restored.meta["metrics_bytes"]
-        first_step = start.iteration * cfg.num_envs if start else 0
-        if out:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-            if is_sweep:
-                (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
-            writer = JsonlWriter(out / "metrics.jsonl", truncate_to=metrics_bytes)
-            if cfg.tensorboard:
-                board = TensorBoardWriter(out / "tensorboard", purge_step=first_step + 1 if resuming else None)
-        bar = ProgressBar(cfg.total_steps, num_members, initial=first_step) if progress else None
-        started = time.perf_counter()
-        steps = first_step
-        for update in training_loop(local, core, state, envs, eval_envs, start):
+        started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
+        state = started.state
+        steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
+        outputs = Outputs(
+            cfg,
+            out,
+            settings if is_sweep else None,
+            first_step,
+            metrics_bytes=started.metrics_bytes,
+            resuming=resuming,
+            progress=progress,
+            num_members=num_members,
+        )
+        clock = time.perf_counter()
+        for update in training_loop(local, core, state, envs, eval_envs, started.loop):
             state, steps = update.state, update.step
-            rows = label_members(update.rows, num_seeds, first_seed, is_sweep)
+            outputs.write(steps, label_members(update.rows, num_seeds, first_seed, is_sweep))
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
-            if writer:
-                writer.write(rows)
-            if board:
-                board.write(rows)
-            if bar:
-                bar.update(update.step, rows)
-            if checkpoints and writer and update.checkpoint:
+            if checkpoints and outputs.writer and update.checkpoint:
                 meta = {
-                    "step": update.step,
-                    "metrics_bytes": writer.tell(),
-                    "wall_s": wall_before + time.perf_counter() - started,
+                    "step": steps,
+                    "metrics_bytes": outputs.writer.tell(),
+                    "wall_s": started.wall_s + time.perf_counter() - clock,
                     "envs": envs.get_state(),
                     "settings": settings if is_sweep else None,
                 }
-                checkpoints.save(update.step, state, update.checkpoint, meta, dataclasses.asdict(cfg))
-        elapsed = time.perf_counter() - started
+                checkpoints.save(steps, state, update.checkpoint, meta, dataclasses.asdict(cfg))
+        elapsed = time.perf_counter() - clock
     finally:
-        for closable in (bar, board, writer, checkpoints, envs, eval_envs):
+        for closable in (outputs, checkpoints, envs, eval_envs):
             if closable:
                 closable.close()
-    sps = (steps - first_step) * num_members / elapsed
-    totals = distributed.gather([sps, wall_before + elapsed, replay_bytes(state)])  # [P, 3], float64
     final = distributed.setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
-    summary = {
-        "env_id": cfg.env_id,
-        "num_seeds": cfg.num_seeds,
-        "total_steps": steps,
-        "wall_s": float(totals[:, 1].max()),
-        "sps": float(totals[:, 0].sum()),
-        "final_eval_return": final,
-        "eval_episodes": cfg.loop.eval_episodes,
-        "replay_bytes": int(totals[:, 2].sum()),
-    }
-    per_setting = sweep_summary(settings, final, cfg.num_seeds) if is_sweep else None
-    if per_setting:
-        summary.update(per_setting)
-    else:
-        summary["final_eval_return_stats"] = summarize(final)
+    sps = (steps - first_step) * num_members / elapsed
+    summary = run_summary(cfg, steps, sps, started.wall_s + elapsed, state, final, settings, is_sweep)
     if run_dir and out and distributed.is_main():
-        if run_dir != out:  # a multi-host run: the merged folder beside the processes' parts
-            distributed.merge_metrics(run_dir)
-            for name in ("config.json", "sweep.json"):
-                if (out / name).exists():
-                    (run_dir / name).write_text((out / name).read_text())
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        if per_setting:
-            write_sweep_csv(run_dir / "sweep.csv", per_setting["settings"])
+        write_run_dir(run_dir, out, summary)
     return TrainResult(summary=summary, state=state, config=cfg, settings=settings)
