@@ -1,7 +1,25 @@
 """jaxdqn: value-based deep RL in JAX. Pure functions over explicit state pytrees; many seeds
-vmapped in one process; gymnasium stepped on the host."""
+vmapped in one process; gymnasium stepped on the host.
 
-from jaxdqn import sum_tree
+The API is the names in ``__all__``, importable from ``jaxdqn`` itself, by layer:
+
+- configuration: the ``*Config`` dataclasses, ``PRESETS`` and ``get_preset``;
+- the pure pieces, one seam each: networks (``make_network``; host acting for a module with a
+  numpy forward, ``register_numpy_forward``), learners (``Learner``, ``make_learner``,
+  ``register_learner``), the agent (``make_agent``, ``make_optimizer``), actors (``Actor``,
+  ``epsilon_greedy``, ``make_actor``, ``register_actor``), the replay
+  (``make_replay``, ``ReplaySpec``; samplers: ``Sampler``, ``register_sampler``), and the modules
+  ``targets`` (TD kernels and losses), ``policy`` (action rules and schedules) and ``sum_tree``;
+- the batched, jitted core: ``make_core``, ``Core``, ``seed_keys``, ``member_keys``;
+- runs (the host layer, loaded on first use, so importing the pure core does not load
+  gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``.
+
+Everything else is importable from its module (``jaxdqn.ring``, ``jaxdqn.host.loop``, ...) for
+forks and tests, without the promise that it keeps its name.
+"""
+
+from jaxdqn import policy, sum_tree, targets
+from jaxdqn.actors import Actor, epsilon_greedy, make_actor, register_actor
 from jaxdqn.agent import Agent, make_agent, make_optimizer
 from jaxdqn.config import (
     AgentConfig,
@@ -13,15 +31,20 @@ from jaxdqn.config import (
     TrainConfig,
 )
 from jaxdqn.core import Core, make_core, member_keys, seed_keys
+from jaxdqn.host_acting import register_numpy_forward
+from jaxdqn.learners import Learner, make_learner, register_learner
 from jaxdqn.networks import make_network
 from jaxdqn.presets import PRESETS, get_preset
-from jaxdqn.replay import Replay, make_replay
+from jaxdqn.replay import Replay, ReplaySpec, make_replay
+from jaxdqn.samplers import Sampler, register_sampler
+
+HOST_NAMES = ("train", "sweep", "resume", "TrainResult")
 
 
 def __getattr__(name: str):
-    """``train``, ``sweep``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on first use, so
-    importing the pure core does not."""
-    if name in ("train", "sweep", "resume", "TrainResult"):
+    """``train``, ``sweep``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on
+    first use, so importing the pure core does not."""
+    if name in HOST_NAMES:
         from jaxdqn.host import training
 
         return getattr(training, name)
@@ -30,27 +53,40 @@ def __getattr__(name: str):
 
 __all__ = [
     "PRESETS",
+    "Actor",
     "Agent",
     "AgentConfig",
     "Core",
     "ExplorationConfig",
+    "Learner",
     "LoopConfig",
     "NetworkConfig",
     "OptimizerConfig",
     "Replay",
     "ReplayConfig",
+    "ReplaySpec",
+    "Sampler",
     "TrainConfig",
     "TrainResult",
+    "epsilon_greedy",
     "get_preset",
+    "make_actor",
     "make_agent",
     "make_core",
+    "make_learner",
     "make_network",
     "make_optimizer",
     "make_replay",
     "member_keys",
+    "policy",
+    "register_actor",
+    "register_learner",
+    "register_numpy_forward",
+    "register_sampler",
     "resume",
     "seed_keys",
     "sum_tree",
     "sweep",
+    "targets",
     "train",
 ]

@@ -21,6 +21,10 @@ An ``Actor`` bundles:
 
 ``xp`` is the array namespace: ``numpy`` on the host, ``jax.numpy`` in traced code, with the same
 float32 arithmetic, so the two give the same actions (``act``; the tests hold them equal).
+
+``ACTORS`` maps the names ``ExplorationConfig.actor`` may take to builders ``(ExplorationConfig,
+horizon) -> Actor`` (``horizon``: the schedules' length in vector steps); ``make_actor`` looks the
+config's up, and ``register_actor`` adds one.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdqn import policy
+from jaxdqn.config import ExplorationConfig
 from jaxdqn.types import Hyper
 
 
@@ -99,3 +104,30 @@ def epsilon_greedy(epsilon_fn: Callable) -> Actor:
         needs_q=epsilon_needs_q,
         choose=epsilon_choose,
     )
+
+
+ACTORS: dict[str, Callable[[ExplorationConfig, int], Actor]] = {
+    "epsilon_greedy": lambda cfg, horizon: epsilon_greedy(policy.epsilon_schedule(cfg.schedule, horizon)),
+}
+
+
+def register_actor(name: str) -> Callable:
+    """Decorate a builder ``(cfg: ExplorationConfig, horizon) -> Actor`` to make it
+    ``ExplorationConfig(actor=name)``. Register it before a run that names it is built or
+    resumed."""
+
+    def register(builder: Callable) -> Callable:
+        ACTORS[name] = builder
+        return builder
+
+    return register
+
+
+def make_actor(cfg: ExplorationConfig, horizon: int) -> Actor:
+    """The actor ``cfg.actor`` names, its schedules over ``horizon`` vector steps."""
+    if cfg.actor not in ACTORS:
+        raise ValueError(
+            f"actor={cfg.actor!r} is unknown: choose one of {sorted(ACTORS)}, or register it with "
+            "jaxdqn.actors.register_actor."
+        )
+    return ACTORS[cfg.actor](cfg, horizon)

@@ -97,6 +97,9 @@ class OptimizerConfig:
 class AgentConfig:
     """The learning rule. Counted in gradient updates (the agent never sees env steps)."""
 
+    learner: str = "q_learning"
+    """The learner, by its name in ``jaxdqn.learners.LEARNERS`` (``q_learning``: DQN, and Double
+    DQN with ``double``; a fork registers its own with ``register_learner``)."""
     double: bool = False
     """Double DQN (van Hasselt et al. 2016): the online net selects, the target net evaluates."""
     loss: Literal["huber", "l2"] = "l2"
@@ -109,6 +112,7 @@ class AgentConfig:
     """At each sync: target <- tau * online + (1 - tau) * target (1.0 is a hard copy)."""
 
     def __post_init__(self):
+        require(bool(self.learner) and isinstance(self.learner, str), "learner", self.learner, "name a learner")
         require(self.loss in ("huber", "l2"), "loss", self.loss, "choose 'huber' or 'l2'")
         require_finite("huber_delta", self.huber_delta, 0.0, math.inf, lo_open=True, hi_open=True)
         require_int("target_update_period", self.target_update_period, 1)
@@ -152,8 +156,11 @@ class ReplayConfig:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ExplorationConfig:
-    """Epsilon-greedy exploration with an optax schedule over env steps."""
+    """Exploration: the actor, and epsilon-greedy's optax schedule over env steps."""
 
+    actor: str = "epsilon_greedy"
+    """The actor, by its name in ``jaxdqn.actors.ACTORS`` (a fork registers its own with
+    ``register_actor``)."""
     start_e: float = 1.0
     """Epsilon at step 0."""
     end_e: float = 0.05
@@ -165,6 +172,7 @@ class ExplorationConfig:
     """Shape of the decay; ``exponential`` needs ``end_e > 0``."""
 
     def __post_init__(self):
+        require(bool(self.actor) and isinstance(self.actor, str), "actor", self.actor, "name an actor")
         require_finite("start_e", self.start_e, 0.0, 1.0)
         require_finite("end_e", self.end_e, 0.0, 1.0)
         require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)

@@ -1,25 +1,25 @@
-"""The only module that jits: per-seed pure functions vmapped over a leading seed axis ``S``.
+"""The only module that jits: the per-member functions of ``jaxdqn.members`` vmapped over a
+leading member axis ``S``, placed on devices and compiled.
 
-Step cycle (``jaxdqn.host.loop``): the host acts, steps the envs and stages each completed replay row
-in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
-in one program, dispatched asynchronously while the host goes on stepping. So the only device
-work per env step is acting itself, and MLP networks act in numpy (``jaxdqn.host_acting``): no
-jitted call at all per env step (a jitted act with its replay writes costs more than the env
-step itself). Other
-networks compute their greedy actions with ``greedy_actions`` on the actor device. Either way
-the host's exploration block (``jaxdqn.host.loop.ExplorationBlock``) makes the epsilon-greedy choice,
-so only the observations cross per step, and acting uses
+Step cycle (``jaxdqn.host.loop``): the host acts, steps the envs and stages each completed replay
+row in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
+in one program, dispatched asynchronously while the host goes on stepping. So the only device work
+per env step is acting itself, and networks with a numpy forward act in numpy
+(``jaxdqn.host_acting``): no jitted call at all per env step (a jitted act with its replay writes
+costs more than the env step itself). Other networks compute their Q-values with ``q_values`` on
+the actor device. Either way the actor (``jaxdqn.actors``, ``Core.actor``) turns them and its
+noise block into actions on the host, so only the observations cross per step, and acting uses
 ``TrainState.acting_params``, the parameters from before the latest update (one update old), so
 acting never waits for the update in flight; with an ``actor_placement`` and a
-``learner_placement`` on two devices (two CPU devices on a 2-core machine) the update then runs
-on one core while the host acts on the other. A placement may also be a ``NamedSharding`` of
-the member axis over a mesh of devices: every state leaf then lives sharded across them and the
-jitted calls run SPMD, with the same per-member results. Exploration randomness comes in blocks:
-``exploration`` draws the uniforms and epsilons of the next ``noise_block`` steps in one call,
-because a per-step program that contains device RNG costs several times more than one that only
-reads an array. XLA:CPU's dispatch of an update waits while the previous update still runs (a
-many-seed update outlasts its ``train_freq`` vector steps on the host), so with many seeds
-the update's own compute sets the pace; acting and env stepping overlap it all the same.
+``learner_placement`` on two devices (two CPU devices on a 2-core machine) the update then runs on
+one core while the host acts on the other. A placement may also be a ``NamedSharding`` of the
+member axis over a mesh of devices: every state leaf then lives sharded across them and the
+jitted calls run SPMD, with the same per-member results. The actor's randomness comes in blocks:
+``exploration`` draws the uniforms and scheduled values of the next ``noise_block`` steps in one
+call, because a per-step program that contains device RNG costs several times more than one that
+only reads an array. XLA:CPU's dispatch of an update waits while the previous update still runs
+(a many-seed update outlasts its ``train_freq`` vector steps on the host), so with many seeds the
+update's own compute sets the pace; acting and env stepping overlap it all the same.
 
 With prioritised replay, ``train_step`` first syncs the priorities with the rows added since the
 last call and writes the previous update's TD errors into them, then samples: the order of the
@@ -35,7 +35,7 @@ compiles once.
 The update's program is the largest of a run (seconds of XLA compilation, after loading
 numba and its replay kernels), and it is not needed until learning starts, so
 ``compile_ahead`` compiles it in a background thread from the shapes ``init`` will make, while
-the main thread compiles ``init`` and the exploration block and steps the first envs.
+the main thread compiles ``init`` and the first noise block and steps the first envs.
 """
 
 from __future__ import annotations

@@ -13,8 +13,9 @@ stay as they are.
 - ``key``: a fresh key for every update when ``Learner.draws_noise`` (a learner that samples,
   e.g. noisy networks), else ``None``: a deterministic loss makes the update draw nothing.
 
-``q_learning_loss`` is DQN and Double DQN (van Hasselt et al. 2016) with the Huber or L2 loss;
-``make_learner`` picks and binds it from an ``AgentConfig``.
+``q_learning_loss`` is DQN and Double DQN (van Hasselt et al. 2016) with the Huber or L2 loss.
+``LEARNERS`` maps the names ``AgentConfig.learner`` may take to builders ``(AgentConfig,
+q_values) -> Learner``; ``make_learner`` looks the config's up, and ``register_learner`` adds one.
 """
 
 from __future__ import annotations
@@ -81,10 +82,34 @@ def q_learning_loss(
     return elementwise_loss(loss, td, delta), td_abs, metrics
 
 
-def make_learner(cfg: AgentConfig, q_values: Callable) -> Learner:
-    """The learner that ``cfg`` describes, bound to the network's ``q_values(params, obs)``:
-    ``q_learning_loss`` with ``cfg.double``, ``cfg.loss`` and ``cfg.huber_delta``."""
+def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
+    """``q_learning_loss`` with ``cfg.double``, ``cfg.loss`` and ``cfg.huber_delta``, bound to the
+    network's ``q_values(params, obs)``."""
     loss = functools.partial(
         q_learning_loss, q_values=q_values, double=cfg.double, loss=cfg.loss, huber_delta=cfg.huber_delta
     )
     return Learner(loss=loss)
+
+
+LEARNERS: dict[str, Callable[[AgentConfig, Callable], Learner]] = {"q_learning": q_learning}
+
+
+def register_learner(name: str) -> Callable:
+    """Decorate a builder ``(cfg: AgentConfig, q_values) -> Learner`` to make it
+    ``AgentConfig(learner=name)``. Register it before a run that names it is built or resumed."""
+
+    def register(builder: Callable) -> Callable:
+        LEARNERS[name] = builder
+        return builder
+
+    return register
+
+
+def make_learner(cfg: AgentConfig, q_values: Callable) -> Learner:
+    """The learner ``cfg.learner`` names, bound to the network's ``q_values(params, obs)``."""
+    if cfg.learner not in LEARNERS:
+        raise ValueError(
+            f"learner={cfg.learner!r} is unknown: choose one of {sorted(LEARNERS)}, or register it with "
+            "jaxdqn.learners.register_learner."
+        )
+    return LEARNERS[cfg.learner](cfg, q_values)

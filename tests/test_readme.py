@@ -19,5 +19,5 @@ def test_readme_library_snippet_runs():
     snippet = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)[1]
     scope: dict = {}
     exec(snippet, scope)
-    assert scope["td_error"].shape == (32,)
+    assert scope["priority"].shape == (32,) and bool((scope["priority"] >= 0).all())
     assert all(np.isfinite(float(v)) for v in scope["metrics"].values())

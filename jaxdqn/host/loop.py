@@ -1,16 +1,17 @@
 """The host training loop as a generator over S seeds x E envs.
 
-Per vector step: act (in numpy on a host copy of the acting parameters for MLP networks, else
-one jitted ``greedy_actions`` whose actions are the only round trip; the exploration block
-then picks between them and the random actions, and no Q-values are computed at all where its
-uniforms already pick every env's random action), dispatch the update asynchronously
+Per vector step: act (``Acting``: the actor's choice from its noise block and the Q-values,
+computed in numpy on a host copy of the acting parameters where the network has a numpy forward,
+else by one jitted ``q_values`` whose result is the only round trip, and not at all where the
+block already decides every env's action), dispatch the update asynchronously
 when due, step the envs on the host while XLA computes, and stage the step's completed replay
 row in numpy (``RowStage``). The staged rows reach the device inside the next ``train_step``
 (or one ``add_rows`` when the stage fills up before learning starts, and before a checkpoint),
 so writing the replay costs one call per update instead of one per step; when the rows are
 written changes no result, since sampling only ever follows a write of all staged rows.
-Training metrics (whatever the agent's update returns) stay on device and are fetched every
-``log_every`` steps, each checked for NaN/Inf; episode
+Training metrics (whatever the agent's update and its learner return) stay on device and are
+fetched every ``log_every`` steps, each checked for NaN/Inf, and logged with the actor's scheduled
+value under its name (``epsilon``); episode
 statistics are kept in numpy. The generator yields a ``Progress`` at every log or evaluation,
 so callers decide what to print or write; at a checkpoint period it also hands over the
 ``LoopState`` (iteration, pending outcome, running episodes, counters) to save.

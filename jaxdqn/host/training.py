@@ -29,7 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
 from jaxdqn import host_acting
-from jaxdqn.actors import epsilon_greedy
+from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.host import distributed
@@ -38,7 +38,7 @@ from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
-from jaxdqn.policy import beta_schedule, epsilon_schedule
+from jaxdqn.policy import beta_schedule
 from jaxdqn.replay import make_replay
 from jaxdqn.types import TrainState
 
@@ -111,7 +111,7 @@ def build_core(
         replay=replay,
         num_envs=cfg.num_envs,
         batch_size=rc.batch_size,
-        actor=epsilon_greedy(epsilon_schedule(cfg.explore.schedule, vector_steps)),
+        actor=make_actor(cfg.explore, vector_steps),
         hyper=hyper_of(cfg),
         beta_fn=beta_schedule(vector_steps) if rc.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
