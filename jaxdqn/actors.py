@@ -37,6 +37,7 @@ import numpy as np
 
 from jaxdqn import policy
 from jaxdqn.config import ExplorationConfig
+from jaxdqn.registry import Registry
 from jaxdqn.types import Hyper
 
 
@@ -106,28 +107,18 @@ def epsilon_greedy(epsilon_fn: Callable) -> Actor:
     )
 
 
-ACTORS: dict[str, Callable[[ExplorationConfig, int], Actor]] = {
-    "epsilon_greedy": lambda cfg, horizon: epsilon_greedy(policy.epsilon_schedule(cfg.schedule, horizon)),
-}
+def epsilon_greedy_of(cfg: ExplorationConfig, horizon: int) -> Actor:
+    """``epsilon_greedy`` with ``cfg.schedule``'s shape over ``horizon`` vector steps."""
+    return epsilon_greedy(policy.epsilon_schedule(cfg.schedule, horizon))
 
 
-def register_actor(name: str) -> Callable:
-    """Decorate a builder ``(cfg: ExplorationConfig, horizon) -> Actor`` to make it
-    ``ExplorationConfig(actor=name)``. Register it before a run that names it is built or
-    resumed."""
-
-    def register(builder: Callable) -> Callable:
-        ACTORS[name] = builder
-        return builder
-
-    return register
+# name -> builder (cfg: ExplorationConfig, horizon) -> Actor
+ACTORS = Registry("actor", "jaxdqn.actors.register_actor", {"epsilon_greedy": epsilon_greedy_of})
+# ``@register_actor(name)`` over a builder makes it ``ExplorationConfig(actor=name)``; register it
+# before a run that names it is built or resumed
+register_actor = ACTORS.register
 
 
 def make_actor(cfg: ExplorationConfig, horizon: int) -> Actor:
     """The actor ``cfg.actor`` names, its schedules over ``horizon`` vector steps."""
-    if cfg.actor not in ACTORS:
-        raise ValueError(
-            f"actor={cfg.actor!r} is unknown: choose one of {sorted(ACTORS)}, or register it with "
-            "jaxdqn.actors.register_actor."
-        )
-    return ACTORS[cfg.actor](cfg, horizon)
+    return ACTORS.lookup(cfg.actor)(cfg, horizon)

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from jaxdqn import targets
 from jaxdqn.config import AgentConfig
+from jaxdqn.registry import Registry
 from jaxdqn.types import Batch, Hyper
 
 
@@ -91,25 +92,13 @@ def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
     return Learner(loss=loss)
 
 
-LEARNERS: dict[str, Callable[[AgentConfig, Callable], Learner]] = {"q_learning": q_learning}
-
-
-def register_learner(name: str) -> Callable:
-    """Decorate a builder ``(cfg: AgentConfig, q_values) -> Learner`` to make it
-    ``AgentConfig(learner=name)``. Register it before a run that names it is built or resumed."""
-
-    def register(builder: Callable) -> Callable:
-        LEARNERS[name] = builder
-        return builder
-
-    return register
+# name -> builder (cfg: AgentConfig, q_values) -> Learner
+LEARNERS = Registry("learner", "jaxdqn.learners.register_learner", {"q_learning": q_learning})
+# ``@register_learner(name)`` over a builder makes it ``AgentConfig(learner=name)``; register it
+# before a run that names it is built or resumed
+register_learner = LEARNERS.register
 
 
 def make_learner(cfg: AgentConfig, q_values: Callable) -> Learner:
     """The learner ``cfg.learner`` names, bound to the network's ``q_values(params, obs)``."""
-    if cfg.learner not in LEARNERS:
-        raise ValueError(
-            f"learner={cfg.learner!r} is unknown: choose one of {sorted(LEARNERS)}, or register it with "
-            "jaxdqn.learners.register_learner."
-        )
-    return LEARNERS[cfg.learner](cfg, q_values)
+    return LEARNERS.lookup(cfg.learner)(cfg, q_values)

@@ -101,8 +101,7 @@ def make_replay(
     if not isinstance(frame_stack, int) or isinstance(frame_stack, bool) or not 1 <= frame_stack < capacity:
         raise ValueError(f"frame_stack={frame_stack!r} must be an int in [1, capacity={capacity}).")
     name = sampler if sampler is not None else ("prioritized" if prioritized else "uniform")
-    if name not in SAMPLERS:
-        raise ValueError(f"sampler={name!r} is unknown: choose one of {sorted(SAMPLERS)} (jaxdqn.samplers).")
+    SAMPLERS.lookup(name)  # an unknown name is refused here, naming the registered ones
     if sampler is not None and prioritized and not SAMPLERS[name].prioritized:
         raise ValueError(f"prioritized=True with sampler={name!r}, which does not read priorities.")
     spec = ReplaySpec(

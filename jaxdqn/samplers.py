@@ -4,7 +4,8 @@ A sampler is ``sample(spec, state, key, batch_size, beta, gamma) -> Batch`` (``b
 static; ``beta`` the importance exponent, ``gamma`` the discount, both possibly traced),
 registered by name in ``SAMPLERS`` with whether it reads the sum tree of priorities
 (``Sampler.prioritized``: the replay then keeps one, ``jaxdqn.priorities``). ``make_replay``
-picks one by ``ReplaySpec.sampler``; a new one is ``register_sampler(name, Sampler(...))``.
+picks one by ``ReplaySpec.sampler``; a new one is ``register_sampler(name, Sampler(...))``
+(a ``jaxdqn.registry.Registry``).
 
 n-step windows are built here, at sample time, from 1-step rows, so ``n`` can change without
 refilling and every sampler shares one path (``transitions``). A window from row ``i`` runs at
@@ -49,6 +50,7 @@ import jax.numpy as jnp
 from jaxdqn import ring, sum_tree
 from jaxdqn.kernels import dispatch
 from jaxdqn.kernels.layout import INFO_ACTION, INFO_FLAGS, INFO_REWARD, RESET, TERMINATED, TRUNCATED
+from jaxdqn.registry import Registry
 from jaxdqn.ring import ReplaySpec
 from jaxdqn.types import Batch, ReplayState
 
@@ -173,12 +175,10 @@ def sample_prioritized(spec: ReplaySpec, state: ReplayState, key, batch_size: in
     )
 
 
-SAMPLERS: dict[str, Sampler] = {
-    "uniform": Sampler(sample_uniform),
-    "prioritized": Sampler(sample_prioritized, prioritized=True),
-}
-
-
-def register_sampler(name: str, sampler: Sampler) -> None:
-    """Make ``sampler`` available as ``make_replay(sampler=name)``."""
-    SAMPLERS[name] = sampler
+SAMPLERS = Registry(
+    "sampler",
+    "jaxdqn.samplers.register_sampler",
+    {"uniform": Sampler(sample_uniform), "prioritized": Sampler(sample_prioritized, prioritized=True)},
+)
+# ``register_sampler(name, Sampler(...))`` makes it ``make_replay(sampler=name)``
+register_sampler = SAMPLERS.register

@@ -43,16 +43,22 @@ def layer_of(module: str) -> str:
 PURE_CORE = sorted(m for m in MODULES if layer_of(m) == "pure" and m != "jaxdqn")
 
 
-def imports_of(module: str) -> set[str]:
-    """The ``jaxdqn`` modules that ``module`` imports anywhere in its code (lazy imports too)."""
+def imported_names(path: Path) -> set[str]:
+    """Every module ``path`` imports anywhere in its code (lazy imports too), and for ``from M
+    import x`` also ``M.x`` (which may be a module)."""
     found = set()
-    for node in ast.walk(ast.parse(MODULES[module].read_text())):
+    for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
             found.add(node.module)
             found |= {f"{node.module}.{alias.name}" for alias in node.names}
-    return {name for name in found if name in MODULES and name != module}
+    return found
+
+
+def imports_of(module: str) -> set[str]:
+    """The ``jaxdqn`` modules that ``module`` imports."""
+    return {name for name in imported_names(MODULES[module]) if name in MODULES and name != module}
 
 
 def test_the_parser_sees_the_imports():
@@ -118,13 +124,7 @@ def test_the_blocker_does_block_a_host_module():
 
 @pytest.mark.parametrize("module", PURE_CORE)
 def test_pure_core_modules_name_no_host_package(module):
-    names = set()
-    for node in ast.walk(ast.parse(MODULES[module].read_text())):
-        if isinstance(node, ast.Import):
-            names |= {alias.name for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-    assert not {name for name in names if name.split(".")[0] in HOST_PACKAGES}
+    assert not {name for name in imported_names(MODULES[module]) if name.split(".")[0] in HOST_PACKAGES}
 
 
 def calls_jit(path: Path) -> list[int]:

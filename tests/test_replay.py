@@ -260,3 +260,36 @@ def sample_256(replay, state, key):
     if replay.prioritized not in _SAMPLERS:
         _SAMPLERS[replay.prioritized] = jax.jit(replay.sample, static_argnums=2)
     return _SAMPLERS[replay.prioritized](state, key, 256)
+
+
+def test_an_unknown_sampler_is_refused_naming_the_registered_ones():
+    with pytest.raises(ValueError, match=r"sampler='latest' is unknown: choose one of \['prioritized', 'uniform'\]"):
+        make_replay(capacity=8, num_envs=1, sampler="latest")
+    with pytest.raises(ValueError, match="prioritized=True with sampler='uniform', which does not read priorities"):
+        make_replay(capacity=8, num_envs=1, sampler="uniform", prioritized=True)
+
+
+def test_a_registered_sampler_is_what_sample_runs(monkeypatch):
+    from jaxdqn import samplers
+
+    def newest_row(spec, state, key, batch_size, beta, gamma):  # every draw: env 0's row before the newest
+        rows = jnp.full((batch_size,), ((state.count - 2) % spec.capacity) * spec.num_envs, jnp.int32)
+        return samplers.transitions(spec, state, rows, jnp.ones(batch_size), 0.0, gamma)
+
+    monkeypatch.setitem(samplers.SAMPLERS, "newest", samplers.Sampler(newest_row))
+    replay = make_replay(capacity=8, num_envs=1, sampler="newest")
+    assert replay.spec.sampler == "newest" and not replay.prioritized and replay.sync is None
+    state = replay.init(jnp.zeros(1))
+    for t in range(5):
+        state = replay.add(
+            state,
+            jnp.full((1, 1), float(t)),
+            jnp.zeros(1, jnp.int32),
+            jnp.ones(1),
+            jnp.zeros(1, bool),
+            jnp.zeros(1, bool),
+            jnp.zeros(1, bool),
+        )
+    batch = replay.sample(state, jax.random.key(0), 3)
+    np.testing.assert_array_equal(batch.obs_tm1[:, 0], [3.0, 3.0, 3.0])
+    np.testing.assert_array_equal(batch.obs_t[:, 0], [4.0, 4.0, 4.0])
