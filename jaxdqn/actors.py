@@ -13,8 +13,8 @@ An ``Actor`` bundles:
 - ``schedule(env_step [K] int32, hyper: Hyper) -> [K] float32`` (jnp, traced): the value at
   each vector step, from the member's hyperparameters;
 - ``prepare(noise [..., K, E, W], value [..., K], num_actions, xp) -> plan``: whatever a block's
-  decisions need that no Q-value changes (a NamedTuple of ``[..., K, E]`` arrays), made once per
-  block;
+  decisions need that no Q-value changes (a NamedTuple of ``[K, ..., E]`` arrays, step first, so
+  that step ``k``'s part is the cheapest of views, ``leaf[k]``), made once per block;
 - ``needs_q(plan) -> [K] bool`` (numpy): whether step ``k`` needs Q-values at all (any env of any
   member); where not, ``choose`` gets ``q=None`` and no Q-value is computed;
 - ``choose(plan, k, q [..., E, A] | None, xp) -> actions [..., E] int32``: step ``k``'s actions.
@@ -60,8 +60,8 @@ def act(actor: Actor, q, noise, value, xp=jnp):
 
 
 class EpsilonPlan(NamedTuple):
-    """An epsilon-greedy block's decisions: ``explores [..., K, E]`` bool (``u_explore <
-    epsilon``) and the uniform actions ``random_actions [..., K, E]`` int32 taken there."""
+    """An epsilon-greedy block's decisions: ``explores [K, ..., E]`` bool (``u_explore <
+    epsilon``) and the uniform actions ``random_actions [K, ..., E]`` int32 taken there."""
 
     explores: Any
     random_actions: Any
@@ -70,22 +70,26 @@ class EpsilonPlan(NamedTuple):
 def epsilon_prepare(noise, epsilon, num_actions: int, xp=jnp) -> EpsilonPlan:
     """``noise[..., 0] < epsilon`` decides exploring, ``floor(noise[..., 1] * A)`` is the action
     (``policy.epsilon_greedy``'s arithmetic, split so the block is decided once)."""
-    explores = noise[..., 0] < epsilon[..., None]
-    return EpsilonPlan(explores, policy.random_actions(noise[..., 1], num_actions, xp=xp))
+    steps_first = noise.ndim - 3  # the K axis moves to the front
+    explores = xp.moveaxis(noise[..., 0] < epsilon[..., None], steps_first, 0)
+    random_actions = xp.moveaxis(policy.random_actions(noise[..., 1], num_actions, xp=xp), steps_first, 0)
+    if xp is np:  # contiguous per step
+        explores, random_actions = np.ascontiguousarray(explores), np.ascontiguousarray(random_actions)
+    return EpsilonPlan(explores, random_actions)
 
 
 def epsilon_needs_q(plan: EpsilonPlan) -> np.ndarray:
     """``[K]``: some env of some member acts greedily at step ``k``. Early in training, at epsilon
     near 1, most steps need no Q-value at all."""
     explores = np.asarray(plan.explores)
-    return np.asarray(~explores.all(axis=tuple(i for i in range(explores.ndim) if i != explores.ndim - 2)))
+    return np.asarray(~explores.reshape(explores.shape[0], -1).all(axis=1))
 
 
 def epsilon_choose(plan: EpsilonPlan, k: int, q, xp=jnp):
     """Step ``k``: the random action where an env explores, else ``argmax_a q``."""
     if q is None:
-        return plan.random_actions[..., k, :]
-    return xp.where(plan.explores[..., k, :], plan.random_actions[..., k, :], policy.greedy_actions(q, xp))
+        return plan.random_actions[k]
+    return xp.where(plan.explores[k], plan.random_actions[k], policy.greedy_actions(q, xp))
 
 
 def epsilon_greedy(epsilon_fn: Callable) -> Actor:

@@ -211,11 +211,11 @@ def learn_args(state: TrainState, rows: Rows, num_rows, env_step) -> tuple:
 
 
 class AheadOfTime:
-    """Programs compiling in a background thread (``Core.compile_ahead``): ``submit(name,
-    compile)`` queues one on the single worker (in submission order; its thread is joined at
-    exit, so a run that stops early exits once the compilation in flight is done), and a function
-    wrapped by ``first_waits(fn, name)`` waits for it on its first call and raises what it
-    raised."""
+    """Programs compiling in a background thread (``Core.compile_ahead``): ``submit({name:
+    compile})`` queues them on one worker (in order; its thread is joined at exit, so a run that
+    stops early exits once the compilation in flight is done), and a function wrapped by
+    ``first_waits(fn, name)`` waits for its program on its first call and raises what compiling
+    it raised."""
 
     def __init__(self):
         self.pending: dict[str, concurrent.futures.Future] = {}

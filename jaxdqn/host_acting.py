@@ -8,12 +8,13 @@ the loop acts in numpy on a host copy of the acting parameters, made once per up
 one update old, so copying them never waits for the update in flight); other networks (CNNs)
 act on device.
 
-``numpy_forward(module)`` returns ``forward(params, x) -> y``, where ``params`` is the module's
+``numpy_forward(module)`` returns ``bind(params) -> (x -> y)``, where ``params`` is the module's
 flax parameter subtree with a leading member axis ``S`` (``[S, *shape]``; vectors as ``[S, 1, n]``,
-to broadcast over the batch) and ``x [S, N, ...]``; or ``None`` where the module has none. MLP
-torsos, ``QHead``, ``DuelingHead`` and ``QNetwork`` have one; a new torso or head declares one
-with ``@register_numpy_forward(MyHead)``, a builder ``module -> forward | None``. It must equal
-the flax module up to float32 rounding. The registry matches the exact type, not its bases: a
+to broadcast over the batch) and ``x [S, N, ...]``; or ``None`` where the module has none. Binding
+once per update leaves the per-step call with the matmuls alone (no lookups). MLP torsos,
+``QHead``, ``DuelingHead`` and ``QNetwork`` have one; a new torso or head declares one with
+``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the flax
+module up to float32 rounding. The registry matches the exact type, not its bases: a
 subclass that changes ``__call__`` must not act with its parent's arithmetic.
 
 ``HostQ(network, params_tree, example_obs)`` reads where each leaf sits in the flat ``[P]``
@@ -50,9 +51,10 @@ ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
-def dense(layer: dict, x):
-    """``x @ kernel + bias`` of a flax ``Dense`` subtree ``{kernel [S, in, out], bias [S, 1, out]}``."""
-    return np.matmul(x, layer["kernel"]) + layer["bias"]
+def dense(layer: dict) -> Callable:
+    """``x -> x @ kernel + bias`` of a flax ``Dense`` subtree ``{kernel [S, in, out], bias [S, 1, out]}``."""
+    kernel, bias = layer["kernel"], layer["bias"]
+    return lambda x: np.matmul(x, kernel) + bias
 
 
 NUMPY_FORWARDS: dict[type, Callable] = {}  # module type -> builder (module -> forward | None)
@@ -83,43 +85,58 @@ def _mlp(module: MLP):
         return None
     names = [f"Dense_{i}" for i in range(len(module.hidden_sizes))]
 
-    def forward(params, x):
-        x = x.reshape(*x.shape[:2], -1)
-        for name in names:
-            x = activation(dense(params[name], x))
-        return x
+    def bind(params):
+        layers = [dense(params[name]) for name in names]
 
-    return forward
+        def forward(x):
+            x = x.reshape(*x.shape[:2], -1)
+            for layer in layers:
+                x = activation(layer(x))
+            return x
+
+        return forward
+
+    return bind
 
 
 @register_numpy_forward(QHead)
 def _q_head(module: QHead):
-    return lambda params, features: dense(params["Dense_0"], features)
+    return lambda params: dense(params["Dense_0"])
 
 
 @register_numpy_forward(DuelingHead)
 def _dueling_head(module: DuelingHead):
-    def forward(params, features):
-        advantage = dense(params["advantage"], features)
-        return dense(params["value"], features) + advantage - advantage.mean(axis=-1, keepdims=True)
+    def bind(params):
+        value, advantage_of = dense(params["value"]), dense(params["advantage"])
 
-    return forward
+        def forward(features):
+            advantage = advantage_of(features)
+            return value(features) + advantage - advantage.mean(axis=-1, keepdims=True)
+
+        return forward
+
+    return bind
 
 
 @register_numpy_forward(QNetwork)
 def _q_network(module: QNetwork):
-    torso, head = numpy_forward(module.torso), numpy_forward(module.head)
-    if torso is None or head is None:
+    torso_of, head_of = numpy_forward(module.torso), numpy_forward(module.head)
+    if torso_of is None or head_of is None:
         return None
 
-    def forward(params, obs):
-        """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
-        x = np.asarray(obs, np.float32)
-        if obs.dtype == np.uint8:
-            x = x / np.float32(255.0)
-        return head(params["head"], torso(params["torso"], x))
+    def bind(params):
+        torso, head = torso_of(params["torso"]), head_of(params["head"])
 
-    return forward
+        def forward(obs):
+            """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
+            x = np.asarray(obs, np.float32)
+            if obs.dtype == np.uint8:
+                x = x / np.float32(255.0)
+            return head(torso(x))
+
+        return forward
+
+    return bind
 
 
 def supports(network: nn.Module) -> bool:
@@ -140,7 +157,7 @@ class HostQ:
                 "DuelingHead; declare one for another module with register_numpy_forward); other networks "
                 "act on device."
             )
-        self.forward = forward
+        self.bind_forward = forward
         shapes = param_shapes(network, jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype))
         self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
         positions = params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None])  # each leaf's indices
@@ -149,6 +166,7 @@ class HostQ:
             for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
         }
         self.params: dict = {}  # the flax tree of [S, ...] leaves, from bind
+        self.forward: Callable = lambda obs: None  # obs -> Q, bound to them by bind
 
     def bind(self, params: np.ndarray) -> None:
         """Act with ``params [S, P]`` from now on (each leaf copied out contiguous)."""
@@ -163,7 +181,8 @@ class HostQ:
                 node = node.setdefault(key, {})
             node[path[-1]] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
         self.params = tree["params"]
+        self.forward = self.bind_forward(self.params)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32."""
-        return self.forward(self.params, obs)
+        return self.forward(obs)

@@ -93,9 +93,8 @@ class HalvedQHead(QHead):
 def test_a_head_that_declares_a_numpy_forward_acts_on_the_host(monkeypatch):
     network = QNetwork(torso=MLP((8,)), head=HalvedQHead(3))
     assert not supports(network)  # QHead's forward is not HalvedQHead's
-    monkeypatch.setitem(
-        host_acting.NUMPY_FORWARDS, HalvedQHead, lambda module: lambda p, x: 0.5 * host_acting.dense(p["Dense_0"], x)
-    )
+    halved = lambda params: lambda x: 0.5 * host_acting.dense(params["Dense_0"])(x)
+    monkeypatch.setitem(host_acting.NUMPY_FORWARDS, HalvedQHead, lambda module: halved)
     assert supports(network)
     obs = np.random.default_rng(4).normal(size=(2, 5, 6)).astype(np.float32)
     flat, trees = members(network, obs, 2)
@@ -150,8 +149,14 @@ def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
 @pytest.mark.parametrize("end_e", [1.0, 0.0])
 def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch, end_e):
     calls = []
-    forward = host_acting.HostQ.__call__
-    monkeypatch.setattr(host_acting.HostQ, "__call__", lambda self, obs: calls.append(1) or forward(self, obs))
+    bind = host_acting.HostQ.bind
+
+    def counting_bind(self, params):  # the loop calls the bound forward
+        bind(self, params)
+        forward = self.forward
+        self.forward = lambda obs: calls.append(1) or forward(obs)
+
+    monkeypatch.setattr(host_acting.HostQ, "bind", counting_bind)
     cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=end_e, exploration_fraction=0.3))
     train(cfg, progress=False)
     vector_steps = cfg.total_steps // cfg.num_envs

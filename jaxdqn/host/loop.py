@@ -146,7 +146,7 @@ class Acting:
     is the only round trip."""
 
     def __init__(self, core: Core, state: TrainState, example_obs: np.ndarray, num_actions: int):
-        self.core, self.num_actions = core, num_actions
+        self.core, self.num_actions, self.choose = core, num_actions, core.actor.choose
         self.host_q = core.host_q(example_obs) if core.host_q else None
         self.plan: Any = None
         self.needs_q = np.ones(0, bool)  # [K], set by new_block
@@ -164,10 +164,11 @@ class Acting:
 
     def actions(self, state: TrainState, obs: np.ndarray, k: int) -> np.ndarray:
         """``[S, E]`` actions for ``obs [S, E, ...]`` at step ``k`` of the block."""
-        q = None
-        if self.needs_q[k]:
-            q = self.host_q(obs) if self.host_q else np.asarray(self.core.q_values(state.acting_params, obs))
-        return self.core.actor.choose(self.plan, k, q, np)
+        if not self.needs_q[k]:
+            return self.choose(self.plan, k, None, np)
+        if self.host_q:
+            return self.choose(self.plan, k, self.host_q.forward(obs), np)
+        return self.choose(self.plan, k, np.asarray(self.core.q_values(state.acting_params, obs)), np)
 
 
 class Progress(NamedTuple):
