@@ -118,6 +118,7 @@ def test_training_acts_the_same_on_the_host_and_on_device():
     np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
     np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
     assert on_host.summary["final_eval_return"] == on_device.summary["final_eval_return"]
+    assert (on_host.summary["acting"], on_device.summary["acting"]) == ("host", "device")
 
 
 def test_host_acting_shards_enough_members_over_the_two_cpu_devices():

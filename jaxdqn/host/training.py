@@ -303,7 +303,8 @@ def start_run(cfg, core, envs, eval_envs, init_args, checkpoints: RunCheckpoints
 
 
 def run_summary(cfg: TrainConfig, steps: int, sps: float, wall_s: float, state, final: list, settings, is_sweep):
-    """``summary.json``'s content, with the totals of all processes."""
+    """``summary.json``'s content, with the totals of all processes (``acting`` is added by
+    ``run``: ``host`` where the network acted in numpy, else ``device``)."""
     totals = distributed.gather([sps, wall_s, replay_bytes(state)])  # [P, 3], float64
     summary = {
         "env_id": cfg.env_id,
@@ -413,6 +414,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     final = distributed.setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
     sps = (steps - first_step) * num_members / elapsed
     summary = run_summary(cfg, steps, sps, started.wall_s + elapsed, state, final, settings, is_sweep)
+    summary["acting"] = "host" if core.host_q else "device"  # where the loop computed Q-values
     if run_dir and out and distributed.is_main():
         write_run_dir(run_dir, out, summary)
     return TrainResult(summary=summary, state=state, config=cfg, settings=settings)
