@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 from golden_runs import GOLDEN, RUNS, SINGLE_THREAD, machine
 
 from jaxdqn.presets import get_preset
@@ -25,14 +26,22 @@ def read_rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def runs(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("golden")
-    env = {**os.environ, "XLA_FLAGS": SINGLE_THREAD, "JAXDQN_COMPILATION_CACHE": "off"}
-    script = Path(__file__).resolve().parent / "golden_runs.py"
-    command = [sys.executable, str(script), str(out)]
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
+    """The four runs, made once per session: under pytest-xdist the workers share one folder (the
+    parent of their temporary folders, new for each session) and the first to take the lock makes
+    the runs there."""
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "golden-runs"
+    with FileLock(str(shared / "golden-runs.lock")):
+        if not (out / "done").exists():
+            env = {**os.environ, "XLA_FLAGS": SINGLE_THREAD, "JAXDQN_COMPILATION_CACHE": "off"}
+            script = Path(__file__).resolve().parent / "golden_runs.py"
+            command = [sys.executable, str(script), str(out)]
+            result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
+            assert result.returncode == 0, result.stderr[-3000:]
+            (out / "done").touch()
     return out
 
 
