@@ -10,6 +10,7 @@ from jax.flatten_util import ravel_pytree
 
 from jaxdqn.agent import make_agent, make_optimizer, unravel
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.learners import Learner, make_learner
 from jaxdqn.networks import make_network
 from jaxdqn.replay import make_replay
 from jaxdqn.types import Batch
@@ -171,3 +172,29 @@ def test_unravel_inverts_ravel_pytree_for_numpy_and_jax_parameters():
             np.testing.assert_array_equal(leaf, expected)
     traced = jax.jit(lambda f: unravel(shapes, f))(flat)
     np.testing.assert_array_equal(ravel_pytree(traced)[0], flat)
+
+
+def test_a_learner_that_draws_noise_gets_a_fresh_key_each_update_and_others_none():
+    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    probe = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
+    base = make_learner(AgentConfig(), probe.q_values).loss
+    keys = []
+
+    def spy(params, target_params, batch, key, hyper):
+        keys.append(key)
+        per_sample, priority, metrics = base(params, target_params, batch, None, hyper)
+        return per_sample, priority, {**metrics, "noise": jax.random.uniform(key) if key is not None else 0.0}
+
+    for draws_noise in (True, False):
+        keys.clear()
+        learner = Learner(loss=spy, draws_noise=draws_noise)
+        agent = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()), learner=learner)
+        state = agent.init(jax.random.key(0), jnp.zeros(4))
+        noise = []
+        for i in range(3):
+            state, _, metrics = agent.update(state, random_batch(jax.random.key(i)), jnp.ones(16))
+            noise.append(float(metrics["noise"]))
+        if draws_noise:
+            assert len(set(noise)) == 3 and all(key is not None for key in keys)
+        else:
+            assert keys == [None, None, None] and noise == [0.0, 0.0, 0.0]
