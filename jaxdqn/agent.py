@@ -94,6 +94,11 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
     return optax.inject_hyperparams(build)(learning_rate=cfg.learning_rate, max_grad_norm=max_grad_norm)
 
 
+# names a learner's metrics may not take: the update's own, the core's count of non-finite
+# priorities, and the keys of every logged row
+RESERVED_METRICS = frozenset({"loss", "grad_norm", "td_nonfinite", "step", "seed", "setting"})
+
+
 def init_state(key, example_obs, hyper: Hyper | None = None, *, network: nn.Module, optimizer) -> AgentState:
     """One member's ``AgentState``: fresh flat parameters ``[P]`` (the target a copy), the
     optimiser's state and, given ``hyper``, its learning rate and clipping norm in the optimiser
@@ -149,6 +154,9 @@ def update(
     step = state.step + 1
     synced = optax.incremental_update(params, state.target_params, tau)
     target_params = jnp.where(step % target_update_period == 0, synced, state.target_params)
+    clashes = RESERVED_METRICS & set(learner_metrics)
+    if clashes:  # raised while tracing, before any compute
+        raise ValueError(f"the learner's metrics {sorted(clashes)} use names reserved for {sorted(RESERVED_METRICS)}.")
     metrics = {"loss": loss, **learner_metrics, "grad_norm": optax.tree.norm(grads)}
     new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
     return new_state, priority, metrics

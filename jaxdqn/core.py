@@ -84,8 +84,9 @@ def member_keys(seed: int, seed_index) -> jax.Array:
 class Core(NamedTuple):
     """Jitted, seed-batched entry points. Host arrays are ``[S, E, ...]``.
 
-    - ``init(keys [S], example_obs [*obs_shape], hyper=None) -> TrainState``; ``hyper [S, K]``
-      gives every member its own packed ``Hyper`` (default: ``make_core``'s for all)
+    - ``init(keys [S], example_obs [*obs_shape], hyper_vectors=None) -> TrainState``;
+      ``hyper_vectors [S, K]`` gives every member its own packed ``Hyper`` (default: ``make_core``'s
+      ``hyper`` for all)
     - ``exploration(state, env_step) -> (state, noise [S, K, E, W], values [S, K])``: the
       actor's uniforms and each member's scheduled value (epsilon) for the ``K = noise_block``
       vector steps from ``env_step`` on (``jaxdqn.actors``)

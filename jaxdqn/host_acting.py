@@ -57,12 +57,13 @@ def dense(layer: dict) -> Callable:
     return lambda x: np.matmul(x, kernel) + bias
 
 
-NUMPY_FORWARDS: dict[type, Callable] = {}  # module type -> builder (module -> forward | None)
+NUMPY_FORWARDS: dict[type, Callable] = {}  # module type -> builder (module -> bind | None)
 
 
 def register_numpy_forward(module_type: type) -> Callable:
-    """Declare the numpy forward of ``module_type``: decorates a builder ``module -> forward``
-    (or ``None`` where an instance has none, e.g. an unknown activation)."""
+    """Declare the numpy forward of ``module_type``: decorates a builder ``module -> bind | None``
+    (``None`` where an instance has none, e.g. an unknown activation), where ``bind(params) ->
+    forward`` and ``forward(x [S, N, ...]) -> y`` (see the module docstring)."""
 
     def register(builder: Callable) -> Callable:
         NUMPY_FORWARDS[module_type] = builder
@@ -72,8 +73,8 @@ def register_numpy_forward(module_type: type) -> Callable:
 
 
 def numpy_forward(module: nn.Module) -> Callable | None:
-    """The numpy forward of ``module`` (see the module docstring), or ``None``: none is
-    registered for its type."""
+    """``bind(params) -> forward`` of ``module`` (see the module docstring), or ``None``: none
+    is registered for its type."""
     builder = NUMPY_FORWARDS.get(type(module))
     return None if builder is None else builder(module)
 
@@ -165,8 +166,7 @@ class HostQ:
             tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
             for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
         }
-        self.params: dict = {}  # the flax tree of [S, ...] leaves, from bind
-        self.forward: Callable = lambda obs: None  # obs -> Q, bound to them by bind
+        self.forward: Callable = self.unbound  # obs -> Q, bound to the parameters by bind
 
     def bind(self, params: np.ndarray) -> None:
         """Act with ``params [S, P]`` from now on (each leaf copied out contiguous)."""
@@ -180,8 +180,11 @@ class HostQ:
             for key in path[:-1]:
                 node = node.setdefault(key, {})
             node[path[-1]] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
-        self.params = tree["params"]
-        self.forward = self.bind_forward(self.params)
+        self.forward = self.bind_forward(tree["params"])
+
+    @staticmethod
+    def unbound(obs: np.ndarray) -> np.ndarray:
+        raise RuntimeError("HostQ has no parameters yet: call bind(params [S, P]) first.")
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32."""

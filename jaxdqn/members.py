@@ -2,7 +2,7 @@
 axis ``S`` and jits.
 
 Each takes the ``MemberSpec`` (the agent, replay and actor it wires, and the static sizes) first,
-so ``make_core`` binds it with ``functools.partial``; a fork replaces one function here, or one
+so ``core.compile_programs`` binds it with ``functools.partial``; a fork replaces one function here, or one
 piece of the spec, and the batching, placement and compilation in ``core`` stay as they are.
 Shapes are for one member.
 """

@@ -27,10 +27,10 @@ from jaxdqn.kernels.layout import CURSOR_MAX_PRIORITY, CURSOR_SYNCED
 from jaxdqn.ring import ReplaySpec
 from jaxdqn.types import ReplayState
 
-# a prioritised replay's state has all of these (the properties are None only when uniform)
-
 
 def tree_of(state: ReplayState) -> sum_tree.SumTree:
+    """The sum tree (a prioritised replay's state has it, and ``synced`` and ``max_priority``;
+    only a uniform one's are ``None``)."""
     return cast(sum_tree.SumTree, state.priorities)
 
 

@@ -19,7 +19,7 @@ RESET row, or the first row written); older slots repeat the episode's first fra
 wrapped, the ``K - 1`` oldest rows of each env may miss frames that were overwritten, so they are
 not sampleable (``(K - 1) / capacity`` of the rows).
 
-Every function takes the ``ReplaySpec`` first (``make_replay`` binds it); samplers
+Every function that depends on the sizes takes the ``ReplaySpec`` first (``make_replay`` binds it); samplers
 (``jaxdqn.samplers``) and the priority upkeep (``jaxdqn.priorities``) read rows through the
 queries here.
 """

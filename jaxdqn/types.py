@@ -163,17 +163,18 @@ class Rows(NamedTuple):
 
 
 class TDErrors(NamedTuple):
-    """TD errors of the rows of an update's batches, for a priority refresh."""
+    """The learner's priorities of the rows of an update's batches (``|td|`` for Q-learning), for
+    the priority refresh of the next ``train_step``."""
 
     index: jax.Array  # type: ignore[assignment]  # [G, B] int32 flat replay rows
-    td: jax.Array  # [G, B] float32
+    td: jax.Array  # [G, B] float32 the learner's priority of each row
 
 
 class TrainState(NamedTuple):
     """Everything one seed's training needs on device.
 
-    Acting lives on the host side of the step cycle (``jaxdqn.host.loop``): its exploration noise and
-    epsilons come in blocks from ``noise_key``, and its replay rows are staged there and written
+    Acting lives on the host side of the step cycle (``jaxdqn.host.loop``): the actor's noise and
+    scheduled values (epsilon) come in blocks from ``noise_key``, and its replay rows are staged there and written
     in bulk. ``acting_params`` lags ``agent.params`` by one update so that acting never waits for
     the update.
     """

@@ -75,3 +75,29 @@ def test_an_unknown_learner_is_refused_naming_the_registered_ones():
         ValueError, match=r"learner='c52' is unknown: choose one of \[.*'q_learning'.*\], or register it"
     ):
         make_agent(AgentConfig(learner="c52"), network, make_optimizer(OptimizerConfig()))
+
+
+def test_a_learner_metric_may_not_take_a_reserved_name():
+    network = make_network(NetworkConfig(hidden_sizes=(16,)), 2)
+    base = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
+
+    def clashing(params, target_params, batch, key, hyper):
+        per_sample, priority, metrics = base.learner.loss(params, target_params, batch, key, hyper)
+        return per_sample, priority, {**metrics, "loss": jnp.mean(per_sample)}
+
+    agent = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()), learner=learners.Learner(clashing))
+    with pytest.raises(ValueError, match=r"the learner's metrics \['loss'\] use names reserved"):
+        agent.update(agent.init(jax.random.key(0), jnp.zeros(4)), batch_of(jax.random.key(1)), jnp.ones(16))
+
+
+def test_a_run_of_a_learner_this_process_does_not_know_evaluates(example, tmp_path, monkeypatch):
+    from envs_for_tests import counting_config, register
+
+    from jaxdqn.host.evaluation import evaluate_run
+    from jaxdqn.host.training import train
+
+    register()
+    train(counting_config(agent=AgentConfig(learner="l1"), out=str(tmp_path / "run")), progress=False)
+    monkeypatch.delitem(learners.LEARNERS, "l1")  # as in a fresh `jaxdqn eval` process
+    result = evaluate_run(tmp_path / "run", episodes=2)
+    assert np.asarray(result["returns"]).shape[0] == 2  # one row per seed

@@ -227,3 +227,27 @@ def test_a_checkpoint_of_another_layout_is_refused_naming_the_fields(tmp_path, m
             reader.restore(result.state)
     finally:
         reader.close()
+
+
+def test_a_checkpoint_of_the_earlier_loop_layout_resumes(tmp_path, monkeypatch):
+    """Checkpoints written before the actor seam saved the block's scheduled values as
+    ``epsilon`` (``loop.RENAMED_FIELDS``)."""
+    from jaxdqn.host import loop as loop_module
+
+    cfg = counting_config(out=str(tmp_path / "run"), checkpoint_every=150)
+    to_tree = loop_module.LoopState.to_tree
+
+    def earlier_layout(self):
+        tree = to_tree(self)
+        tree["epsilon"] = tree.pop("scheduled")
+        return tree
+
+    monkeypatch.setattr(loop_module.LoopState, "to_tree", earlier_layout)
+    train(dataclasses.replace(cfg, total_steps=150), progress=False)
+    monkeypatch.undo()
+    reader = RunCheckpoints(tmp_path / "run", create=False)
+    step = reader.pick(None)
+    assert "epsilon" in reader.manager.item_metadata(step)["loop"].tree
+    reader.close()
+    resumed = resume(tmp_path / "run", total_steps=300, progress=False)
+    assert resumed.summary["total_steps"] == 300

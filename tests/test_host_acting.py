@@ -162,3 +162,9 @@ def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch,
     train(cfg, progress=False)
     vector_steps = cfg.total_steps // cfg.num_envs
     assert len(calls) == 0 if end_e == 1.0 else 0 < len(calls) < vector_steps
+
+
+def test_host_q_before_bind_says_so():
+    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    with pytest.raises(RuntimeError, match=r"call bind\(params \[S, P\]\) first"):
+        host_q_of(network, np.zeros(3, np.float32))(np.zeros((1, 1, 3), np.float32))

@@ -3,6 +3,7 @@ optionally record a video of seed 0 with gymnasium's ``RecordVideo``."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import tempfile
 from pathlib import Path
@@ -10,7 +11,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
+from jaxdqn.config import (
+    AgentConfig,
+    ExplorationConfig,
+    require,
+    require_finite,
+    require_int,
+    train_config_from_dict,
+)
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
 from jaxdqn.host.loop import evaluate
@@ -91,7 +99,14 @@ def evaluate_run(
     try:
         with make_env(cfg.env_id, training=True) as trained_on:  # what the network was built for
             check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)
-        core = build_core(cfg, envs.num_actions, len(params), envs.obs_shape)  # greedy actions only
+        # greedy actions need the network only: the run's learner and actor (a fork's, perhaps not
+        # registered in this process) are not built
+        acting_only = dataclasses.replace(
+            cfg,
+            agent=dataclasses.replace(cfg.agent, learner=AgentConfig().learner),
+            explore=dataclasses.replace(cfg.explore, actor=ExplorationConfig().actor),
+        )
+        core = build_core(acting_only, envs.num_actions, len(params), envs.obs_shape)
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()

@@ -32,6 +32,9 @@ from jaxdqn.host.envs import HostEnvs
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
+# LoopState fields that checkpoints of earlier versions saved under another name
+RENAMED_FIELDS = {"epsilon": "scheduled"}
+
 
 class NonFiniteError(FloatingPointError):
     """NaN or Inf reached the run; the message names the env step and the seed."""
@@ -75,6 +78,8 @@ class LoopState:
 
     @classmethod
     def from_tree(cls, tree: dict) -> LoopState:
+        """From ``to_tree``'s layout, or an earlier version's (``RENAMED_FIELDS``)."""
+        tree = {RENAMED_FIELDS.get(name, name): value for name, value in tree.items()}
         return cls(**{**tree, "iteration": int(tree["iteration"]), "num_evals": int(tree["num_evals"])})
 
 
@@ -264,6 +269,8 @@ def metric_rows(host: LoopState, value_name: str, step: int, k: int) -> list[dic
     actor's scheduled value at step ``k`` of the block."""
     fetched = jax.tree.map(np.asarray, host.metrics)
     check_metrics(fetched, step)
+    if value_name in fetched:
+        raise ValueError(f"the learner's metric {value_name!r} has the name of the actor's scheduled value.")
     values = np.asarray(host.scheduled)[:, k]
     return [
         {"step": step, "seed": s, value_name: float(value), **{n: float(v[s]) for n, v in fetched.items()}}

@@ -255,9 +255,12 @@ class Outputs:
                 (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
             self.writer = JsonlWriter(out / "metrics.jsonl", truncate_to=kw["metrics_bytes"])
             if cfg.tensorboard:
-                self.board = TensorBoardWriter(
-                    out / "tensorboard", purge_step=first_step + 1 if kw["resuming"] else None
-                )
+                purge_step = first_step + 1 if kw["resuming"] else None
+                try:
+                    self.board = TensorBoardWriter(out / "tensorboard", purge_step=purge_step)
+                except BaseException:  # the run's finally sees no Outputs: close what is open
+                    self.writer.close()
+                    raise
         if kw["progress"]:
             self.bar = ProgressBar(cfg.total_steps, kw["num_members"], initial=first_step)
 
