@@ -140,10 +140,15 @@ class ReplayConfig:
     """Importance exponent at step 0, annealed linearly to 1 over ``total_steps``."""
     priority_eps: float = 1e-6
     """Added to |td| so that no valid row gets priority 0."""
+    sampler: str | None = None
+    """The sampler, by its name in ``jaxdqn.samplers.SAMPLERS`` (a fork registers its own with
+    ``register_sampler``); ``None``: ``prioritized`` with ``prioritized``, else ``uniform``."""
 
     def __post_init__(self):
         if not isinstance(self.prioritized, bool):
             raise TypeError(f"prioritized={self.prioritized!r} must be a bool.")
+        if self.sampler is not None:
+            require(bool(self.sampler) and isinstance(self.sampler, str), "sampler", self.sampler, "name a sampler")
         require_finite("alpha", self.alpha, 0.0, math.inf, hi_open=True)
         require_finite("beta0", self.beta0, 0.0, 1.0)
         require_finite("priority_eps", self.priority_eps, 0.0, math.inf, lo_open=True, hi_open=True)

@@ -327,3 +327,26 @@ def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_sch
     state = core.init(core_lib.member_keys(0, np.arange(cfg.num_seeds)), np.zeros(1, np.float32))
     _, _, epsilon = core.exploration(state, 2_000)  # vector step 2,000 of the 2 envs: env step 4,000
     assert float(epsilon[0, 0]) > cfg.explore.end_e + 0.05  # over total_steps the decay would have ended
+
+
+def test_a_run_samples_with_the_sampler_its_config_names(monkeypatch):
+    from jaxdqn import samplers
+
+    drawn = []
+
+    def counting_uniform(spec, state, key, batch_size, beta, gamma):
+        drawn.append(batch_size)  # at trace time: the run's program calls this sampler
+        return samplers.sample_uniform(spec, state, key, batch_size, beta, gamma)
+
+    monkeypatch.setitem(samplers.SAMPLERS, "counting", samplers.Sampler(counting_uniform))
+    result = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="counting")), progress=False)
+    assert drawn and set(drawn) == {16} and result.state.replay.priority_nodes is None
+    named = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="prioritized")), progress=False)
+    assert named.state.replay.priority_nodes is not None  # the name alone makes it prioritised
+
+
+def test_an_unknown_sampler_in_the_config_is_refused_before_training():
+    with pytest.raises(ValueError, match=r"sampler='latest' is unknown: choose one of \[.*'uniform'\]"):
+        train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="latest")), progress=False)
+    with pytest.raises(ValueError, match="sampler='' is invalid: name a sampler"):
+        ReplayConfig(sampler="")
