@@ -130,19 +130,6 @@ COMPILE_AHEAD_PREFIX = "jaxdqn-compile-ahead"
 COMPILE_AHEAD_THREAD = f"{COMPILE_AHEAD_PREFIX}_0"
 
 
-def after_compiled(fn: Callable, pending: dict, name: str) -> Callable:
-    """``fn``, whose first call waits for ``pending[name]`` (a background compilation of its
-    program, see ``Core.compile_ahead``) when there is one, and raises what it raised."""
-
-    @functools.wraps(fn)
-    def call(*args):
-        if name in pending:
-            pending.pop(name).result()
-        return fn(*args)
-
-    return call
-
-
 def per_shard(learn: Callable, placement) -> Callable:
     """``learn`` run by each device on its own members where ``placement`` shards the member
     axis (``jax.shard_map``), else ``learn`` itself.
@@ -228,7 +215,15 @@ class AheadOfTime:
         worker.shutdown(wait=False)
 
     def first_waits(self, fn: Callable, name: str) -> Callable:
-        return after_compiled(fn, self.pending, name)
+        pending = self.pending
+
+        @functools.wraps(fn)
+        def call(*args):
+            if name in pending:
+                pending.pop(name).result()
+            return fn(*args)
+
+        return call
 
 
 class Programs(NamedTuple):

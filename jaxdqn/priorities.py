@@ -47,14 +47,20 @@ def sync_fits(spec: ReplaySpec, state: ReplayState):
     return state.count - last_sync(state) + 1 <= spec.sync_rows
 
 
+def unsynced(spec: ReplaySpec, state: ReplayState):
+    """``(first, changed, wrapped)``: the ring position of the first row whose validity changed
+    since the last sync (the row before the first new one), how many rows per env from there,
+    and whether the ring has wrapped (then the ``K - 1`` oldest rows per env are not
+    sampleable)."""
+    return last_sync(state) - 1, state.count - last_sync(state) + 1, state.count > spec.capacity
+
+
 def windowed_sync(spec: ReplaySpec, state: ReplayState, tree: sum_tree.SumTree) -> sum_tree.SumTree:
     """``sync`` as one ``sum_tree.set`` of ``(sync_every + 1) * E`` leaves (plus, once wrapped,
     the ``K - 1`` oldest rows per env with frame stacking), valid while ``sync_fits``."""
     num_envs, history = spec.num_envs, spec.history
-    changed = state.count - last_sync(state) + 1  # rows per env to recompute
-    first = last_sync(state) - 1
+    first, changed, wrapped = unsynced(spec, state)
     envs = jnp.arange(num_envs)[None, :]
-    wrapped = state.count > spec.capacity  # then the `history` oldest rows per env are not sampleable
     new_rows = first + jnp.arange(spec.sync_rows)  # the window never wraps onto itself
     slots = (jnp.concatenate([new_rows, state.count + jnp.arange(history)]) % spec.capacity)[:, None]
     unchanged = jnp.concatenate([jnp.arange(spec.sync_rows) >= changed, jnp.full(history, ~wrapped)])[:, None]
@@ -78,9 +84,7 @@ def rebuilt_sync(spec: ReplaySpec, state: ReplayState, tree: sum_tree.SumTree) -
     """``sync`` by rebuilding the tree from all its leaves in ``O(capacity)`` (the first sync
     after the warm-up, or any longer gap)."""
     capacity, history = spec.capacity, spec.history
-    changed = state.count - last_sync(state) + 1
-    first = last_sync(state) - 1
-    wrapped = state.count > capacity
+    first, changed, wrapped = unsynced(spec, state)
     slots = jnp.arange(capacity)
     in_range = ((slots - first) % capacity < changed) | (changed >= capacity)
     in_range = in_range | (wrapped & (ring.age(spec, state, slots) < history))

@@ -247,23 +247,34 @@ class Outputs:
     """The sinks of a run's rows: ``metrics.jsonl`` (and ``config.json``, ``sweep.json``) in this
     process's folder ``out``, TensorBoard, the progress bar; each optional."""
 
-    def __init__(self, cfg: TrainConfig, out: Path | None, settings: list[dict] | None, first_step: int, **kw):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        out: Path | None,
+        settings: list[dict] | None,
+        *,
+        first_step: int,
+        metrics_bytes: int,
+        resuming: bool,
+        progress: bool,
+        num_members: int,
+    ):
         self.writer = self.board = self.bar = None
         if out:
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
             if settings is not None:
                 (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
-            self.writer = JsonlWriter(out / "metrics.jsonl", truncate_to=kw["metrics_bytes"])
+            self.writer = JsonlWriter(out / "metrics.jsonl", truncate_to=metrics_bytes)
             if cfg.tensorboard:
-                purge_step = first_step + 1 if kw["resuming"] else None
+                purge_step = first_step + 1 if resuming else None
                 try:
                     self.board = TensorBoardWriter(out / "tensorboard", purge_step=purge_step)
                 except BaseException:  # the run's finally sees no Outputs: close what is open
                     self.writer.close()
                     raise
-        if kw["progress"]:
-            self.bar = ProgressBar(cfg.total_steps, kw["num_members"], initial=first_step)
+        if progress:
+            self.bar = ProgressBar(cfg.total_steps, num_members, initial=first_step)
 
     def write(self, step: int, rows: list[dict]) -> None:
         for sink in (self.writer, self.board):
@@ -390,7 +401,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             cfg,
             out,
             settings if is_sweep else None,
-            first_step,
+            first_step=first_step,
             metrics_bytes=started.metrics_bytes,
             resuming=resuming,
             progress=progress,
