@@ -224,7 +224,7 @@ def use_two_cpu_devices() -> None:
 
 
 # Every program is cached: reading one from disk beats compiling it even for the small
-# programs of a CartPole run (benchmarks/RESULTS.md has the measurement).
+# programs of a CartPole run (measured in commit f4565bb).
 CACHE_MIN_COMPILE_SECONDS = 0.0
 # Past this size JAX deletes the least recently read programs (a CartPole run stores ~0.4 MB
 # in ~50 programs).
