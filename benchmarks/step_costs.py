@@ -44,7 +44,7 @@ def step_calls(cfg, num_seeds: int):
     obs = envs.reset()
     core = build_core(cfg, envs.num_actions, num_seeds, envs.obs_shape, envs.frame_stack)
     holder = {"state": core.init(seed_keys(0, num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))}
-    holder["state"], noise, scheduled = core.exploration(holder["state"], 0)
+    holder["state"], noise, scheduled, _ = core.exploration(holder["state"], 0)
     plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), envs.num_actions, np)
     period = cfg.loop.train_freq
     stage = RowStage(num_seeds, period, 1, envs.obs_shape, envs.obs_dtype)

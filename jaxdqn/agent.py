@@ -7,10 +7,17 @@ Huber or L2); dueling lives in the network's head and n-step in the batch (``r_t
 arrive folded by the replay), so one update serves every combination. Parameters are stored flat
 (``[P]``): per-step calls then pass one parameter array, and the optimiser state stays a few
 leaves. The flax structure is rebuilt at trace time from the observation's feature shape.
+
+Learners and acting read the network through a ``QFunction``: ``q(params, obs, key=None)`` is Q
+(for a distributional head, the expectation of its distribution), ``q.logits`` the categorical
+head's logits, and ``key`` draws fresh noise for noisy layers (``None``: their mean weights). The
+noise of a network is a flat ``[D]`` vector of standard normals (``QFunction.noise_size``), so the
+loop can draw it in blocks like the actor's uniforms and pass it explicitly (``noise=``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -26,7 +33,7 @@ from jax.flatten_util import ravel_pytree
 from jaxdqn import policy
 from jaxdqn.config import AgentConfig, OptimizerConfig
 from jaxdqn.learners import Learner, make_learner
-from jaxdqn.networks import param_shapes
+from jaxdqn.networks import noise_shapes, param_shapes
 from jaxdqn.types import AgentState, Batch, Hyper
 
 
@@ -42,7 +49,8 @@ class Agent(NamedTuple):
     norm in the optimiser state, and is kept packed in ``AgentState.hyper`` for ``update``'s
     ``tau`` and ``target_update_period`` and the learner's own values (``huber_delta``); ``None``
     keeps the values the agent and optimiser were built with.
-    - ``q_values(params [P], obs [N, *obs_shape]) -> [N, A]``
+    - ``q_values(params [P], obs [N, *obs_shape], key=None) -> [N, A]``: the ``QFunction``
+      (``q_values.logits``, ``q_values.noise_size``, ``noise=`` for explicit network noise)
     - ``params_tree(params [P], obs [N, *obs_shape]) -> flax params pytree``
     - ``network``: the flax module, ``network.apply(params_tree, obs) -> [N, A]``
     - ``learner``: the ``jaxdqn.learners.Learner`` that ``update`` minimises
@@ -51,7 +59,7 @@ class Agent(NamedTuple):
     init: Callable
     act: Callable
     update: Callable
-    q_values: Callable
+    q_values: QFunction
     params_tree: Callable
     network: nn.Module
     learner: Learner
@@ -59,15 +67,80 @@ class Agent(NamedTuple):
 
 def unravel(shapes, flat):
     """The inverse of ``jax.flatten_util.ravel_pytree`` for a tree of ``shapes`` (one dtype):
-    the leaves, in ``jax.tree`` order, are consecutive slices of ``flat [P]``. Slices and
-    reshapes only, so it takes a numpy ``flat`` as well as a jax one (ravel_pytree's own
-    unravel runs JAX operations even on numpy input)."""
+    the leaves, in ``jax.tree`` order, are consecutive slices of the last axis of ``flat [...,
+    P]`` (leading axes are kept: ``[..., *leaf.shape]``). Slices and reshapes only, so it takes a
+    numpy ``flat`` as well as a jax one (ravel_pytree's own unravel runs JAX operations even on
+    numpy input)."""
     leaves, treedef = jax.tree.flatten(shapes)
     sizes = [math.prod(leaf.shape) for leaf in leaves]
     ends = np.cumsum(sizes)
     starts = ends - sizes
-    parts = [flat[start:end].reshape(leaf.shape) for leaf, start, end in zip(leaves, starts, ends, strict=True)]
+    lead = flat.shape[:-1]
+    parts = [
+        flat[..., start:end].reshape(*lead, *leaf.shape) for leaf, start, end in zip(leaves, starts, ends, strict=True)
+    ]
     return jax.tree.unflatten(treedef, parts)
+
+
+def tree_size(shapes) -> int:
+    """The number of elements of a tree of ``shapes``."""
+    return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class QFunction:
+    """The network's read-outs on flat parameters ``[P]``, as learners and acting call them.
+
+    - ``q(params, obs [N, *obs_shape], key=None) -> Q [N, A]``; with ``key``, the noisy layers
+      use one fresh draw of noise (``draw_noise``), else their mean weights
+    - ``q.logits(params, obs, key=None) -> [N, A, atoms]``: a ``CategoricalHead``'s logits
+    - ``q.with_noise(params, obs, noise [D] | [N, D] | None) -> Q [N, A]``: explicit noise (one
+      draw for all rows, or one per row; ``None``: mean weights), the acting path's
+    - ``q.support``: the categorical head's atoms ``[atoms]`` (numpy), else ``None``
+    - ``q.noise_size(obs_shape, dtype) -> D`` (0: no noisy layers), ``q.noise_tree(noise, obs)``
+      the ``"noise"`` collection of a flat ``[..., D]``
+    """
+
+    network: nn.Module
+    params_tree: Callable
+
+    @property
+    def support(self) -> np.ndarray | None:
+        return getattr(self.network.head, "support", None) if hasattr(self.network, "head") else None
+
+    @functools.cache  # noqa: B019 (one QFunction per agent, a few observation shapes)
+    def noise_shapes(self, feature_shape: tuple, dtype) -> dict:
+        return noise_shapes(self.network, jax.ShapeDtypeStruct((1, *feature_shape), dtype))
+
+    def noise_size(self, obs_shape: tuple, dtype) -> int:
+        """``D``: the standard normals one draw of the network's noise takes for ``obs_shape``."""
+        return tree_size(self.noise_shapes(tuple(obs_shape), jnp.dtype(dtype)))
+
+    def noise_tree(self, noise, obs) -> dict:
+        """The ``"noise"`` collection of ``noise [..., D]`` for observations like ``obs [N, ...]``."""
+        return unravel(self.noise_shapes(tuple(obs.shape[1:]), jnp.dtype(obs.dtype)), noise)
+
+    def draw_noise(self, key, obs):
+        """``[D]`` standard normals for one pass over ``obs [N, ...]`` (``None``: no noisy layers)."""
+        size = self.noise_size(obs.shape[1:], obs.dtype)
+        return jax.random.normal(key, (size,)) if size else None
+
+    def apply(self, params, obs, noise=None, method=None):
+        variables = self.params_tree(params, obs)
+        if noise is not None and self.noise_size(obs.shape[1:], obs.dtype):
+            variables = {**variables, "noise": self.noise_tree(noise, obs)}
+        return self.network.apply(variables, obs, method=method)
+
+    def __call__(self, params, obs, key=None):
+        noise = None if key is None else self.draw_noise(key, obs)
+        return self.apply(params, obs, noise)
+
+    def with_noise(self, params, obs, noise=None):
+        return self.apply(params, obs, noise)
+
+    def logits(self, params, obs, key=None):
+        noise = None if key is None else self.draw_noise(key, obs)
+        return self.apply(params, obs, noise, method="logits")
 
 
 def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
@@ -105,7 +178,7 @@ def init_state(key, example_obs, hyper: Hyper | None = None, *, network: nn.Modu
     state (an ``optax.inject_hyperparams`` state, ``make_optimizer``) and ``hyper`` packed."""
     example_obs = jnp.asarray(example_obs)[None]
     net_key, key = jax.random.split(key)
-    params, _ = ravel_pytree(network.init(net_key, example_obs))
+    params, _ = ravel_pytree({"params": network.init(net_key, example_obs)["params"]})
     opt_state = optimizer.init(params)
     if hyper is not None:
         for name in ("learning_rate", "max_grad_norm"):
@@ -129,6 +202,7 @@ def update(
     optimizer: optax.GradientTransformation,
     tau: float,
     target_update_period: int,
+    q_values: QFunction | None = None,
 ):
     """One gradient step of ``learner``'s loss: ``(state, batch, weights [B]) -> (state,
     priority [B], metrics)``.
@@ -137,12 +211,15 @@ def update(
     updates sets ``target <- tau * online + (1 - tau) * target`` (``optax.incremental_update``;
     ``tau = 1`` is the hard copy). ``tau`` and the period come from the member's packed
     ``Hyper`` where the state has one. Metrics: ``loss`` (the weighted mean), the learner's,
-    and ``grad_norm``.
+    and ``grad_norm``. The loss gets a key fresh for each update (``fold_in(state.key, step)``)
+    where the learner draws noise or ``q_values`` has noisy layers, else ``None``.
     """
     hyper = None if state.hyper is None else Hyper.unpack(state.hyper)
     if hyper is not None:
         tau, target_update_period = hyper.tau, hyper.target_update_period.astype(jnp.int32)
-    loss_key = jax.random.fold_in(state.key, state.step) if learner.draws_noise else None
+    obs = batch.obs_tm1
+    draws = learner.draws_noise or (q_values is not None and q_values.noise_size(obs.shape[1:], obs.dtype) > 0)
+    loss_key = jax.random.fold_in(state.key, state.step) if draws else None
 
     def objective(params):
         per_sample, priority, metrics = learner.loss(params, state.target_params, batch, loss_key, hyper)
@@ -183,13 +260,13 @@ def make_agent(
         layout this way)."""
         return unravel_for(tuple(obs.shape[1:]), jnp.dtype(obs.dtype))(params)
 
-    def q_values(params, obs):
-        return network.apply(params_tree(params, obs), obs)
+    q_values = QFunction(network, params_tree)
 
     def act(state: AgentState, obs, epsilon):
         key, noise_key = jax.random.split(state.key)
         u = jax.random.uniform(noise_key, (2, obs.shape[0]))
-        actions = policy.epsilon_greedy(q_values(state.params, obs), epsilon, u[0], u[1])
+        network_key = jax.random.fold_in(noise_key, 1)  # drawn from only by noisy layers
+        actions = policy.epsilon_greedy(q_values(state.params, obs, network_key), epsilon, u[0], u[1])
         return state._replace(key=key), actions
 
     learner = learner if learner is not None else make_learner(cfg, q_values)
@@ -197,7 +274,12 @@ def make_agent(
         init=functools.partial(init_state, network=network, optimizer=optimizer),
         act=act,
         update=functools.partial(
-            update, learner=learner, optimizer=optimizer, tau=cfg.tau, target_update_period=cfg.target_update_period
+            update,
+            learner=learner,
+            optimizer=optimizer,
+            tau=cfg.tau,
+            target_update_period=cfg.target_update_period,
+            q_values=q_values,
         ),
         q_values=q_values,
         params_tree=params_tree,

@@ -42,7 +42,7 @@ def require_finite(field: str, value, lo: float, hi: float, *, lo_open=False, hi
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class NetworkConfig:
-    """The Q-network: an MLP torso and a Q head."""
+    """The Q-network: a torso and a head (scalar, dueling, distributional; noisy or not)."""
 
     hidden_sizes: tuple[int, ...] = (120, 84)
     """Widths of the torso's hidden layers (CleanRL's CartPole network is 120-84)."""
@@ -54,6 +54,22 @@ class NetworkConfig:
     """Observation embedding: ``mlp`` (``hidden_sizes``), ``minatar`` (the MinAtar paper's CNN),
     ``nature`` (the Nature DQN CNN); ``auto`` picks from the observation shape (vector: mlp,
     [H, W, C] of side >= 36: nature, smaller grids: minatar)."""
+    distributional: bool = False
+    """C51 (Bellemare et al. 2017): a categorical head of ``num_atoms`` logits per action over the
+    support ``linspace(v_min, v_max, num_atoms)``, trained by categorical Q-learning; Q is its
+    expectation."""
+    num_atoms: int = 51
+    """Atoms of the distributional head's support."""
+    v_min: float = -10.0
+    """The distributional head's smallest atom (returns below it are projected onto it)."""
+    v_max: float = 10.0
+    """The distributional head's largest atom."""
+    noisy: bool = False
+    """Noisy nets (Fortunato et al. 2018): every fully connected layer gets factorised Gaussian
+    noise, drawn afresh for every acting step and every pass of an update; epsilon then defaults
+    to 0 (``ExplorationConfig``) and evaluation uses the mean weights."""
+    noisy_sigma0: float = 0.5
+    """The noisy layers' initial noise scale: ``sigma = noisy_sigma0 / sqrt(fan_in)``."""
 
     def __post_init__(self):
         if not isinstance(self.hidden_sizes, (tuple, list)):
@@ -63,6 +79,14 @@ class NetworkConfig:
             require_int("hidden_sizes", width, 1)
         require(self.activation in ACTIVATIONS, "activation", self.activation, f"choose one of {ACTIVATIONS}")
         require(self.torso in TORSOS, "torso", self.torso, f"choose one of {TORSOS}")
+        for name in ("distributional", "noisy"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}={getattr(self, name)!r} must be a bool.")
+        require_int("num_atoms", self.num_atoms, 2)
+        require_finite("v_min", self.v_min, -math.inf, math.inf, lo_open=True, hi_open=True)
+        require_finite("v_max", self.v_max, -math.inf, math.inf, lo_open=True, hi_open=True)
+        require(self.v_max > self.v_min, "v_max", self.v_max, f"must be greater than v_min={self.v_min}")
+        require_finite("noisy_sigma0", self.noisy_sigma0, 0.0, math.inf, hi_open=True)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -166,10 +190,10 @@ class ExplorationConfig:
     actor: str = "epsilon_greedy"
     """The actor, by its name in ``jaxdqn.actors.ACTORS`` (a fork registers its own with
     ``register_actor``)."""
-    start_e: float = 1.0
-    """Epsilon at step 0."""
-    end_e: float = 0.05
-    """Epsilon after the decay."""
+    start_e: float | None = None
+    """Epsilon at step 0 (None: 1.0, or 0.0 with noisy nets, which explore through their noise)."""
+    end_e: float | None = None
+    """Epsilon after the decay (None: 0.05, or 0.0 with noisy nets)."""
     exploration_fraction: float = 0.5
     """Fraction of the schedule horizon (``schedule_steps``, or ``total_steps`` when that is unset)
     over which epsilon decays from ``start_e`` to ``end_e``."""
@@ -178,19 +202,29 @@ class ExplorationConfig:
 
     def __post_init__(self):
         require(bool(self.actor) and isinstance(self.actor, str), "actor", self.actor, "name an actor")
-        require_finite("start_e", self.start_e, 0.0, 1.0)
-        require_finite("end_e", self.end_e, 0.0, 1.0)
+        for name in ("start_e", "end_e"):
+            if getattr(self, name) is not None:
+                require_finite(name, getattr(self, name), 0.0, 1.0)
         require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
         require(
             self.schedule in ("linear", "exponential"), "schedule", self.schedule, "choose 'linear' or 'exponential'"
         )
-        if self.schedule == "exponential":
+        if self.schedule == "exponential" and self.start_e is not None and self.end_e is not None:
             require(
                 self.end_e > 0 and self.start_e > 0,
                 "end_e",
                 self.end_e,
                 "an exponential schedule needs start_e > 0 and end_e > 0",
             )
+
+    def resolved(self, noisy: bool) -> ExplorationConfig:
+        """This config with the unset epsilons at their defaults: 1.0 -> 0.05, or 0 for noisy nets."""
+        start, end = (0.0, 0.0) if noisy else (1.0, 0.05)
+        return dataclasses.replace(
+            self,
+            start_e=start if self.start_e is None else self.start_e,
+            end_e=end if self.end_e is None else self.end_e,
+        )
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -270,6 +304,7 @@ class TrainConfig:
             require_int("schedule_steps", self.schedule_steps, 1)
         require_int("checkpoint_every", self.checkpoint_every, 0)
         require_int("checkpoint_keep", self.checkpoint_keep, 1)
+        self.explore.resolved(self.network.noisy)  # validates the epsilons this network will use
         if not isinstance(self.tensorboard, bool):
             raise TypeError(f"tensorboard={self.tensorboard!r} must be a bool.")
         require(self.out is not None or not self.tensorboard, "tensorboard", True, "it needs out= (a run folder)")
@@ -316,8 +351,13 @@ SWEEPABLE = {
 
 
 def hyper_of(cfg: TrainConfig) -> Hyper:
-    """The per-member hyperparameters of ``cfg`` (Python floats; no clipping -> inf)."""
-    values = {name: getattr(getattr(cfg, section), field) for name, (section, field) in SWEEPABLE.items()}
+    """The per-member hyperparameters of ``cfg`` (Python floats; no clipping -> inf; unset
+    epsilons at their defaults for the network, ``ExplorationConfig.resolved``)."""
+    sections = {"explore": cfg.explore.resolved(cfg.network.noisy)}
+    values = {
+        name: getattr(sections.get(section) or getattr(cfg, section), field)
+        for name, (section, field) in SWEEPABLE.items()
+    }
     if values["max_grad_norm"] is None:
         values["max_grad_norm"] = math.inf
     return Hyper(**{name: float(value) for name, value in values.items()})

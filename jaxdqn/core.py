@@ -87,9 +87,10 @@ class Core(NamedTuple):
     - ``init(keys [S], example_obs [*obs_shape], hyper_vectors=None) -> TrainState``;
       ``hyper_vectors [S, K]`` gives every member its own packed ``Hyper`` (default: ``make_core``'s
       ``hyper`` for all)
-    - ``exploration(state, env_step) -> (state, noise [S, K, E, W], values [S, K])``: the
-      actor's uniforms and each member's scheduled value (epsilon) for the ``K = noise_block``
-      vector steps from ``env_step`` on (``jaxdqn.actors``)
+    - ``exploration(state, env_step) -> (state, noise [S, K, E, W], values [S, K],
+      network_noise [S, K, E, D] | None)``: the actor's uniforms, each member's scheduled value
+      (epsilon) and the noise of a noisy network for the ``K = noise_block`` vector steps from
+      ``env_step`` on (``jaxdqn.actors``)
     - ``add_rows(state, rows: Rows [S, F, E, ...], num_rows) -> state``: writes the first
       ``num_rows`` staged steps into the replay
     - ``train_step(state, rows, num_rows, env_step) -> (state, metrics {name: [S]})``: writes the
@@ -99,8 +100,8 @@ class Core(NamedTuple):
     - ``mark_newest_reset(state) -> state``: every env's newest row becomes a RESET row
     - ``greedy_actions(params [S,P], obs [S,N,...]) -> [S,N] int32``: argmax of Q, where
       ``params`` live (evaluation passes the learner's)
-    - ``q_values(params [S,P], obs [S,N,...]) -> [S,N,A]``: Q where ``params`` live (device
-      acting passes ``state.acting_params``)
+    - ``q_values(params [S,P], obs [S,N,...], network_noise [S,N,D] | None) -> [S,N,A]``: Q where
+      ``params`` live (device acting passes ``state.acting_params`` and the block's noise)
     - ``actor``: the ``jaxdqn.actors.Actor`` that acts on the Q-values and the noise blocks
     - ``host_q``: a ``HostQ`` factory ``(example_obs) -> HostQ`` when the network can act on the
       host in numpy, else ``None``
@@ -262,8 +263,19 @@ def compile_programs(spec: MemberSpec, learner_placement) -> Programs:
         learn=jax.jit(per_shard(functools.partial(learn, spec), learner_placement), donate_argnums=(1, 2, 3, 4)),
         mark_newest_reset=jax.jit(jax.vmap(spec.replay.mark_newest_reset), donate_argnums=0),
         greedy=jax.jit(jax.vmap(functools.partial(members.greedy_member, spec))),
-        q_values=jax.jit(jax.vmap(spec.agent.q_values)),
+        q_values=jax.jit(jax.vmap(functools.partial(members.q_values_member, spec))),
     )
+
+
+def check_network_noise(agent: Agent, example_obs: np.ndarray, sized: int) -> None:
+    """Raise ``ValueError`` unless the acting noise ``make_core`` sized (``sized`` normals per env
+    and step) is what the network draws for ``example_obs``."""
+    needed = agent.q_values.noise_size(example_obs.shape, example_obs.dtype)
+    if needed != sized:
+        raise ValueError(
+            f"the network draws noise of size {needed} for observations of shape {example_obs.shape}, "
+            f"but make_core sized its acting noise for {sized}: pass example_obs= to make_core."
+        )
 
 
 def make_core(
@@ -280,6 +292,7 @@ def make_core(
     host_acting: bool = True,
     actor_placement: jax.Device | jax.sharding.Sharding | None = None,
     learner_placement: jax.Device | jax.sharding.Sharding | None = None,
+    example_obs=None,
 ) -> Core:
     """Wire agent, replay and actor into S-member calls (``members``' functions, vmapped).
 
@@ -291,8 +304,13 @@ def make_core(
     ``actor_placement`` holds the noise key, the packed ``Hyper`` and, for device acting, the
     acting parameters; ``learner_placement`` holds the agent and the replay and runs the update
     (a device, or a sharding of the leading member axis; both default to JAX's default device).
+
+    ``example_obs`` (one observation ``[*obs_shape]``, an array or ``jax.ShapeDtypeStruct``) sizes
+    the acting noise of a network with noisy layers, which depends on the observation's shape; a
+    noisy network needs it (``init`` says so otherwise).
     """
-    spec = MemberSpec(agent, replay, actor, num_envs, batch_size, gradient_steps, noise_block, beta_fn)
+    network_noise = 0 if example_obs is None else agent.q_values.noise_size(example_obs.shape, example_obs.dtype)
+    spec = MemberSpec(agent, replay, actor, num_envs, batch_size, gradient_steps, noise_block, beta_fn, network_noise)
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
     on_host = host_acting and supports(agent.network)
@@ -306,6 +324,7 @@ def make_core(
         return keys, np.asarray(example_obs), np.asarray(hyper_vectors, np.float32)
 
     def init(keys, example_obs, hyper_vectors=None) -> TrainState:
+        check_network_noise(agent, np.asarray(example_obs), network_noise)
         state = jitted.init(*init_inputs(keys, example_obs, hyper_vectors))
         if actor_placement == learner_placement:
             return state
@@ -313,8 +332,8 @@ def make_core(
         return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
-        noise_key, noise, values = jitted.exploration(state.noise_key, np.int32(env_step), state.hyper)
-        return state._replace(noise_key=noise_key), noise, values
+        noise_key, noise, values, block_noise = jitted.exploration(state.noise_key, np.int32(env_step), state.hyper)
+        return state._replace(noise_key=noise_key), noise, values, block_noise
 
     def add_rows(state: TrainState, rows: Rows, num_rows):
         return state._replace(replay=jitted.add_rows(state.replay, rows, np.int32(num_rows)))
@@ -351,7 +370,9 @@ def make_core(
         mark_newest_reset=lambda state: state._replace(replay=jitted.mark_newest_reset(state.replay)),
         greedy_actions=ahead.first_waits(jitted.greedy, "greedy"),
         q_values=jitted.q_values,
-        host_q=functools.partial(HostQ, agent.network, agent.params_tree) if on_host else None,
+        host_q=functools.partial(HostQ, agent.network, agent.params_tree, noise_tree=agent.q_values.noise_tree)
+        if on_host
+        else None,
         actor=actor,
         noise_block=noise_block,
         compile_ahead=compile_ahead,

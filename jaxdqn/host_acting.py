@@ -8,19 +8,23 @@ the loop acts in numpy on a host copy of the acting parameters, made once per up
 one update old, so copying them never waits for the update in flight); other networks (CNNs)
 act on device.
 
-``numpy_forward(module)`` returns ``bind(params) -> (x -> y)``, where ``params`` is the module's
+``numpy_forward(module)`` returns ``bind(params) -> forward``, where ``params`` is the module's
 flax parameter subtree with a leading member axis ``S`` (``[S, *shape]``; vectors as ``[S, 1, n]``,
-to broadcast over the batch) and ``x [S, N, ...]``; or ``None`` where the module has none. Binding
-once per update leaves the per-step call with the matmuls alone (no lookups). MLP torsos,
-``QHead``, ``DuelingHead`` and ``QNetwork`` have one; a new torso or head declares one with
-``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the flax
-module up to float32 rounding. The registry matches the exact type, not its bases: a
-subclass that changes ``__call__`` must not act with its parent's arithmetic.
+to broadcast over the batch), and ``forward(x [S, N, ...], noise) -> y``, where ``noise`` is the
+module's subtree of the ``"noise"`` collection of noisy layers (leaves ``[S, N, n]``: one draw per
+row), passed only to a module with noisy layers, so ``forward(x)`` serves a module without; ``numpy_forward`` gives ``None`` where the module has none.
+Binding once per update leaves the per-step call with the matmuls alone (no lookups). MLP
+torsos, ``NoisyDense``, ``QHead``, ``DuelingHead``, ``CategoricalHead`` and ``QNetwork`` have one;
+a new torso or head declares one with ``@register_numpy_forward(MyHead)``, a builder ``module ->
+bind | None``. It must equal the flax module up to float32 rounding. The registry matches the
+exact type, not its bases: a subclass that changes ``__call__`` must not act with its parent's
+arithmetic.
 
-``HostQ(network, params_tree, example_obs)`` reads where each leaf sits in the flat ``[P]``
-parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``) applied to the
-positions ``0 .. P-1``; ``bind(params [S, P])`` slices every member's leaves out of it, and
-``__call__(obs [S, N, *obs_shape])`` returns ``Q [S, N, A]`` float32.
+``HostQ(network, params_tree, example_obs, noise_tree=None)`` reads where each leaf sits in the
+flat ``[P]`` parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``)
+applied to the positions ``0 .. P-1``; ``bind(params [S, P])`` slices every member's leaves out of
+it, and ``__call__(obs [S, N, *obs_shape], noise [S, N, D] | None)`` returns ``Q [S, N, A]``
+float32 (``noise_tree``, ``QFunction.noise_tree``, unflattens a noisy network's noise).
 """
 
 from __future__ import annotations
@@ -32,7 +36,17 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from jaxdqn.networks import MLP, DuelingHead, QHead, QNetwork, param_shapes
+from jaxdqn.networks import (
+    MLP,
+    CategoricalHead,
+    DuelingHead,
+    NoisyDense,
+    QHead,
+    QNetwork,
+    expected_q,
+    param_shapes,
+    scale_noise,
+)
 
 
 def _gelu(x):
@@ -52,9 +66,39 @@ ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 
 
 def dense(layer: dict) -> Callable:
-    """``x -> x @ kernel + bias`` of a flax ``Dense`` subtree ``{kernel [S, in, out], bias [S, 1, out]}``."""
+    """``(x, noise) -> x @ kernel + bias`` of a flax ``Dense`` subtree ``{kernel [S, in, out],
+    bias [S, 1, out]}``, or of a ``NoisyDense`` subtree (``noisy_dense``)."""
+    if "mu_kernel" in layer:
+        return noisy_dense(layer)
     kernel, bias = layer["kernel"], layer["bias"]
-    return lambda x: np.matmul(x, kernel) + bias
+    return lambda x, noise=None: np.matmul(x, kernel) + bias
+
+
+def noisy_dense(layer: dict) -> Callable:
+    """``NoisyDense``'s arithmetic: ``x @ mu_W + mu_b + ((x * f(eps_in)) @ sigma_W + sigma_b) *
+    f(eps_out)`` with ``noise = {eps_in [S, N, in], eps_out [S, N, out]}``; ``None``: the mean."""
+    mu_kernel, mu_bias = layer["mu_kernel"], layer["mu_bias"]
+    sigma_kernel, sigma_bias = layer["sigma_kernel"], layer["sigma_bias"]
+
+    def forward(x, noise=None):
+        y = np.matmul(x, mu_kernel) + mu_bias
+        if noise is None:
+            return y
+        f_in, f_out = scale_noise(noise["eps_in"], np), scale_noise(noise["eps_out"], np)
+        return y + (np.matmul(x * f_in, sigma_kernel) + sigma_bias) * f_out
+
+    return forward
+
+
+def part(noise: dict | None, name: str) -> dict | None:
+    """The ``name`` subtree of a noise collection (``None`` stays ``None``)."""
+    return None if noise is None else noise[name]
+
+
+def call(forward: Callable, x, noise: dict | None):
+    """``forward(x)`` without noise (so a forward of one argument serves a network without noisy
+    layers), else ``forward(x, noise)``."""
+    return forward(x) if noise is None else forward(x, noise)
 
 
 NUMPY_FORWARDS: dict[type, Callable] = {}  # module type -> builder (module -> bind | None)
@@ -87,12 +131,12 @@ def _mlp(module: MLP):
     names = [f"Dense_{i}" for i in range(len(module.hidden_sizes))]
 
     def bind(params):
-        layers = [dense(params[name]) for name in names]
+        layers = [(name, dense(params[name])) for name in names]
 
-        def forward(x):
+        def forward(x, noise=None):
             x = x.reshape(*x.shape[:2], -1)
-            for layer in layers:
-                x = activation(layer(x))
+            for name, layer in layers:
+                x = activation(layer(x, part(noise, name)))
             return x
 
         return forward
@@ -100,19 +144,54 @@ def _mlp(module: MLP):
     return bind
 
 
+@register_numpy_forward(NoisyDense)
+def _noisy_dense(module: NoisyDense):
+    return noisy_dense
+
+
 @register_numpy_forward(QHead)
 def _q_head(module: QHead):
-    return lambda params: dense(params["Dense_0"])
+    def bind(params):
+        layer = dense(params["Dense_0"])
+        return lambda features, noise=None: layer(features, part(noise, "Dense_0"))
+
+    return bind
+
+
+def dueling(value, advantage, axis: int):
+    """``V + A - mean A`` over the actions' ``axis`` (``jaxdqn.networks``' dueling heads)."""
+    return value + advantage - advantage.mean(axis=axis, keepdims=True)
 
 
 @register_numpy_forward(DuelingHead)
 def _dueling_head(module: DuelingHead):
     def bind(params):
-        value, advantage_of = dense(params["value"]), dense(params["advantage"])
+        value, advantage = dense(params["value"]), dense(params["advantage"])
 
-        def forward(features):
-            advantage = advantage_of(features)
-            return value(features) + advantage - advantage.mean(axis=-1, keepdims=True)
+        def forward(features, noise=None):
+            return dueling(value(features, part(noise, "value")), advantage(features, part(noise, "advantage")), -1)
+
+        return forward
+
+    return bind
+
+
+@register_numpy_forward(CategoricalHead)
+def _categorical_head(module: CategoricalHead):
+    support, atoms, num_actions = module.support, module.num_atoms, module.num_actions
+
+    def bind(params):
+        names = ("value", "advantage") if module.dueling else ("Dense_0",)
+        layers = {name: dense(params[name]) for name in names}
+
+        def forward(features, noise=None):
+            shape = (*features.shape[:-1], num_actions, atoms)
+            if module.dueling:
+                value = layers["value"](features, part(noise, "value"))[..., None, :]
+                logits = dueling(value, layers["advantage"](features, part(noise, "advantage")).reshape(shape), -2)
+            else:
+                logits = layers["Dense_0"](features, part(noise, "Dense_0")).reshape(shape)
+            return expected_q(logits, support, np)
 
         return forward
 
@@ -128,12 +207,12 @@ def _q_network(module: QNetwork):
     def bind(params):
         torso, head = torso_of(params["torso"]), head_of(params["head"])
 
-        def forward(obs):
+        def forward(obs, noise=None):
             """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
             x = np.asarray(obs, np.float32)
             if obs.dtype == np.uint8:
                 x = x / np.float32(255.0)
-            return head(torso(x))
+            return call(head, call(torso, x, part(noise, "torso")), part(noise, "head"))
 
         return forward
 
@@ -148,17 +227,19 @@ def supports(network: nn.Module) -> bool:
 class HostQ:
     """Numpy ``Q(obs)`` for the members' acting parameters; see the module docstring."""
 
-    def __init__(self, network: nn.Module, params_tree: Callable, example_obs: np.ndarray):
+    def __init__(
+        self, network: nn.Module, params_tree: Callable, example_obs: np.ndarray, noise_tree: Callable | None = None
+    ):
         forward = numpy_forward(network)
         if forward is None:
             parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
             raise ValueError(
                 f"network with {parts}: host acting needs a numpy forward for each of its modules "
                 f"(jaxdqn.host_acting: MLP torsos with an activation in {sorted(ACTIVATIONS)}, QHead, "
-                "DuelingHead; declare one for another module with register_numpy_forward); other networks "
-                "act on device."
+                "DuelingHead, CategoricalHead; declare one for another module with register_numpy_forward); "
+                "other networks act on device."
             )
-        self.bind_forward = forward
+        self.bind_forward, self.noise_tree, self.example_obs = forward, noise_tree, example_obs[None]
         shapes = param_shapes(network, jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype))
         self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
         positions = params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None])  # each leaf's indices
@@ -166,7 +247,7 @@ class HostQ:
             tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
             for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
         }
-        self.forward: Callable = self.unbound  # obs -> Q, bound to the parameters by bind
+        self.bound: Callable = self.unbound  # (obs, noise tree) -> Q, bound to the parameters by bind
 
     def bind(self, params: np.ndarray) -> None:
         """Act with ``params [S, P]`` from now on (each leaf copied out contiguous)."""
@@ -180,12 +261,17 @@ class HostQ:
             for key in path[:-1]:
                 node = node.setdefault(key, {})
             node[path[-1]] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
-        self.forward = self.bind_forward(tree["params"])
+        self.bound = self.bind_forward(tree["params"])
 
     @staticmethod
-    def unbound(obs: np.ndarray) -> np.ndarray:
+    def unbound(obs: np.ndarray, noise=None) -> np.ndarray:
         raise RuntimeError("HostQ has no parameters yet: call bind(params [S, P]) first.")
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """``obs [S, N, *obs_shape] -> Q [S, N, A]`` float32."""
-        return self.forward(obs)
+    def forward(self, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """``obs [S, N, *obs_shape]``, ``noise [S, N, D]`` (a noisy network's standard normals, one
+        draw per row; ``None``: the mean weights) ``-> Q [S, N, A]`` float32."""
+        if noise is None or self.noise_tree is None:
+            return self.bound(obs)
+        return self.bound(obs, self.noise_tree(noise, self.example_obs))
+
+    __call__ = forward

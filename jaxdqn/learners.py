@@ -13,9 +13,15 @@ stay as they are.
 - ``key``: a fresh key for every update when ``Learner.draws_noise`` (a learner that samples,
   e.g. noisy networks), else ``None``: a deterministic loss makes the update draw nothing.
 
-``q_learning_loss`` is DQN and Double DQN (van Hasselt et al. 2016) with the Huber or L2 loss.
+``q_learning_loss`` is DQN and Double DQN (van Hasselt et al. 2016) with the Huber or L2 loss;
+``categorical_loss`` is their distributional form (C51, Bellemare et al. 2017). The
+``q_learning`` learner is the one or the other as the network's head is scalar or categorical,
+so ``--network.distributional`` alone makes a run C51. With noisy layers each network pass of a
+loss (online, selector, target) draws its own noise from the update's key (``pass_keys``).
 ``LEARNERS`` maps the names ``AgentConfig.learner`` may take to builders ``(AgentConfig,
-q_values) -> Learner``; ``make_learner`` looks the config's up, and ``register_learner`` adds one.
+q_values) -> Learner``, where ``q_values`` is the agent's ``jaxdqn.agent.QFunction`` (callable as
+``q_values(params, obs, key=None)``); ``make_learner`` looks the config's up, and
+``register_learner`` adds one.
 """
 
 from __future__ import annotations
@@ -46,6 +52,12 @@ def elementwise_loss(kind: str, td, huber_delta):
     return targets.huber_loss(td, huber_delta) if kind == "huber" else targets.l2_loss(td)
 
 
+def pass_keys(key, count: int) -> tuple:
+    """``count`` independent keys for the network passes of one loss, or ``None`` for each when
+    ``key`` is ``None`` (a deterministic network: every pass uses the mean weights)."""
+    return (None,) * count if key is None else tuple(jax.random.split(key, count))
+
+
 def q_learning_loss(
     params,
     target_params,
@@ -64,28 +76,64 @@ def q_learning_loss(
     q_target(obs_t)`` (``targets.q_learning``) or, with ``double``, ``a* = argmax_a q(obs_t)``
     (``targets.double_q_learning``: the online network picks, the target network values).
     Returns ``(loss(td) [B], |td| [B], {q_mean, q_max, td_abs_mean})``. ``q_values(params [P],
-    obs [N, ...]) -> [N, A]`` is the agent's network; ``key`` is unused.
+    obs [N, ...], key) -> [N, A]`` is the agent's network; ``key`` (noisy layers only) gives the
+    online, selector and target passes independent noise.
     """
     delta = huber_delta if hyper is None else hyper.huber_delta
-    q_t_value = q_values(target_params, batch.obs_t)
+    online_key, selector_key, target_key = pass_keys(key, 3)
+    q_t_value = q_values(target_params, batch.obs_t, target_key)
     if double:
-        # One online pass over both observation batches; the selector gets no gradient.
-        both = q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t]))
-        q_tm1, q_t_selector = jnp.split(both, 2)
+        if key is None:  # one online pass over both observation batches
+            q_tm1, q_t_selector = jnp.split(q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t])), 2)
+        else:
+            q_tm1, q_t_selector = q_values(params, batch.obs_tm1, online_key), q_values(params, batch.obs_t, selector_key)
+        # the selector gets no gradient
         td = jax.vmap(targets.double_q_learning)(
             q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value, jax.lax.stop_gradient(q_t_selector)
         )
     else:
-        q_tm1 = q_values(params, batch.obs_tm1)
+        q_tm1 = q_values(params, batch.obs_tm1, online_key)
         td = jax.vmap(targets.q_learning)(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
     td_abs = jnp.abs(td)
     metrics = {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "td_abs_mean": jnp.mean(td_abs)}
     return elementwise_loss(loss, td, delta), td_abs, metrics
 
 
+def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | None, *, q_values, double: bool):
+    """C51's loss (Bellemare et al. 2017): the cross-entropy of the projected target distribution
+    (``targets.categorical_q_learning``; with ``double``, ``targets.categorical_double_q_learning``
+    with the online network's Q as selector, as in Rainbow).
+
+    ``q_values`` is the agent's ``QFunction`` over a ``CategoricalHead`` (``q_values.logits``,
+    ``q_values.support``); the support is the same at ``tm1`` and ``t``, and n-step returns
+    arrive folded into ``r_t``/``discount_t``. Returns ``(cross-entropy [B], cross-entropy [B],
+    {q_mean, q_max, cross_entropy_mean})``: the priority of prioritised replay is the
+    cross-entropy (Rainbow's choice). ``hyper`` is unused.
+    """
+    online_key, selector_key, target_key = pass_keys(key, 3)
+    atoms = jnp.asarray(q_values.support)
+    logits_tm1 = q_values.logits(params, batch.obs_tm1, online_key)
+    logits_t = q_values.logits(target_params, batch.obs_t, target_key)
+    if double:
+        q_t_selector = jax.lax.stop_gradient(q_values(params, batch.obs_t, selector_key))
+        cross_entropy = jax.vmap(targets.categorical_double_q_learning, in_axes=(None, 0, 0, 0, 0, None, 0, 0))(
+            atoms, logits_tm1, batch.a_tm1, batch.r_t, batch.discount_t, atoms, logits_t, q_t_selector
+        )
+    else:
+        cross_entropy = jax.vmap(targets.categorical_q_learning, in_axes=(None, 0, 0, 0, 0, None, 0))(
+            atoms, logits_tm1, batch.a_tm1, batch.r_t, batch.discount_t, atoms, logits_t
+        )
+    q_tm1 = jnp.sum(jax.nn.softmax(logits_tm1) * atoms, axis=-1)
+    metrics = {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "cross_entropy_mean": jnp.mean(cross_entropy)}
+    return cross_entropy, cross_entropy, metrics
+
+
 def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
-    """``q_learning_loss`` with ``cfg.double``, ``cfg.loss`` and ``cfg.huber_delta``, bound to the
-    network's ``q_values(params, obs)``."""
+    """Q-learning with ``cfg.double``, bound to the network's ``q_values``: ``categorical_loss``
+    where the network's head is categorical (``q_values.support`` is set), else
+    ``q_learning_loss`` with ``cfg.loss`` and ``cfg.huber_delta``."""
+    if getattr(q_values, "support", None) is not None:
+        return Learner(loss=functools.partial(categorical_loss, q_values=q_values, double=cfg.double))
     loss = functools.partial(
         q_learning_loss, q_values=q_values, double=cfg.double, loss=cfg.loss, huber_delta=cfg.huber_delta
     )

@@ -27,6 +27,8 @@ class MemberSpec(NamedTuple):
     """The pieces and static sizes of one member's programs.
 
     ``beta_fn(env_step, beta0)``: the importance exponent of prioritised replay (``None``: 1).
+    ``network_noise``: ``D``, the standard normals one acting pass of a noisy network takes per
+    env (0: no noisy layers).
     """
 
     agent: Agent
@@ -37,6 +39,7 @@ class MemberSpec(NamedTuple):
     gradient_steps: int
     noise_block: int
     beta_fn: Callable | None
+    network_noise: int = 0
 
 
 def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
@@ -63,16 +66,28 @@ def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
 
 def exploration_member(spec: MemberSpec, noise_key, env_step, hyper_vector):
     """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] uniforms,
-    values [K] float32)`` (``jaxdqn.actors``)."""
+    values [K] float32, network_noise [K, E, D] standard normals or None)``
+    (``jaxdqn.actors``; the network noise of noisy layers, one draw per env and step)."""
     key, block_key = jax.random.split(noise_key)
     noise = jax.random.uniform(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
     values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), Hyper.unpack(hyper_vector))
-    return key, noise, values
+    network_noise = None
+    if spec.network_noise:
+        shape = (spec.noise_block, spec.num_envs, spec.network_noise)
+        network_noise = jax.random.normal(jax.random.fold_in(block_key, 1), shape)
+    return key, noise, values, network_noise
 
 
 def greedy_member(spec: MemberSpec, params, obs):
-    """``argmax_a Q(obs [N, ...])`` ``[N]`` int32 of the flat parameters ``params [P]``."""
+    """``argmax_a Q(obs [N, ...])`` ``[N]`` int32 of the flat parameters ``params [P]`` (noisy
+    layers at their mean weights)."""
     return policy.greedy_actions(spec.agent.q_values(params, obs))
+
+
+def q_values_member(spec: MemberSpec, params, obs, network_noise=None):
+    """``Q [N, A]`` of ``obs [N, ...]`` with a noisy network's ``network_noise [N, D]`` (one draw
+    per row; ``None``: the mean weights), for acting on device."""
+    return spec.agent.q_values.with_noise(params, obs, network_noise)
 
 
 def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):

@@ -1,20 +1,34 @@
 """Q-networks in flax.linen: a torso that embeds observations and a head that reads out Q.
 
 ``QNetwork(torso, head)`` maps ``[B, *obs_shape] -> [B, A]``. Heads only see the torso's
-features, so a new head (distributional, noisy) is a new module passed to ``QNetwork``; the agent
-and the loop never change. Torsos: an MLP for vectors, the MinAtar CNN for small grids and the
-Nature CNN for frames, picked from the observation shape unless ``NetworkConfig.torso`` names one.
-Inputs are scaled on device: uint8 frames to [0, 1] (``/ 255``), bool grids to 0/1, floats as they
-are, so the replay keeps the compact dtype.
+features, so a new head is a new module passed to ``QNetwork``; the agent and the loop never
+change. Torsos: an MLP for vectors, the MinAtar CNN for small grids and the Nature CNN for frames,
+picked from the observation shape unless ``NetworkConfig.torso`` names one. Inputs are scaled on
+device: uint8 frames to [0, 1] (``/ 255``), bool grids to 0/1, floats as they are, so the replay
+keeps the compact dtype.
+
+Heads: ``QHead`` (linear), ``DuelingHead`` (Wang et al. 2016) and ``CategoricalHead`` (C51,
+Bellemare et al. 2017: logits ``[B, A, N]`` over a fixed support of ``N`` atoms, read out as their
+expected value, so ``__call__`` is Q for every head and acting never knows the difference; the
+logits come from ``QNetwork.logits``).
+
+Noisy nets (Fortunato et al. 2018): with ``noisy_sigma0`` set, every fully connected layer of the
+torso and the head is a ``NoisyDense`` (convolutions stay plain, as in Rainbow). Its noise is not
+drawn inside the module but read from the ``"noise"`` variable collection, so the acting path can
+draw it in blocks and the host can apply the same noise in numpy; without that collection a noisy
+layer uses its mean weights.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdqn.config import NetworkConfig
 
@@ -32,18 +46,64 @@ def activation(name: str):
     return relu if name == "relu" else getattr(nn, name)
 
 
+def scale_noise(eps, xp=jnp):
+    """Fortunato et al.'s ``f(x) = sign(x) sqrt(|x|)``, applied to standard normal noise."""
+    return xp.sign(eps) * xp.sqrt(xp.abs(eps))
+
+
+class NoisyDense(nn.Module):
+    """A linear layer with factorised Gaussian noise (Fortunato et al. 2018):
+    ``y = x @ (mu_W + sigma_W * outer(f(eps_in), f(eps_out))) + mu_b + sigma_b * f(eps_out)``.
+
+    Init for fan-in ``p``: ``mu ~ U[-1/sqrt(p), 1/sqrt(p)]``, ``sigma = sigma0 / sqrt(p)``. The noise
+    ``eps_in [..., p]``, ``eps_out [..., features]`` (standard normals) is read from the ``"noise"``
+    collection; a leading batch axis gives each row its own draw. It is applied as
+    ``((x * f(eps_in)) @ sigma_W + sigma_b) * f(eps_out)``, so the noisy weight matrix is never
+    formed. Without a ``"noise"`` collection the layer is ``x @ mu_W + mu_b`` (the mean weights).
+    """
+
+    features: int
+    sigma0: float = 0.5
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in = x.shape[-1]
+        bound = 1.0 / math.sqrt(fan_in)
+        mu = lambda key, shape: jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+        sigma = nn.initializers.constant(self.sigma0 / math.sqrt(fan_in))
+        mu_kernel = self.param("mu_kernel", mu, (fan_in, self.features))
+        mu_bias = self.param("mu_bias", mu, (self.features,))
+        sigma_kernel = self.param("sigma_kernel", sigma, (fan_in, self.features))
+        sigma_bias = self.param("sigma_bias", sigma, (self.features,))
+        y = x @ mu_kernel + mu_bias
+        if not (self.is_initializing() or self.has_variable("noise", "eps_in")):
+            return y
+        eps_in = self.variable("noise", "eps_in", jnp.zeros, (fan_in,), jnp.float32).value
+        eps_out = self.variable("noise", "eps_out", jnp.zeros, (self.features,), jnp.float32).value
+        return y + ((x * scale_noise(eps_in)) @ sigma_kernel + sigma_bias) * scale_noise(eps_out)
+
+
+def dense(features: int, noisy_sigma0: float | None, name: str) -> nn.Module:
+    """``nn.Dense(features)``, or a ``NoisyDense`` with ``noisy_sigma0``, called ``name``."""
+    if noisy_sigma0 is None:
+        return nn.Dense(features, name=name)
+    return NoisyDense(features, noisy_sigma0, name=name)
+
+
 class MLP(nn.Module):
-    """Flatten ``[B, ...] -> [B, D]``, then Dense + activation per hidden size."""
+    """Flatten ``[B, ...] -> [B, D]``, then Dense + activation per hidden size (``NoisyDense``
+    with ``noisy_sigma0``)."""
 
     hidden_sizes: Sequence[int]
     activation: str = "relu"
+    noisy_sigma0: float | None = None
 
     @nn.compact
     def __call__(self, x):
         act = activation(self.activation)
         x = x.reshape((x.shape[0], -1))
-        for width in self.hidden_sizes:
-            x = act(nn.Dense(width)(x))
+        for i, width in enumerate(self.hidden_sizes):
+            x = act(dense(width, self.noisy_sigma0, f"Dense_{i}")(x))
         return x
 
 
@@ -51,31 +111,36 @@ class MinAtarCNN(nn.Module):
     """The MinAtar DQN torso (Young & Tian 2019): Conv 16 3x3 stride 1 (VALID) + ReLU, flatten,
     Dense 128 + ReLU. ``[B, 10, 10, C] -> [B, 128]``."""
 
+    noisy_sigma0: float | None = None
+
     @nn.compact
     def __call__(self, x):
         x = relu(nn.Conv(16, (3, 3), strides=1, padding="VALID")(x))
-        return relu(nn.Dense(128)(x.reshape((x.shape[0], -1))))
+        return relu(dense(128, self.noisy_sigma0, "Dense_0")(x.reshape((x.shape[0], -1))))
 
 
 class NatureCNN(nn.Module):
     """The Nature DQN torso (Mnih et al. 2015): Conv 32 8x8/4, 64 4x4/2, 64 3x3/1 (VALID, ReLU),
     flatten, Dense 512 + ReLU. ``[B, 84, 84, C] -> [B, 512]`` (channels last)."""
 
+    noisy_sigma0: float | None = None
+
     @nn.compact
     def __call__(self, x):
         for features, kernel, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
             x = relu(nn.Conv(features, (kernel, kernel), strides=stride, padding="VALID")(x))
-        return relu(nn.Dense(512)(x.reshape((x.shape[0], -1))))
+        return relu(dense(512, self.noisy_sigma0, "Dense_0")(x.reshape((x.shape[0], -1))))
 
 
 class QHead(nn.Module):
     """Linear read-out: features ``[B, F] -> Q [B, A]``."""
 
     num_actions: int
+    noisy_sigma0: float | None = None
 
     @nn.compact
     def __call__(self, features):
-        return nn.Dense(self.num_actions)(features)
+        return dense(self.num_actions, self.noisy_sigma0, "Dense_0")(features)
 
 
 class DuelingHead(nn.Module):
@@ -86,12 +151,61 @@ class DuelingHead(nn.Module):
     """
 
     num_actions: int
+    noisy_sigma0: float | None = None
 
     @nn.compact
     def __call__(self, features):
-        value = nn.Dense(1, name="value")(features)
-        advantage = nn.Dense(self.num_actions, name="advantage")(features)
+        value = dense(1, self.noisy_sigma0, "value")(features)
+        advantage = dense(self.num_actions, self.noisy_sigma0, "advantage")(features)
         return value + advantage - advantage.mean(axis=-1, keepdims=True)
+
+
+def categorical_support(v_min: float, v_max: float, num_atoms: int) -> np.ndarray:
+    """``z [N]`` float32: ``num_atoms`` evenly spaced atoms from ``v_min`` to ``v_max`` (numpy, so
+    the host's and the device's Q-values read the same atoms)."""
+    return np.linspace(v_min, v_max, num_atoms, dtype=np.float32)
+
+
+def expected_q(logits, support, xp=jnp):
+    """``Q [..., A] = sum_i softmax(logits)[..., i] * z_i`` of ``logits [..., A, N]``, ``z [N]``."""
+    shifted = logits - logits.max(axis=-1, keepdims=True)
+    weights = xp.exp(shifted)
+    return (weights * support).sum(axis=-1) / weights.sum(axis=-1)
+
+
+class CategoricalHead(nn.Module):
+    """The C51 read-out (Bellemare et al. 2017): features ``[B, F] -> logits [B, A, N]`` over the
+    support ``z = linspace(v_min, v_max, N)`` (``logits``), and ``Q [B, A]``, their expected values
+    (``__call__``).
+
+    With ``dueling`` the value/advantage split is over atoms, as in Rainbow:
+    ``logits[a, i] = V[i] + A[a, i] - mean_a' A[a', i]``.
+    """
+
+    num_actions: int
+    num_atoms: int = 51
+    v_min: float = -10.0
+    v_max: float = 10.0
+    dueling: bool = False
+    noisy_sigma0: float | None = None
+
+    @property
+    def support(self) -> np.ndarray:
+        """``z [N]`` float32 (``categorical_support``)."""
+        return categorical_support(self.v_min, self.v_max, self.num_atoms)
+
+    @nn.compact
+    def logits(self, features):
+        """``[B, F] -> [B, A, N]``."""
+        shape = (features.shape[0], self.num_actions, self.num_atoms)
+        if not self.dueling:
+            return dense(self.num_actions * self.num_atoms, self.noisy_sigma0, "Dense_0")(features).reshape(shape)
+        value = dense(self.num_atoms, self.noisy_sigma0, "value")(features)[:, None, :]
+        advantage = dense(self.num_actions * self.num_atoms, self.noisy_sigma0, "advantage")(features).reshape(shape)
+        return value + advantage - advantage.mean(axis=1, keepdims=True)
+
+    def __call__(self, features):
+        return expected_q(self.logits(features), self.support)
 
 
 def scale_inputs(obs):
@@ -108,14 +222,28 @@ class QNetwork(nn.Module):
     def __call__(self, obs):
         return self.head(self.torso(scale_inputs(obs)))
 
+    def logits(self, obs):
+        """``obs [B, *obs_shape] -> [B, A, N]``: the head's logits (a ``CategoricalHead``)."""
+        return self.head.logits(self.torso(scale_inputs(obs)))
+
 
 NATURE_MIN_SIDE = 36  # the smallest frame side the Nature CNN's VALID convolutions accept
 
 
-def param_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct):
-    """The shapes of ``network``'s flax parameters for observations like ``obs [N, *obs_shape]``
-    (traced only: nothing is computed or compiled)."""
+def variable_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:
+    """The shapes of all of ``network``'s flax variables for observations like ``obs [N,
+    *obs_shape]`` (traced only: nothing is computed or compiled)."""
     return jax.eval_shape(lambda x: network.init(jax.random.key(0), x), obs)
+
+
+def param_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:
+    """``{"params": ...}``: the shapes of ``network``'s trainable parameters (``variable_shapes``)."""
+    return {"params": variable_shapes(network, obs)["params"]}
+
+
+def noise_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:
+    """The shapes of the ``"noise"`` collection of ``network``'s noisy layers (``{}``: none)."""
+    return dict(variable_shapes(network, obs).get("noise", {}))
 
 
 def pick_torso(obs_shape: tuple[int, ...] | None) -> str:
@@ -130,12 +258,17 @@ def make_network(cfg: NetworkConfig, num_actions: int, obs_shape: tuple[int, ...
     """The Q-network that ``cfg`` describes for ``num_actions`` actions; ``torso="auto"`` picks
     it from ``obs_shape`` (``pick_torso``)."""
     kind = pick_torso(obs_shape) if cfg.torso == "auto" else cfg.torso
+    sigma0 = cfg.noisy_sigma0 if cfg.noisy else None
     torso: nn.Module
     if kind == "mlp":
-        torso = MLP(cfg.hidden_sizes, cfg.activation)
+        torso = MLP(cfg.hidden_sizes, cfg.activation, noisy_sigma0=sigma0)
     else:
         if obs_shape is not None and len(obs_shape) != 3:
             raise ValueError(f"torso={kind!r} needs [H, W, C] observations; got shape {obs_shape}.")
-        torso = MinAtarCNN() if kind == "minatar" else NatureCNN()
-    head_type = DuelingHead if cfg.dueling else QHead
-    return QNetwork(torso=torso, head=head_type(num_actions))
+        torso = MinAtarCNN(noisy_sigma0=sigma0) if kind == "minatar" else NatureCNN(noisy_sigma0=sigma0)
+    head: nn.Module
+    if cfg.distributional:
+        head = CategoricalHead(num_actions, cfg.num_atoms, cfg.v_min, cfg.v_max, cfg.dueling, sigma0)
+    else:
+        head = (DuelingHead if cfg.dueling else QHead)(num_actions, noisy_sigma0=sigma0)
+    return QNetwork(torso=torso, head=head)

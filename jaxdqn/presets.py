@@ -6,6 +6,8 @@ every 10 steps, hard target copy every 500 steps = 50 updates, learning starts 1
 1 -> 0.05 over half of 500k steps, MSE loss), so results compare with theirs. ``cartpole-fast``
 and ``lunarlander`` are Double + Dueling + 3-step; ``cartpole-per`` and ``lunarlander-per`` are
 the same with prioritised replay; ``minatar`` and ``atari`` are the papers' DQN settings.
+``c51`` is CleanRL's ``c51_jax.py``; ``rainbow``, ``rainbow-minatar`` and ``rainbow-atari`` combine
+Double, Dueling, 3-step returns, prioritised replay, C51 and noisy nets (Hessel et al. 2018).
 """
 
 from __future__ import annotations
@@ -127,6 +129,66 @@ PRESETS["cartpole-per"] = dataclasses.replace(
 )
 PRESETS["lunarlander-per"] = dataclasses.replace(
     PRESETS["lunarlander"], replay=dataclasses.replace(PRESETS["lunarlander"].replay, prioritized=True)
+)
+
+
+# CleanRL's c51_jax.py on classic control (CartPole-v1, Acrobot-v1, MountainCar-v0 via --env-id):
+# 101 atoms on [-100, 100], Adam 2.5e-4 with epsilon 0.01 / batch size; the rest as ``cartpole``.
+PRESETS["c51"] = dataclasses.replace(
+    CLEANRL,
+    network=dataclasses.replace(CLEANRL.network, distributional=True, num_atoms=101, v_min=-100.0, v_max=100.0),
+    optim=dataclasses.replace(CLEANRL.optim, adam_eps=0.01 / CLEANRL.replay.batch_size),
+)
+RAINBOW_REPLAY = ReplayConfig(n_step=3, gamma=0.99, prioritized=True, alpha=0.5, beta0=0.4)
+
+
+def rainbow_network(**fields) -> NetworkConfig:
+    """Rainbow's head: dueling C51 over 51 atoms, noisy layers with sigma0 0.5; ``fields``: the
+    rest (torso, sizes, support)."""
+    return NetworkConfig(dueling=True, distributional=True, num_atoms=51, noisy=True, noisy_sigma0=0.5, **fields)
+
+
+# Rainbow for vector observations (LunarLander-v3; CartPole-v1 via --env-id): the ``lunarlander``
+# settings (128-128, Adam 5e-4, Polyak 0.005 every update, batch 128, one update every 4 steps)
+# with Rainbow's parts; epsilon is 0 (the noisy layers explore), evaluation greedy on the mean
+# weights.
+PRESETS["rainbow"] = TrainConfig(
+    env_id="LunarLander-v3",
+    total_steps=500_000,
+    network=rainbow_network(hidden_sizes=(128, 128), v_min=-100.0, v_max=100.0),
+    optim=OptimizerConfig(learning_rate=5e-4, adam_eps=1.5e-4, max_grad_norm=10.0),
+    agent=AgentConfig(double=True, target_update_period=1, tau=0.005),
+    replay=dataclasses.replace(RAINBOW_REPLAY, capacity=100_000, batch_size=128),
+    loop=LoopConfig(learning_starts=10_000, train_freq=4, log_every=10_000, eval_every=50_000),
+)
+# "Revisiting Rainbow" (Obando-Ceron & Castro 2021) on MinAtar: Adam 1e-4 with epsilon 3.125e-4,
+# batch 32, buffer 100k, 3-step, 51 atoms on [-100, 100], an update every 4 steps, the target
+# copied every 1000 steps (250 updates), replay start 1000; evaluation as ``minatar``'s (epsilon
+# 0.05), so the two compare.
+PRESETS["rainbow-minatar"] = TrainConfig(
+    env_id="MinAtar/Breakout-v1",
+    num_seeds=4,
+    total_steps=5_000_000,
+    network=rainbow_network(torso="minatar", v_min=-100.0, v_max=100.0),
+    optim=OptimizerConfig(learning_rate=1e-4, adam_eps=3.125e-4),
+    agent=AgentConfig(double=True, target_update_period=250),
+    replay=dataclasses.replace(RAINBOW_REPLAY, capacity=100_000, batch_size=32),
+    loop=LoopConfig(
+        learning_starts=1_000, train_freq=4, log_every=50_000, eval_every=100_000, eval_episodes=10, eval_epsilon=0.05
+    ),
+)
+# Hessel et al. 2018 on Atari (meant for a GPU): Adam 6.25e-5 with epsilon 1.5e-4, batch 32,
+# 3-step, alpha 0.5, beta 0.4 -> 1, 51 atoms on [-10, 10], sigma0 0.5, an update every 4 agent
+# steps, the target copied every 8,000 agent steps (32k frames: 2,000 updates), replay start 20k
+# agent steps; the Nature CNN, buffer and evaluation of the ``atari`` preset.
+PRESETS["rainbow-atari"] = dataclasses.replace(
+    PRESETS["atari"],
+    network=rainbow_network(torso="nature", v_min=-10.0, v_max=10.0),
+    optim=OptimizerConfig(learning_rate=6.25e-5, adam_eps=1.5e-4),
+    agent=AgentConfig(double=True, target_update_period=2_000),
+    replay=dataclasses.replace(RAINBOW_REPLAY, capacity=1_000_000, batch_size=32),
+    explore=ExplorationConfig(),
+    loop=dataclasses.replace(PRESETS["atari"].loop, learning_starts=20_000, train_freq=4),
 )
 
 

@@ -61,6 +61,62 @@ def n_step_target(r_t, discount_t, v_t):
     return ret + discount * v_t
 
 
+def categorical_l2_project(z_p, probs, z_q):
+    """Project the distribution ``probs`` on atoms ``z_p`` onto the support ``z_q`` (Bellemare et
+    al. 2017, Algorithm 1; rlax's argument order).
+
+    Each atom's mass is split between the two atoms of ``z_q`` around it, in proportion to
+    closeness (the triangle kernel ``max(0, 1 - |z_p - z_q[j]| / gap_j)``, with the gap to
+    ``z_q[j]``'s neighbour on that side); atoms outside ``[z_q[0], z_q[-1]]`` are clipped onto the
+    edge atoms first. So mass is conserved and a projection onto its own support is the identity.
+    ``z_q`` must be increasing; it may be unevenly spaced.
+
+    Shapes: ``z_p [Np], probs [Np], z_q [Nq] -> [Nq]``.
+    """
+    z = jnp.clip(z_p, z_q[0], z_q[-1])[None, :]  # [1, Np]
+    atoms = z_q[:, None]  # [Nq, 1]
+    gap_up = jnp.concatenate([z_q[1:] - z_q[:-1], jnp.ones((1,), z_q.dtype)])[:, None]  # to the atom above
+    gap_down = jnp.concatenate([jnp.ones((1,), z_q.dtype), z_q[1:] - z_q[:-1]])[:, None]  # to the atom below
+    offset = z - atoms
+    distance = jnp.where(offset >= 0, offset / gap_up, -offset / gap_down)
+    return jnp.sum(jnp.clip(1.0 - distance, 0.0, 1.0) * probs[None, :], axis=-1)
+
+
+def categorical_cross_entropy(target_probs, logits):
+    """``-sum_i target_probs[i] * log_softmax(logits)[i]``: ``[N], [N] -> []``."""
+    return -jnp.sum(target_probs * jax.nn.log_softmax(logits))
+
+
+def categorical_double_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t, q_t_selector):
+    """Categorical (C51) Q-learning loss with the bootstrap action picked by ``q_t_selector``.
+
+    The target distribution puts the probabilities ``softmax(q_logits_t[a*])`` on the shifted
+    atoms ``r_t + discount_t * q_atoms_t``, with ``a* = argmax_a q_t_selector[a]``, projected
+    onto ``q_atoms_tm1`` (``categorical_l2_project``); the loss is its cross-entropy with
+    ``softmax(q_logits_tm1[a_tm1])``. The target is wrapped in ``stop_gradient``; a terminal
+    transition (``discount_t = 0``) puts all the mass on the atoms around ``r_t``. Returns the
+    per-sample cross-entropy, which prioritised replay also takes as the priority (Rainbow).
+
+    Shapes: ``q_atoms_tm1 [N], q_logits_tm1 [A, N], a_tm1 [], r_t [], discount_t [],
+    q_atoms_t [N], q_logits_t [A, N], q_t_selector [A] -> []``.
+    """
+    best = jnp.argmax(q_t_selector)
+    target_atoms = r_t + discount_t * q_atoms_t
+    target = categorical_l2_project(target_atoms, jax.nn.softmax(q_logits_t[best]), q_atoms_tm1)
+    return categorical_cross_entropy(jax.lax.stop_gradient(target), q_logits_tm1[a_tm1])
+
+
+def categorical_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t):
+    """Categorical (C51) Q-learning loss (Bellemare et al. 2017): ``categorical_double_q_learning``
+    with the bootstrap action ``argmax_a E[Z_t(a)]`` of the target distribution itself.
+
+    Shapes: ``q_atoms_tm1 [N], q_logits_tm1 [A, N], a_tm1 [], r_t [], discount_t [],
+    q_atoms_t [N], q_logits_t [A, N] -> []``.
+    """
+    q_t = jnp.sum(jax.nn.softmax(q_logits_t) * q_atoms_t, axis=-1)
+    return categorical_double_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t, q_t)
+
+
 def l2_loss(x):
     """``0.5 * x**2`` (elementwise)."""
     return 0.5 * jnp.square(x)

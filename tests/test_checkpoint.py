@@ -17,7 +17,7 @@ import pytest
 from envs_for_tests import counting_config
 
 from jaxdqn import cli
-from jaxdqn.config import LoopConfig, ReplayConfig
+from jaxdqn.config import ExplorationConfig, LoopConfig, NetworkConfig, ReplayConfig
 from jaxdqn.core import seed_keys
 from jaxdqn.host.checkpoint import RunCheckpoints, checkpoint_dir, is_key
 from jaxdqn.host.loop import LoopState
@@ -251,3 +251,26 @@ def test_a_checkpoint_of_the_earlier_loop_layout_resumes(tmp_path, monkeypatch):
     reader.close()
     resumed = resume(tmp_path / "run", total_steps=300, progress=False)
     assert resumed.summary["total_steps"] == 300
+
+
+def test_a_noisy_distributional_run_resumes_bit_for_bit(tmp_path):
+    """Resumed mid-block (the checkpoint at 150 steps falls inside the first block of network
+    noise), a Rainbow-style run continues exactly as the run that was never interrupted."""
+    network = NetworkConfig(hidden_sizes=(16,), distributional=True, num_atoms=11, v_min=-5.0, v_max=5.0, noisy=True)
+    cfg = counting_config(
+        network=network,
+        explore=ExplorationConfig(),  # epsilon 0: the noisy layers choose
+        replay=ReplayConfig(capacity=1000, batch_size=16, prioritized=True),
+        loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=150, eval_episodes=2),
+    )
+    whole = train(dataclasses.replace(cfg, out=str(tmp_path / "whole")), progress=False)
+    halves = dataclasses.replace(cfg, out=str(tmp_path / "halves"), total_steps=150, schedule_steps=300)
+    train(halves, progress=False)
+    loop = RunCheckpoints(tmp_path / "halves", create=False)
+    restored = loop.restore(build_core(cfg, 2, obs_shape=(1,)).init(seed_keys(0, 2), np.zeros(1, np.float32)))
+    loop.close()
+    assert restored.loop.network_noise is not None and restored.loop.iteration % 256 != 0  # mid-block
+    resumed = resume(tmp_path / "halves", total_steps=300, progress=False)
+    np.testing.assert_array_equal(np.asarray(resumed.state.agent.params), np.asarray(whole.state.agent.params))
+    np.testing.assert_array_equal(np.asarray(resumed.state.replay.action), np.asarray(whole.state.replay.action))
+    assert (tmp_path / "halves" / "metrics.jsonl").read_bytes() == (tmp_path / "whole" / "metrics.jsonl").read_bytes()

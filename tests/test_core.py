@@ -97,7 +97,7 @@ def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
     for t, obs, reward, term, trunc in host_stream(seeds or range(num_seeds), steps):
         k = t % core.noise_block
         if k == 0:
-            state, noise, scheduled = core.exploration(state, t)
+            state, noise, scheduled, _ = core.exploration(state, t)
             plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), NUM_ACTIONS, np)
         if host_q:
             host_q.bind(np.asarray(state.acting_params))
@@ -167,7 +167,7 @@ def test_host_acting_takes_the_device_actions():
     assert len(metrics_host) == len(metrics_device) > 0
 
 
-ENTRY_POINTS = ("q_values", "learn", "extend", "exploration_member", "init_member")
+ENTRY_POINTS = ("q_values_member", "learn", "extend", "exploration_member", "init_member")
 
 
 @pytest.mark.parametrize("prioritized", [False, True])
@@ -177,7 +177,7 @@ def test_entry_points_compile_once(caplog, prioritized):
         run(core, core_lib.seed_keys(0, 2), steps=40, train_from=10)  # many calls of every entry point
     compiles = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     counts = {name: sum(f"Compiling {name}" in m or f"jit({name})" in m for m in compiles) for name in ENTRY_POINTS}
-    assert counts["q_values"] == counts["learn"] == counts["extend"] == counts["exploration_member"] == 1, counts
+    assert counts["q_values_member"] == counts["learn"] == counts["extend"] == counts["exploration_member"] == 1, counts
     assert max(counts.values()) == 1, counts
 
 
@@ -228,8 +228,9 @@ def test_train_step_learns_and_reports_per_seed_metrics():
 def test_exploration_draws_a_new_block_with_the_schedules_epsilons():
     core = build()
     state = core.init(core_lib.seed_keys(0, 2), np.zeros(OBS_DIM, np.float32))
-    state, first, epsilon = core.exploration(state, 0)
-    state, second, later = core.exploration(state, 16)
+    state, first, epsilon, no_network_noise = core.exploration(state, 0)
+    state, second, later, _ = core.exploration(state, 16)
+    assert no_network_noise is None  # no noisy layers
     first, second = np.asarray(first), np.asarray(second)
     assert first.shape == second.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(first, second)
     assert min(first.min(), second.min()) >= 0.0 and max(first.max(), second.max()) < 1.0

@@ -154,8 +154,8 @@ def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch,
 
     def counting_bind(self, params):  # the loop calls the bound forward
         bind(self, params)
-        forward = self.forward
-        self.forward = lambda obs: calls.append(1) or forward(obs)
+        bound = self.bound
+        self.bound = lambda *args: calls.append(1) or bound(*args)
 
     monkeypatch.setattr(host_acting.HostQ, "bind", counting_bind)
     cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=end_e, exploration_fraction=0.3))

@@ -13,7 +13,7 @@ from envs_for_tests import counting_config as small
 
 from jaxdqn import cli, sum_tree
 from jaxdqn import core as core_lib
-from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
+from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, hyper_of
 from jaxdqn.host.loop import NonFiniteError
 from jaxdqn.host.training import train
 from jaxdqn.presets import get_preset
@@ -133,7 +133,8 @@ def test_cartpole_preset_is_cleanrl():
     assert (cfg.replay.capacity, cfg.replay.batch_size, cfg.replay.gamma, cfg.replay.n_step) == (10_000, 128, 0.99, 1)
     assert (cfg.loop.train_freq, cfg.loop.learning_starts) == (10, 10_000)
     assert cfg.agent.target_update_period * cfg.loop.train_freq == 500 and cfg.agent.tau == 1.0
-    assert (cfg.explore.start_e, cfg.explore.end_e, cfg.explore.exploration_fraction) == (1.0, 0.05, 0.5)
+    hyper = hyper_of(cfg)
+    assert (hyper.start_e, hyper.end_e, float(hyper.exploration_fraction)) == (1.0, 0.05, 0.5)
 
 
 @pytest.mark.parametrize(
@@ -325,8 +326,8 @@ def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_sch
     cfg = small(total_steps=1_000, schedule_steps=10_000, explore=ExplorationConfig(exploration_fraction=0.5))
     core = build_core(cfg, num_actions=2, obs_shape=(1,))
     state = core.init(core_lib.member_keys(0, np.arange(cfg.num_seeds)), np.zeros(1, np.float32))
-    _, _, epsilon = core.exploration(state, 2_000)  # vector step 2,000 of the 2 envs: env step 4,000
-    assert float(epsilon[0, 0]) > cfg.explore.end_e + 0.05  # over total_steps the decay would have ended
+    _, _, epsilon, _ = core.exploration(state, 2_000)  # vector step 2,000 of the 2 envs: env step 4,000
+    assert float(epsilon[0, 0]) > hyper_of(cfg).end_e + 0.05  # over total_steps the decay would have ended
 
 
 def test_a_run_samples_with_the_sampler_its_config_names(monkeypatch):

@@ -33,7 +33,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxdqn.host import distributed
-from jaxdqn.host.loop import RENAMED_FIELDS, LoopState
+from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
 from jaxdqn.types import TrainState
 
 CHECKPOINTS = "checkpoints"
@@ -171,7 +171,7 @@ class RunCheckpoints:
         for item, names in expected.items():
             found = set(saved[item].tree)
             if item == "loop":
-                found = {RENAMED_FIELDS.get(name, name) for name in found}
+                found = {RENAMED_FIELDS.get(name, name) for name in found} | ADDED_FIELDS
             if found != names:
                 raise ValueError(
                     f"checkpoint {step} in {self.directory} holds a {item} with fields {sorted(found)}, but this "

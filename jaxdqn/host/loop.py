@@ -34,6 +34,8 @@ from jaxdqn.types import Rows, TrainState
 
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
+# LoopState fields that checkpoints of earlier versions lack (the field's default applies)
+ADDED_FIELDS = frozenset({"network_noise"})
 
 
 class NonFiniteError(FloatingPointError):
@@ -54,6 +56,7 @@ class LoopState:
     noise: np.ndarray | None  # [S, K, E, W] float32 the actor's uniforms of the current block
     scheduled: np.ndarray | None  # [S, K] float32 the actor's scheduled values (epsilon) of the block
     metrics: dict | None  # the latest update's metrics {name: [S]} (device arrays until fetched)
+    network_noise: np.ndarray | None = None  # [S, K, E, D] float32 a noisy network's noise of the block
 
     @classmethod
     def begin(cls, obs: np.ndarray, iteration: int = 0, num_evals: int = 0) -> LoopState:
@@ -69,6 +72,7 @@ class LoopState:
             noise=None,
             scheduled=None,
             metrics=None,
+            network_noise=None,
         )
 
     def to_tree(self) -> dict:
@@ -78,7 +82,7 @@ class LoopState:
 
     @classmethod
     def from_tree(cls, tree: dict) -> LoopState:
-        """From ``to_tree``'s layout, or an earlier version's (``RENAMED_FIELDS``)."""
+        """From ``to_tree``'s layout, or an earlier version's (``RENAMED_FIELDS``, ``ADDED_FIELDS``)."""
         tree = {RENAMED_FIELDS.get(name, name): value for name, value in tree.items()}
         return cls(**{**tree, "iteration": int(tree["iteration"]), "num_evals": int(tree["num_evals"])})
 
@@ -155,6 +159,7 @@ class Acting:
         self.host_q = core.host_q(example_obs) if core.host_q else None
         self.plan: Any = None
         self.needs_q = np.ones(0, bool)  # [K], set by new_block
+        self.network_noise: np.ndarray | None = None  # [K, S, E, D], set by new_block
         self.bind(state)
 
     def bind(self, state: TrainState) -> None:
@@ -162,18 +167,22 @@ class Acting:
         if self.host_q:
             self.host_q.bind(np.asarray(state.acting_params))
 
-    def new_block(self, noise: np.ndarray, scheduled: np.ndarray) -> None:
-        """``noise [S, K, E, W]`` and ``scheduled [S, K]`` as ``Core.exploration`` gives them."""
+    def new_block(self, noise: np.ndarray, scheduled: np.ndarray, network_noise: np.ndarray | None = None) -> None:
+        """``noise [S, K, E, W]``, ``scheduled [S, K]`` and ``network_noise [S, K, E, D]`` (a
+        noisy network's, else ``None``) as ``Core.exploration`` gives them."""
         self.plan = self.core.actor.prepare(noise, scheduled, self.num_actions, np)
         self.needs_q = self.core.actor.needs_q(self.plan)
+        # step first, each step's [S, E, D] contiguous
+        self.network_noise = None if network_noise is None else np.ascontiguousarray(np.moveaxis(network_noise, 1, 0))
 
     def actions(self, state: TrainState, obs: np.ndarray, k: int) -> np.ndarray:
         """``[S, E]`` actions for ``obs [S, E, ...]`` at step ``k`` of the block."""
         if not self.needs_q[k]:
             return self.choose(self.plan, k, None, np)
+        noise = None if self.network_noise is None else self.network_noise[k]
         if self.host_q:
-            return self.choose(self.plan, k, self.host_q.forward(obs), np)
-        return self.choose(self.plan, k, np.asarray(self.core.q_values(state.acting_params, obs)), np)
+            return self.choose(self.plan, k, self.host_q.forward(obs, noise), np)
+        return self.choose(self.plan, k, np.asarray(self.core.q_values(state.acting_params, obs, noise)), np)
 
 
 class Progress(NamedTuple):
@@ -302,15 +311,16 @@ def training_loop(
     stage = run_stage(cfg, envs)
     acting = Acting(core, state, np.zeros(envs.obs_shape, envs.obs_dtype), envs.num_actions)
     if host.noise is not None and host.scheduled is not None:  # a restored run, mid-block
-        acting.new_block(host.noise, host.scheduled)
+        acting.new_block(host.noise, host.scheduled, host.network_noise)
 
     for it in range(host.iteration, last + 1):
         before, step = it * num_envs, (it + 1) * num_envs
         k = it % core.noise_block
         if k == 0 or host.noise is None or host.scheduled is None:
-            state, noise, scheduled = core.exploration(state, it - k)
+            state, noise, scheduled, network_noise = core.exploration(state, it - k)
             host.noise, host.scheduled = np.asarray(noise), np.asarray(scheduled)
-            acting.new_block(host.noise, host.scheduled)
+            host.network_noise = None if network_noise is None else np.asarray(network_noise)
+            acting.new_block(host.noise, host.scheduled, host.network_noise)
         actions = acting.actions(state, host.obs, k)
         if step > loop.learning_starts:
             updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)

@@ -119,6 +119,8 @@ def build_core(
         host_acting=cfg.loop.host_acting,
         actor_placement=actor_placement,
         learner_placement=learner_placement,
+        # sizes a noisy network's acting noise (its size depends on the shape only)
+        example_obs=None if obs_shape is None else jax.ShapeDtypeStruct(tuple(obs_shape), np.float32),
     )
 
 
