@@ -1,5 +1,8 @@
 """Training speed on CartPole-v1 with the ``cartpole`` preset's hyperparameters, against peers.
 
+``--presets cartpole c51 rainbow`` also times other presets on CartPole-v1 (their own
+hyperparameters, the env switched to CartPole), each beside the others in the same invocation.
+
 jaxdqn runs S seeds in one process (``--seeds``, default 1 4 16 64); Stable-Baselines3's DQN (and
 SBX's, when installed) run one seed with the same hyperparameters. Every run is the full training
 loop for ``--steps`` env steps per seed, learning included, timed end to end (jit compilation
@@ -12,6 +15,7 @@ temporary folder, and the timed run reads it. ``--cache cold warm`` measures bot
 
     pip install torch==2.13.0 -e ".[bench]"   # CPU torch for the SB3 peer
     python benchmarks/sps.py [--steps 100000] [--seeds 1 4 16 64] [--peers sb3 sbx] [--cache cold warm]
+        [--presets cartpole c51 rainbow]
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ PEER_KWARGS = dict(  # CleanRL's dqn_jax.py CartPole settings in SB3's names
 )
 
 
-def run_jaxdqn(num_seeds: int, steps: int) -> dict:
+def run_jaxdqn(num_seeds: int, steps: int, preset_name: str = "cartpole") -> dict:
     from jaxdqn.cli import use_compilation_cache, use_two_cpu_devices
 
     use_two_cpu_devices()  # as `jaxdqn train` does: the learner gets its own CPU device
@@ -51,9 +55,9 @@ def run_jaxdqn(num_seeds: int, steps: int) -> dict:
     from jaxdqn.host.training import train
     from jaxdqn.presets import get_preset
 
-    preset = get_preset("cartpole")
+    preset = get_preset(preset_name)
     loop = dataclasses.replace(preset.loop, eval_every=0, eval_episodes=1, log_every=steps)
-    cfg = dataclasses.replace(preset, num_seeds=num_seeds, total_steps=steps, loop=loop)
+    cfg = dataclasses.replace(preset, env_id="CartPole-v1", num_seeds=num_seeds, total_steps=steps, loop=loop)
     start = time.perf_counter()
     train(cfg, progress=False)
     wall = time.perf_counter() - start
@@ -79,7 +83,8 @@ def run_peer(name: str, steps: int) -> dict:
 
 
 def one(kind: str, num_seeds: int, steps: int) -> None:
-    result = run_jaxdqn(num_seeds, steps) if kind == "jaxdqn" else run_peer(kind, steps)
+    """``kind``: ``jaxdqn:PRESET``, ``sb3`` or ``sbx``."""
+    result = run_jaxdqn(num_seeds, steps, kind.split(":")[1]) if kind.startswith("jaxdqn") else run_peer(kind, steps)
     result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(result))
 
@@ -100,13 +105,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--peers", nargs="*", default=["sb3", "sbx"])
     parser.add_argument("--cache", nargs="+", choices=["cold", "warm"], default=["cold"])
+    parser.add_argument("--presets", nargs="+", default=["cartpole"])
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         return one(args.one, args.seeds[0], args.steps)
 
     print(
-        f"# CartPole-v1, cartpole preset, {args.steps} env steps per seed; {platform.machine()}, "
+        f"# CartPole-v1, presets {', '.join(args.presets)}, {args.steps} env steps per seed; {platform.machine()}, "
         f"{platform.processor() or platform.platform()}, Python {platform.python_version()}, "
         f"{time.strftime('%Y-%m-%d')}"
     )
@@ -132,12 +138,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for num_seeds in args.seeds:
             for mode in args.cache:
-                cache = "off" if mode == "cold" else folder
-                if mode == "warm":
-                    measure("jaxdqn", num_seeds, args.steps, cache)  # compiles into the cache, untimed
-                result = measure("jaxdqn", num_seeds, args.steps, cache)
-                if result:
-                    row(f"jaxdqn ({mode} cache)", num_seeds, result)
+                for preset in args.presets:
+                    kind = f"jaxdqn:{preset}"
+                    cache = "off" if mode == "cold" else folder
+                    if mode == "warm":
+                        measure(kind, num_seeds, args.steps, cache)  # compiles into the cache, untimed
+                    result = measure(kind, num_seeds, args.steps, cache)
+                    if result:
+                        name = "jaxdqn" if preset == "cartpole" else f"jaxdqn {preset}"
+                        row(f"{name} ({mode} cache)", num_seeds, result)
 
 
 if __name__ == "__main__":

@@ -86,7 +86,10 @@ def q_learning_loss(
         if key is None:  # one online pass over both observation batches
             q_tm1, q_t_selector = jnp.split(q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t])), 2)
         else:
-            q_tm1, q_t_selector = q_values(params, batch.obs_tm1, online_key), q_values(params, batch.obs_t, selector_key)
+            q_tm1, q_t_selector = (
+                q_values(params, batch.obs_tm1, online_key),
+                q_values(params, batch.obs_t, selector_key),
+            )
         # the selector gets no gradient
         td = jax.vmap(targets.double_q_learning)(
             q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value, jax.lax.stop_gradient(q_t_selector)

@@ -21,9 +21,8 @@ layer uses its mean weights.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax

@@ -66,20 +66,27 @@ def categorical_l2_project(z_p, probs, z_q):
     al. 2017, Algorithm 1; rlax's argument order).
 
     Each atom's mass is split between the two atoms of ``z_q`` around it, in proportion to
-    closeness (the triangle kernel ``max(0, 1 - |z_p - z_q[j]| / gap_j)``, with the gap to
-    ``z_q[j]``'s neighbour on that side); atoms outside ``[z_q[0], z_q[-1]]`` are clipped onto the
-    edge atoms first. So mass is conserved and a projection onto its own support is the identity.
-    ``z_q`` must be increasing; it may be unevenly spaced.
+    closeness: an atom at ``z`` with ``z_q[j] <= z <= z_q[j+1]`` gives ``(z_q[j+1] - z) / (z_q[j+1]
+    - z_q[j])`` of its mass to ``z_q[j]`` and the rest to ``z_q[j+1]``. Atoms outside ``[z_q[0],
+    z_q[-1]]`` are clipped onto the edge atoms first. So mass is conserved and a projection onto
+    its own support is the identity. ``z_q`` must be increasing; it may be unevenly spaced. The
+    neighbours are found by binary search and the mass added by a scatter, ``O(Np log Nq)``: the
+    dense form (an ``[Nq, Np]`` matrix of weights) costs a batched update many times more.
 
     Shapes: ``z_p [Np], probs [Np], z_q [Nq] -> [Nq]``.
     """
-    z = jnp.clip(z_p, z_q[0], z_q[-1])[None, :]  # [1, Np]
-    atoms = z_q[:, None]  # [Nq, 1]
-    gap_up = jnp.concatenate([z_q[1:] - z_q[:-1], jnp.ones((1,), z_q.dtype)])[:, None]  # to the atom above
-    gap_down = jnp.concatenate([jnp.ones((1,), z_q.dtype), z_q[1:] - z_q[:-1]])[:, None]  # to the atom below
-    offset = z - atoms
-    distance = jnp.where(offset >= 0, offset / gap_up, -offset / gap_down)
-    return jnp.sum(jnp.clip(1.0 - distance, 0.0, 1.0) * probs[None, :], axis=-1)
+    num_atoms = z_q.shape[0]
+    z = jnp.clip(z_p, z_q[0], z_q[-1])
+    upper = jnp.clip(jnp.searchsorted(z_q, z, side="right", method="scan_unrolled"), 1, num_atoms - 1)
+    lower = upper - 1
+    to_upper = (z - z_q[lower]) / (z_q[upper] - z_q[lower])
+    return jnp.zeros_like(z_q).at[lower].add(probs * (1.0 - to_upper)).at[upper].add(probs * to_upper)
+
+
+def select_action(x, a):
+    """``x[a]`` of ``x [A, ...]`` as a one-hot contraction: the same value, and under ``vmap`` a
+    dense product whose gradient is dense too (a gather's is a scatter, slow on CPU)."""
+    return jnp.tensordot(jax.nn.one_hot(a, x.shape[0], dtype=x.dtype), x, axes=1)
 
 
 def categorical_cross_entropy(target_probs, logits):
@@ -87,7 +94,9 @@ def categorical_cross_entropy(target_probs, logits):
     return -jnp.sum(target_probs * jax.nn.log_softmax(logits))
 
 
-def categorical_double_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t, q_t_selector):
+def categorical_double_q_learning(
+    q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t, q_t_selector
+):
     """Categorical (C51) Q-learning loss with the bootstrap action picked by ``q_t_selector``.
 
     The target distribution puts the probabilities ``softmax(q_logits_t[a*])`` on the shifted
@@ -102,8 +111,8 @@ def categorical_double_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discoun
     """
     best = jnp.argmax(q_t_selector)
     target_atoms = r_t + discount_t * q_atoms_t
-    target = categorical_l2_project(target_atoms, jax.nn.softmax(q_logits_t[best]), q_atoms_tm1)
-    return categorical_cross_entropy(jax.lax.stop_gradient(target), q_logits_tm1[a_tm1])
+    target = categorical_l2_project(target_atoms, jax.nn.softmax(select_action(q_logits_t, best)), q_atoms_tm1)
+    return categorical_cross_entropy(jax.lax.stop_gradient(target), select_action(q_logits_tm1, a_tm1))
 
 
 def categorical_q_learning(q_atoms_tm1, q_logits_tm1, a_tm1, r_t, discount_t, q_atoms_t, q_logits_t):
