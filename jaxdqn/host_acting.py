@@ -13,10 +13,10 @@ flax parameter subtree with a leading member axis ``S`` (``[S, *shape]``; vector
 to broadcast over the batch), and ``forward(x [S, N, ...], noise) -> y``, where ``noise`` is the
 module's subtree of the ``"noise"`` collection of noisy layers (leaves ``[S, N, n]``: one draw per
 row), passed only to a module with noisy layers, so ``forward(x)`` serves a module without;
-``numpy_forward`` gives ``None`` where the module has none. Binding once per update leaves the per-step call with the matmuls alone (no lookups). MLP
-torsos, ``NoisyDense``, ``QHead``, ``DuelingHead``, ``CategoricalHead`` and ``QNetwork`` have one;
-a new torso or head declares one with ``@register_numpy_forward(MyHead)``, a builder ``module ->
-bind | None``. It must equal the flax module up to float32 rounding. The registry matches the
+``numpy_forward`` gives ``None`` where the module has none. Binding once per update leaves the
+per-step call with the matmuls alone (no lookups). MLP torsos, ``NoisyDense``, ``QHead``,
+``DuelingHead``, ``CategoricalHead`` and ``QNetwork`` have one; a new torso or head declares one
+with ``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the flax module up to float32 rounding. The registry matches the
 exact type, not its bases: a subclass that changes ``__call__`` must not act with its parent's
 arithmetic.
 
