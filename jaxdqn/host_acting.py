@@ -16,9 +16,9 @@ row), passed only to a module with noisy layers, so ``forward(x)`` serves a modu
 ``numpy_forward`` gives ``None`` where the module has none. Binding once per update leaves the
 per-step call with the matmuls alone (no lookups). MLP torsos, ``NoisyDense``, ``QHead``,
 ``DuelingHead``, ``CategoricalHead`` and ``QNetwork`` have one; a new torso or head declares one
-with ``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the flax module up to float32 rounding. The registry matches the
-exact type, not its bases: a subclass that changes ``__call__`` must not act with its parent's
-arithmetic.
+with ``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the
+flax module up to float32 rounding. The registry matches the exact type, not its bases: a
+subclass that changes ``__call__`` must not act with its parent's arithmetic.
 
 ``HostQ(network, params_tree, example_obs, noise_tree=None)`` reads where each leaf sits in the
 flat ``[P]`` parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``)
