@@ -1,7 +1,8 @@
 """MinAtar Breakout-v1 and SpaceInvaders-v1 with the ``minatar`` preset: 4 seeds, 1M steps each.
 
 Each game runs ``jaxdqn train --preset minatar --env-id MinAtar/GAME`` in its own process into
-``ROOT/GAME`` (default ``runs/minatar``). The update is the cost here (batch 32 every step, about
+``ROOT/GAME`` (default ``runs/minatar``); ``--presets minatar rainbow-minatar`` runs each preset
+into ``ROOT/PRESET/GAME`` instead, and tables them side by side. The update is the cost here (batch 32 every step, about
 1.5 ms per seed-update on 2 cores), so a game takes hours: a game whose folder holds checkpoints
 but no ``summary.json`` is continued with ``jaxdqn train --resume``, and a finished one is kept,
 so the script can be stopped and started again. Then prints final eval return (mean +- std, IQM;
@@ -27,7 +28,7 @@ from jaxdqn.host.plots import load_curves
 GAMES = ("Breakout-v1", "SpaceInvaders-v1")
 
 
-def train_game(game: str, out: Path, num_seeds: int, total_steps: int) -> None:
+def train_game(game: str, out: Path, num_seeds: int, total_steps: int, preset: str = "minatar") -> None:
     """Train ``MinAtar/GAME`` into ``out``, continuing a run that was stopped."""
     if (out / "summary.json").exists():
         print(f"{out}: finished, kept", flush=True)
@@ -35,19 +36,22 @@ def train_game(game: str, out: Path, num_seeds: int, total_steps: int) -> None:
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         cmd = ["jaxdqn", "train", "--resume", str(out)]
     else:
-        cmd = ["jaxdqn", "train", "--preset", "minatar", "--env-id", f"MinAtar/{game}"]
+        cmd = ["jaxdqn", "train", "--preset", preset, "--env-id", f"MinAtar/{game}"]
         cmd += ["--num-seeds", str(num_seeds), "--total-steps", str(total_steps), "--out", str(out)]
     print("$", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
 
 
-def plot(game: str, run: Path, num_seeds: int) -> Path:
-    lines = [
-        ("training episodes", run, "episodic_return", 50_000),
-        ("evaluation (epsilon 0.05)", run, "eval_return", None),
-    ]
+def plot(game: str, runs: dict[str, Path], num_seeds: int) -> Path:
+    """One PNG of ``game``: training and evaluation curves of each preset's run."""
+    lines = []
+    for preset, run in runs.items():
+        prefix = f"{preset}: " if len(runs) > 1 else ""
+        lines.append((f"{prefix}training episodes", run, "episodic_return", 50_000))
+        lines.append((f"{prefix}evaluation (epsilon 0.05)", run, "eval_return", None))
     title = f"MinAtar/{game}: {num_seeds} seeds, mean and 95% bootstrap CI"
-    return curves_png(lines, "episodic return", title, f"minatar_{game.split('-')[0].lower()}")
+    suffix = "" if list(runs) == ["minatar"] else "_" + "_".join(runs)
+    return curves_png(lines, "episodic return", title, f"minatar_{game.split('-')[0].lower()}{suffix}")
 
 
 def table_row(game: str, run: Path) -> str:
@@ -71,20 +75,27 @@ def table_row(game: str, run: Path) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--games", nargs="+", default=list(GAMES), choices=GAMES)
+    parser.add_argument("--presets", nargs="+", default=["minatar"])
     parser.add_argument("--root", type=Path, default=Path("runs/minatar"))
     parser.add_argument("--num-seeds", type=int, default=4)
     parser.add_argument("--total-steps", type=int, default=1_000_000)
     parser.add_argument("--plot-only", action="store_true", help="report and plot the runs as they are")
     args = parser.parse_args()
+
+    def run_dir(preset: str, game: str) -> Path:
+        return args.root / game if args.presets == ["minatar"] else args.root / preset / game
+
     if not args.plot_only:
         for game in args.games:
-            train_game(game, args.root / game, args.num_seeds, args.total_steps)
-    print("| game | seeds x steps | final eval return (mean +- std) | IQM | wall (s) | SPS (all seeds) |")
-    print("|---|---|---|---|---|---|")
+            for preset in args.presets:
+                train_game(game, run_dir(preset, game), args.num_seeds, args.total_steps, preset)
+    print("| preset | game | seeds x steps | final eval return (mean +- std) | IQM | wall (s) | SPS (all seeds) |")
+    print("|---|---|---|---|---|---|---|")
     for game in args.games:
-        run = args.root / game
-        print(table_row(game, run))
-        print(f"  plot: {plot(game, run, args.num_seeds)}")
+        runs = {preset: run_dir(preset, game) for preset in args.presets if run_dir(preset, game).is_dir()}
+        for preset, run in runs.items():
+            print(f"| {preset} " + table_row(game, run))
+        print(f"  plot: {plot(game, runs, args.num_seeds)}")
 
 
 if __name__ == "__main__":
