@@ -44,8 +44,9 @@ def step_calls(cfg, num_seeds: int):
     obs = envs.reset()
     core = build_core(cfg, envs.num_actions, num_seeds, envs.obs_shape, envs.frame_stack)
     holder = {"state": core.init(seed_keys(0, num_seeds), np.zeros(envs.obs_shape, envs.obs_dtype))}
-    holder["state"], noise, scheduled, _ = core.exploration(holder["state"], 0)
+    holder["state"], noise, scheduled, network_noise = core.exploration(holder["state"], 0)
     plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), envs.num_actions, np)
+    step_noise = None if network_noise is None else np.asarray(network_noise)[:, 0]  # a noisy network's, [S, E, D]
     period = cfg.loop.train_freq
     stage = RowStage(num_seeds, period, 1, envs.obs_shape, envs.obs_dtype)
     actions, zeros = np.zeros((num_seeds, 1), np.int32), np.zeros((num_seeds, 1), bool)
@@ -57,7 +58,7 @@ def step_calls(cfg, num_seeds: int):
     envs.close()
 
     def device_act():
-        core.actor.choose(plan, 0, np.asarray(core.q_values(holder["state"].acting_params, obs)), np)
+        core.actor.choose(plan, 0, np.asarray(core.q_values(holder["state"].acting_params, obs, step_noise)), np)
 
     def train():
         holder["state"], metrics = core.train_step(holder["state"], *staged, 0)
@@ -69,7 +70,7 @@ def step_calls(cfg, num_seeds: int):
     host_q.bind(np.asarray(holder["state"].acting_params))
 
     def host_act():
-        core.actor.choose(plan, 0, host_q(obs), np)
+        core.actor.choose(plan, 0, host_q(obs, step_noise), np)
 
     return host_act, device_act, train
 

@@ -11,8 +11,9 @@ leaves. The flax structure is rebuilt at trace time from the observation's featu
 Learners and acting read the network through a ``QFunction``: ``q(params, obs, key=None)`` is Q
 (for a distributional head, the expectation of its distribution), ``q.logits`` the categorical
 head's logits, and ``key`` draws fresh noise for noisy layers (``None``: their mean weights). The
-noise of a network is a flat ``[D]`` vector of standard normals (``QFunction.noise_size``), so the
-loop can draw it in blocks like the actor's uniforms and pass it explicitly (``noise=``).
+noise of a network is a flat ``[D]`` vector of factors ``f(eps)`` of standard normals
+(``networks.noise_factors``, ``QFunction.noise_size``), so the loop can draw it in blocks like the
+actor's uniforms and pass it explicitly (``noise=``).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from jax.flatten_util import ravel_pytree
 from jaxdqn import policy
 from jaxdqn.config import AgentConfig, OptimizerConfig
 from jaxdqn.learners import Learner, make_learner
-from jaxdqn.networks import noise_shapes, param_shapes
+from jaxdqn.networks import noise_factors, noise_shapes, param_shapes, tree_size
 from jaxdqn.types import AgentState, Batch, Hyper
 
 
@@ -82,11 +83,6 @@ def unravel(shapes, flat):
     return jax.tree.unflatten(treedef, parts)
 
 
-def tree_size(shapes) -> int:
-    """The number of elements of a tree of ``shapes``."""
-    return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class QFunction:
     """The network's read-outs on flat parameters ``[P]``, as learners and acting call them.
@@ -113,7 +109,7 @@ class QFunction:
         return noise_shapes(self.network, jax.ShapeDtypeStruct((1, *feature_shape), dtype))
 
     def noise_size(self, obs_shape: tuple, dtype) -> int:
-        """``D``: the standard normals one draw of the network's noise takes for ``obs_shape``."""
+        """``D``: the noise factors one draw of the network's noise takes for ``obs_shape``."""
         return tree_size(self.noise_shapes(tuple(obs_shape), jnp.dtype(dtype)))
 
     def noise_tree(self, noise, obs) -> dict:
@@ -121,9 +117,9 @@ class QFunction:
         return unravel(self.noise_shapes(tuple(obs.shape[1:]), jnp.dtype(obs.dtype)), noise)
 
     def draw_noise(self, key, obs):
-        """``[D]`` standard normals for one pass over ``obs [N, ...]`` (``None``: no noisy layers)."""
+        """``[D]`` noise factors for one pass over ``obs [N, ...]`` (``None``: no noisy layers)."""
         size = self.noise_size(obs.shape[1:], obs.dtype)
-        return jax.random.normal(key, (size,)) if size else None
+        return noise_factors(key, (size,)) if size else None
 
     def apply(self, params, obs, noise=None, method=None):
         variables = self.params_tree(params, obs)

@@ -44,8 +44,9 @@ from jaxdqn.networks import (
     QHead,
     QNetwork,
     expected_q,
+    noise_shapes,
     param_shapes,
-    scale_noise,
+    tree_size,
 )
 
 
@@ -75,8 +76,8 @@ def dense(layer: dict) -> Callable:
 
 
 def noisy_dense(layer: dict) -> Callable:
-    """``NoisyDense``'s arithmetic: ``x @ mu_W + mu_b + ((x * f(eps_in)) @ sigma_W + sigma_b) *
-    f(eps_out)`` with ``noise = {eps_in [S, N, in], eps_out [S, N, out]}``; ``None``: the mean."""
+    """``NoisyDense``'s arithmetic: ``x @ mu_W + mu_b + ((x * f_in) @ sigma_W + sigma_b) * f_out``
+    with ``noise = {f_in [S, N, in], f_out [S, N, out]}``; ``None``: the mean weights."""
     mu_kernel, mu_bias = layer["mu_kernel"], layer["mu_bias"]
     sigma_kernel, sigma_bias = layer["sigma_kernel"], layer["sigma_bias"]
 
@@ -84,8 +85,7 @@ def noisy_dense(layer: dict) -> Callable:
         y = np.matmul(x, mu_kernel) + mu_bias
         if noise is None:
             return y
-        f_in, f_out = scale_noise(noise["eps_in"], np), scale_noise(noise["eps_out"], np)
-        return y + (np.matmul(x * f_in, sigma_kernel) + sigma_bias) * f_out
+        return y + (np.matmul(x * noise["f_in"], sigma_kernel) + sigma_bias) * noise["f_out"]
 
     return forward
 
@@ -219,6 +219,26 @@ def _q_network(module: QNetwork):
     return bind
 
 
+def leaf_layout(positions) -> dict[tuple[str, ...], tuple[int, tuple[int, ...]]]:
+    """``path -> (offset, shape)`` of each leaf of a flat layout applied to the positions ``0 .. P-1``
+    (its leaves are consecutive slices of them, so each leaf's first entry is its offset)."""
+    return {
+        tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
+        for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
+    }
+
+
+def nest(leaves: dict[tuple[str, ...], np.ndarray]) -> dict:
+    """The nested dict of ``{path: leaf}``."""
+    tree: dict = {}
+    for path, leaf in leaves.items():
+        node = tree
+        for key in path[:-1]:
+            node = node.setdefault(key, {})
+        node[path[-1]] = leaf
+    return tree
+
+
 def supports(network: nn.Module) -> bool:
     """Whether ``HostQ`` can evaluate ``network``: every module of it has a numpy forward."""
     return numpy_forward(network) is not None
@@ -239,14 +259,17 @@ class HostQ:
                 "DuelingHead, CategoricalHead; declare one for another module with register_numpy_forward); "
                 "other networks act on device."
             )
-        self.bind_forward, self.noise_tree, self.example_obs = forward, noise_tree, example_obs[None]
-        shapes = param_shapes(network, jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype))
-        self.num_params = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
-        positions = params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None])  # each leaf's indices
-        self.layout: dict[tuple[str, ...], tuple[int, tuple[int, ...]]] = {  # path -> (offset, shape)
-            tuple(key.key for key in path): (int(np.asarray(leaf).flat[0]), leaf.shape)
-            for path, leaf in jax.tree_util.tree_flatten_with_path(positions)[0]
-        }
+        self.bind_forward = forward
+        example = jax.ShapeDtypeStruct((1, *example_obs.shape), example_obs.dtype)
+        self.num_params = tree_size(param_shapes(network, example))
+        # path -> (offset, shape) of each leaf, read off the flat layouts applied to 0 .. P-1
+        self.layout = leaf_layout(params_tree(np.arange(self.num_params, dtype=np.int64), example_obs[None]))
+        num_noise = tree_size(noise_shapes(network, example))
+        self.noise_layout = (
+            leaf_layout(noise_tree(np.arange(num_noise, dtype=np.int64), example_obs[None]))
+            if noise_tree is not None and num_noise
+            else {}
+        )
         self.bound: Callable = self.unbound  # (obs, noise tree) -> Q, bound to the parameters by bind
 
     def bind(self, params: np.ndarray) -> None:
@@ -254,24 +277,23 @@ class HostQ:
         if params.ndim != 2 or params.shape[1] != self.num_params:
             raise ValueError(f"params of shape {params.shape} do not match [S, {self.num_params}].")
         num_members = params.shape[0]
-        tree: dict = {}
+        leaves = {}
         for path, (offset, shape) in self.layout.items():
             leaf = np.ascontiguousarray(params[:, offset : offset + math.prod(shape)])
-            node = tree
-            for key in path[:-1]:
-                node = node.setdefault(key, {})
-            node[path[-1]] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
-        self.bound = self.bind_forward(tree["params"])
+            leaves[path] = leaf.reshape(num_members, *(shape if len(shape) > 1 else (1, *shape)))
+        self.bound = self.bind_forward(nest(leaves)["params"])
 
     @staticmethod
     def unbound(obs: np.ndarray, noise=None) -> np.ndarray:
         raise RuntimeError("HostQ has no parameters yet: call bind(params [S, P]) first.")
 
     def forward(self, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """``obs [S, N, *obs_shape]``, ``noise [S, N, D]`` (a noisy network's standard normals, one
-        draw per row; ``None``: the mean weights) ``-> Q [S, N, A]`` float32."""
-        if noise is None or self.noise_tree is None:
+        """``obs [S, N, *obs_shape]``, ``noise [S, N, D]`` (a noisy network's noise factors, one
+        draw per row, each layer's a view of it; ``None``: the mean weights) ``-> Q [S, N, A]``
+        float32."""
+        if noise is None or not self.noise_layout:
             return self.bound(obs)
-        return self.bound(obs, self.noise_tree(noise, self.example_obs))
+        views = {path: noise[..., offset : offset + shape[0]] for path, (offset, shape) in self.noise_layout.items()}
+        return self.bound(obs, nest(views))
 
     __call__ = forward

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jaxdqn import policy
 from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent
+from jaxdqn.networks import noise_factors
 from jaxdqn.replay import Replay
 from jaxdqn.types import Hyper, TDErrors, TrainState
 
@@ -27,8 +28,8 @@ class MemberSpec(NamedTuple):
     """The pieces and static sizes of one member's programs.
 
     ``beta_fn(env_step, beta0)``: the importance exponent of prioritised replay (``None``: 1).
-    ``network_noise``: ``D``, the standard normals one acting pass of a noisy network takes per
-    env (0: no noisy layers).
+    ``network_noise``: ``D``, the noise factors one acting pass of a noisy network takes per env
+    (0: no noisy layers).
     """
 
     agent: Agent
@@ -66,15 +67,15 @@ def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
 
 def exploration_member(spec: MemberSpec, noise_key, env_step, hyper_vector):
     """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] uniforms,
-    values [K] float32, network_noise [K, E, D] standard normals or None)``
-    (``jaxdqn.actors``; the network noise of noisy layers, one draw per env and step)."""
+    values [K] float32, network_noise [K, E, D] or None)`` (``jaxdqn.actors``; the noise factors of
+    noisy layers, ``networks.noise_factors``, one draw per env and step)."""
     key, block_key = jax.random.split(noise_key)
     noise = jax.random.uniform(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
     values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), Hyper.unpack(hyper_vector))
     network_noise = None
     if spec.network_noise:
         shape = (spec.noise_block, spec.num_envs, spec.network_noise)
-        network_noise = jax.random.normal(jax.random.fold_in(block_key, 1), shape)
+        network_noise = noise_factors(jax.random.fold_in(block_key, 1), shape)
     return key, noise, values, network_noise
 
 

@@ -50,14 +50,22 @@ def scale_noise(eps, xp=jnp):
     return xp.sign(eps) * xp.sqrt(xp.abs(eps))
 
 
+def noise_factors(key, shape):
+    """``f(eps)`` of standard normals ``eps`` of ``shape``: the factorised noise that
+    ``NoisyDense`` reads (drawn in bulk, so a forward pass applies it without transforming it)."""
+    return scale_noise(jax.random.normal(key, shape))
+
+
 class NoisyDense(nn.Module):
     """A linear layer with factorised Gaussian noise (Fortunato et al. 2018):
-    ``y = x @ (mu_W + sigma_W * outer(f(eps_in), f(eps_out))) + mu_b + sigma_b * f(eps_out)``.
+    ``y = x @ (mu_W + sigma_W * outer(f_in, f_out)) + mu_b + sigma_b * f_out``, with
+    ``f_in = f(eps_in)``, ``f_out = f(eps_out)`` for standard normals ``eps`` and ``f(x) = sign(x)
+    sqrt(|x|)``.
 
-    Init for fan-in ``p``: ``mu ~ U[-1/sqrt(p), 1/sqrt(p)]``, ``sigma = sigma0 / sqrt(p)``. The noise
-    ``eps_in [..., p]``, ``eps_out [..., features]`` (standard normals) is read from the ``"noise"``
-    collection; a leading batch axis gives each row its own draw. It is applied as
-    ``((x * f(eps_in)) @ sigma_W + sigma_b) * f(eps_out)``, so the noisy weight matrix is never
+    Init for fan-in ``p``: ``mu ~ U[-1/sqrt(p), 1/sqrt(p)]``, ``sigma = sigma0 / sqrt(p)``. The
+    factors ``f_in [..., p]``, ``f_out [..., features]`` are read from the ``"noise"`` collection
+    (``noise_factors`` draws them); a leading batch axis gives each row its own draw. They are
+    applied as ``((x * f_in) @ sigma_W + sigma_b) * f_out``, so the noisy weight matrix is never
     formed. Without a ``"noise"`` collection the layer is ``x @ mu_W + mu_b`` (the mean weights).
     """
 
@@ -75,11 +83,11 @@ class NoisyDense(nn.Module):
         sigma_kernel = self.param("sigma_kernel", sigma, (fan_in, self.features))
         sigma_bias = self.param("sigma_bias", sigma, (self.features,))
         y = x @ mu_kernel + mu_bias
-        if not (self.is_initializing() or self.has_variable("noise", "eps_in")):
+        if not (self.is_initializing() or self.has_variable("noise", "f_in")):
             return y
-        eps_in = self.variable("noise", "eps_in", jnp.zeros, (fan_in,), jnp.float32).value
-        eps_out = self.variable("noise", "eps_out", jnp.zeros, (self.features,), jnp.float32).value
-        return y + ((x * scale_noise(eps_in)) @ sigma_kernel + sigma_bias) * scale_noise(eps_out)
+        f_in = self.variable("noise", "f_in", jnp.zeros, (fan_in,), jnp.float32).value
+        f_out = self.variable("noise", "f_out", jnp.zeros, (self.features,), jnp.float32).value
+        return y + ((x * f_in) @ sigma_kernel + sigma_bias) * f_out
 
 
 def dense(features: int, noisy_sigma0: float | None, name: str) -> nn.Module:
@@ -238,6 +246,11 @@ def variable_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:
 def param_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:
     """``{"params": ...}``: the shapes of ``network``'s trainable parameters (``variable_shapes``)."""
     return {"params": variable_shapes(network, obs)["params"]}
+
+
+def tree_size(shapes) -> int:
+    """The number of elements of a tree of shapes."""
+    return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(shapes))
 
 
 def noise_shapes(network: nn.Module, obs: jax.ShapeDtypeStruct) -> dict:

@@ -15,7 +15,7 @@ from jaxdqn.cli import parse_train_config
 from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig, TrainConfig, hyper_of
 from jaxdqn.host_acting import HostQ
 from jaxdqn.learners import categorical_loss, make_learner
-from jaxdqn.networks import CategoricalHead, NoisyDense, categorical_support, make_network
+from jaxdqn.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
 
@@ -147,7 +147,7 @@ def test_noisy_dense_init_follows_fortunato():
     assert np.asarray(params["mu_kernel"]).std() == pytest.approx(bound / np.sqrt(3), rel=0.05)  # U[-b, b]
     for name in ("sigma_kernel", "sigma_bias"):
         np.testing.assert_allclose(params[name], 0.5 / np.sqrt(fan_in), rtol=1e-6)
-    assert set(variables["noise"]) == {"eps_in", "eps_out"}
+    assert set(variables["noise"]) == {"f_in", "f_out"}
 
 
 def test_noisy_dense_applies_factorised_noise_and_its_mean_without_noise():
@@ -158,7 +158,7 @@ def test_noisy_dense_applies_factorised_noise_and_its_mean_without_noise():
     f = lambda e: jnp.sign(e) * jnp.sqrt(jnp.abs(e))
     weight = p["mu_kernel"] + p["sigma_kernel"] * jnp.outer(f(eps_in), f(eps_out))
     bias = p["mu_bias"] + p["sigma_bias"] * f(eps_out)
-    noisy = layer.apply({"params": p, "noise": {"eps_in": eps_in, "eps_out": eps_out}}, x)
+    noisy = layer.apply({"params": p, "noise": {"f_in": f(eps_in), "f_out": f(eps_out)}}, x)
     np.testing.assert_allclose(noisy, x @ weight + bias, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(layer.apply({"params": p}, x), x @ p["mu_kernel"] + p["mu_bias"], rtol=1e-6)
 
@@ -173,7 +173,7 @@ def test_noisy_weights_have_the_mean_and_variance_of_factorised_noise():
 
     def weight(key):
         k_in, k_out = jax.random.split(key)
-        noise = {"eps_in": jax.random.normal(k_in, (3,)), "eps_out": jax.random.normal(k_out, (4,))}
+        noise = {"f_in": noise_factors(k_in, (3,)), "f_out": noise_factors(k_out, (4,))}
         return layer.apply({"params": p, "noise": noise}, eye) - layer.apply({"params": p, "noise": noise}, 0 * eye)
 
     weights = jax.vmap(weight)(keys)
@@ -247,7 +247,7 @@ def test_host_acting_gives_the_device_actions_for_distributional_and_noisy_mlps(
     rng = np.random.default_rng(5)
     obs = rng.normal(size=(3, 50, 6)).astype(np.float32)
     size = agent.q_values.noise_size((6,), np.float32)
-    noise = rng.normal(size=(3, 50, size)).astype(np.float32) if noisy else None
+    noise = np.asarray(noise_factors(jax.random.key(6), (3, 50, size))) if noisy else None
     device = np.asarray(jax.vmap(agent.q_values.with_noise)(states.params, obs, noise))
     host_q = HostQ(net, agent.params_tree, obs[0, 0], noise_tree=agent.q_values.noise_tree)
     host_q.bind(np.asarray(states.params))

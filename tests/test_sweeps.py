@@ -70,6 +70,8 @@ def test_grid_is_the_product_in_order_with_aliases_and_types():
         (["batch_size=32,64"], "batch_size cannot vary within one sweep: it changes array shapes or the compiled"),
         (["network.hidden_sizes=64"], "network.hidden_sizes cannot vary within one sweep"),
         (["replay.n_step=1,3"], "replay.n_step cannot vary within one sweep"),
+        (["network.v_max=50,100"], "network.v_max cannot vary within one sweep"),
+        (["num_atoms=21,51"], "num_atoms cannot vary within one sweep"),
         (["momentum=0.9"], "'momentum' is not a sweepable hyperparameter; choose from lr, learning_rate"),
         (["lr"], "must look like NAME=VALUES"),
         (["lr=fast"], "learning_rate='fast' is not a number"),
