@@ -90,8 +90,9 @@ class QFunction:
     - ``q(params, obs [N, *obs_shape], key=None) -> Q [N, A]``; with ``key``, the noisy layers
       use one fresh draw of noise (``draw_noise``), else their mean weights
     - ``q.logits(params, obs, key=None) -> [N, A, atoms]``: a ``CategoricalHead``'s logits
-    - ``q.with_noise(params, obs, noise [D] | [N, D] | None) -> Q [N, A]``: explicit noise (one
-      draw for all rows, or one per row; ``None``: mean weights), the acting path's
+    - ``q.apply(params, obs, noise [D] | [N, D] | None, method=None) -> Q [N, A]`` (or the
+      output of ``method``): explicit noise (one draw for all rows, or one per row; ``None``: mean
+      weights), the acting path's
     - ``q.support``: the categorical head's atoms ``[atoms]`` (numpy), else ``None``
     - ``q.noise_size(obs_shape, dtype) -> D`` (0: no noisy layers), ``q.noise_tree(noise, obs)``
       the ``"noise"`` collection of a flat ``[..., D]``
@@ -129,9 +130,6 @@ class QFunction:
 
     def __call__(self, params, obs, key=None):
         noise = None if key is None else self.draw_noise(key, obs)
-        return self.apply(params, obs, noise)
-
-    def with_noise(self, params, obs, noise=None):
         return self.apply(params, obs, noise)
 
     def logits(self, params, obs, key=None):

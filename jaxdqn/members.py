@@ -88,7 +88,7 @@ def greedy_member(spec: MemberSpec, params, obs):
 def q_values_member(spec: MemberSpec, params, obs, network_noise=None):
     """``Q [N, A]`` of ``obs [N, ...]`` with a noisy network's ``network_noise [N, D]`` (one draw
     per row; ``None``: the mean weights), for acting on device."""
-    return spec.agent.q_values.with_noise(params, obs, network_noise)
+    return spec.agent.q_values.apply(params, obs, network_noise)
 
 
 def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):

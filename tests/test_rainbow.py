@@ -231,7 +231,7 @@ def test_noisy_network_noise_changes_q_and_none_means_the_mean_weights():
     q = agent.q_values
     assert q.noise_size((4,), jnp.float32) == (4 + 16) + (16 + 11) + (16 + 33)  # (in + out) per noisy layer
     mean = q(state.params, obs)
-    np.testing.assert_array_equal(mean, q.with_noise(state.params, obs, None))
+    np.testing.assert_array_equal(mean, q.apply(state.params, obs, None))
     a, b = q(state.params, obs, jax.random.key(1)), q(state.params, obs, jax.random.key(2))
     assert not np.allclose(a, mean) and not np.allclose(a, b)
     np.testing.assert_array_equal(a, q(state.params, obs, jax.random.key(1)))
@@ -248,7 +248,7 @@ def test_host_acting_gives_the_device_actions_for_distributional_and_noisy_mlps(
     obs = rng.normal(size=(3, 50, 6)).astype(np.float32)
     size = agent.q_values.noise_size((6,), np.float32)
     noise = np.asarray(noise_factors(jax.random.key(6), (3, 50, size))) if noisy else None
-    device = np.asarray(jax.vmap(agent.q_values.with_noise)(states.params, obs, noise))
+    device = np.asarray(jax.vmap(agent.q_values.apply)(states.params, obs, noise))
     host_q = HostQ(net, agent.params_tree, obs[0, 0], noise_tree=agent.q_values.noise_tree)
     host_q.bind(np.asarray(states.params))
     host = host_q(obs, noise)
