@@ -3,22 +3,34 @@ layers and their noise, the learner's independent draws, host acting, the config
 
 import dataclasses
 
+import envs_for_tests
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from envs_for_tests import counting_config
 
 from jaxdqn import targets
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.cli import parse_train_config
-from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig, TrainConfig, hyper_of
+from jaxdqn.config import (
+    AgentConfig,
+    ExplorationConfig,
+    NetworkConfig,
+    OptimizerConfig,
+    ReplayConfig,
+    TrainConfig,
+    hyper_of,
+)
+from jaxdqn.host.training import train
 from jaxdqn.host_acting import HostQ
 from jaxdqn.learners import categorical_loss, make_learner
 from jaxdqn.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
 
+envs_for_tests.register()
 Z = jnp.linspace(-2.0, 2.0, 5)  # atoms -2, -1, 0, 1, 2
 
 
@@ -328,3 +340,19 @@ def test_rainbow_presets_hold_the_published_settings():
     atari = get_preset("rainbow-atari")
     assert (atari.optim.learning_rate, atari.optim.adam_eps, atari.network.v_max) == (6.25e-5, 1.5e-4, 10.0)
     assert atari.agent.target_update_period * atari.loop.train_freq == 8_000 and atari.loop.learning_starts == 20_000
+
+
+def test_a_rainbow_run_acts_the_same_on_the_host_and_on_device():
+    cfg = counting_config(
+        network=NetworkConfig(hidden_sizes=(16,), dueling=True, distributional=True, num_atoms=11, noisy=True),
+        agent=AgentConfig(double=True),
+        explore=ExplorationConfig(),  # epsilon 0: every action is the noisy network's
+        replay=ReplayConfig(capacity=1000, batch_size=16, n_step=3, prioritized=True),
+    )
+    on_host = train(cfg, progress=False)
+    on_device = train(dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, host_acting=False)), progress=False)
+    assert (on_host.summary["acting"], on_device.summary["acting"]) == ("host", "device")
+    np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
+    np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
+    actions = np.asarray(on_host.state.replay.action)
+    assert len(np.unique(actions)) > 1  # the noise makes the greedy choice vary
