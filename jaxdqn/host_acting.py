@@ -135,8 +135,12 @@ def _mlp(module: MLP):
 
         def forward(x, noise=None):
             x = x.reshape(*x.shape[:2], -1)
+            if noise is None:  # the per-step path of most networks: no lookups
+                for _, layer in layers:
+                    x = activation(layer(x))
+                return x
             for name, layer in layers:
-                x = activation(layer(x, part(noise, name)))
+                x = activation(layer(x, noise[name]))
             return x
 
         return forward
@@ -212,7 +216,9 @@ def _q_network(module: QNetwork):
             x = np.asarray(obs, np.float32)
             if obs.dtype == np.uint8:
                 x = x / np.float32(255.0)
-            return call(head, call(torso, x, part(noise, "torso")), part(noise, "head"))
+            if noise is None:
+                return head(torso(x))
+            return call(head, call(torso, x, noise.get("torso")), noise.get("head"))
 
         return forward
 
