@@ -268,7 +268,7 @@ def compile_programs(spec: MemberSpec, learner_placement) -> Programs:
 
 
 def check_network_noise(agent: Agent, example_obs: np.ndarray, sized: int) -> None:
-    """Raise ``ValueError`` unless the acting noise ``make_core`` sized (``sized`` normals per env
+    """Raise ``ValueError`` unless the acting noise ``make_core`` sized (``sized`` factors per env
     and step) is what the network draws for ``example_obs``."""
     needed = agent.q_values.noise_size(example_obs.shape, example_obs.dtype)
     if needed != sized:
