@@ -356,3 +356,14 @@ def test_a_rainbow_run_acts_the_same_on_the_host_and_on_device():
     np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
     actions = np.asarray(on_host.state.replay.action)
     assert len(np.unique(actions)) > 1  # the noise makes the greedy choice vary
+
+
+def test_jaxdqn_eval_of_a_rainbow_run_uses_the_mean_weights(tmp_path):
+    from jaxdqn.host.evaluation import evaluate_run
+
+    network = NetworkConfig(hidden_sizes=(16,), distributional=True, num_atoms=11, noisy=True)
+    result = train(counting_config(network=network, explore=ExplorationConfig(), out=str(tmp_path)), progress=False)
+    first, again = (evaluate_run(tmp_path, episodes=3, seed=4) for _ in range(2))
+    assert first["returns"] == again["returns"]  # no noise: the same greedy policy each time
+    # the counting env is deterministic, so the run's own final (mean-weight) evaluation agrees
+    assert [r["mean"] for r in first["per_seed"]] == result.summary["final_eval_return"]
