@@ -14,11 +14,12 @@ to broadcast over the batch), and ``forward(x [S, N, ...], noise) -> y``, where 
 module's subtree of the ``"noise"`` collection of noisy layers (leaves ``[S, N, n]``: one draw per
 row), passed only to a module with noisy layers, so ``forward(x)`` serves a module without;
 ``numpy_forward`` gives ``None`` where the module has none. Binding once per update leaves the
-per-step call with the matmuls alone (no lookups). MLP torsos, ``NoisyDense``, ``QHead``,
-``DuelingHead``, ``CategoricalHead`` and ``QNetwork`` have one; a new torso or head declares one
-with ``@register_numpy_forward(MyHead)``, a builder ``module -> bind | None``. It must equal the
-flax module up to float32 rounding. The registry matches the exact type, not its bases: a
-subclass that changes ``__call__`` must not act with its parent's arithmetic.
+per-step call with the matmuls alone (no lookups). MLP torsos, ``QHead``, ``DuelingHead``,
+``CategoricalHead`` and ``QNetwork`` have one (``dense`` reads their ``Dense`` and ``NoisyDense``
+layers); a new torso or head declares one with ``@register_numpy_forward(MyHead)``, a builder
+``module -> bind | None``. It must equal the flax module up to float32 rounding. The registry
+matches the exact type, not its bases: a subclass that changes ``__call__`` must not act with its
+parent's arithmetic.
 
 ``HostQ(network, params_tree, example_obs, noise_tree=None)`` reads where each leaf sits in the
 flat ``[P]`` parameter vector once, from the agent's own ``params_tree`` (``Agent.params_tree``)
@@ -40,9 +41,9 @@ from jaxdqn.networks import (
     MLP,
     CategoricalHead,
     DuelingHead,
-    NoisyDense,
     QHead,
     QNetwork,
+    dueling,
     expected_q,
     noise_shapes,
     param_shapes,
@@ -148,11 +149,6 @@ def _mlp(module: MLP):
     return bind
 
 
-@register_numpy_forward(NoisyDense)
-def _noisy_dense(module: NoisyDense):
-    return noisy_dense
-
-
 @register_numpy_forward(QHead)
 def _q_head(module: QHead):
     def bind(params):
@@ -160,11 +156,6 @@ def _q_head(module: QHead):
         return lambda features, noise=None: layer(features, part(noise, "Dense_0"))
 
     return bind
-
-
-def dueling(value, advantage, axis: int):
-    """``V + A - mean A`` over the actions' ``axis`` (``jaxdqn.networks``' dueling heads)."""
-    return value + advantage - advantage.mean(axis=axis, keepdims=True)
 
 
 @register_numpy_forward(DuelingHead)

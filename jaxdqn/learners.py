@@ -35,6 +35,7 @@ import jax.numpy as jnp
 
 from jaxdqn import targets
 from jaxdqn.config import AgentConfig
+from jaxdqn.networks import expected_q
 from jaxdqn.registry import Registry
 from jaxdqn.types import Batch, Hyper
 
@@ -126,7 +127,7 @@ def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | No
         cross_entropy = jax.vmap(targets.categorical_q_learning, in_axes=(None, 0, 0, 0, 0, None, 0))(
             atoms, logits_tm1, batch.a_tm1, batch.r_t, batch.discount_t, atoms, logits_t
         )
-    q_tm1 = jnp.sum(jax.nn.softmax(logits_tm1) * atoms, axis=-1)
+    q_tm1 = expected_q(logits_tm1, atoms)
     metrics = {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "cross_entropy_mean": jnp.mean(cross_entropy)}
     return cross_entropy, cross_entropy, metrics
 

@@ -150,6 +150,12 @@ class QHead(nn.Module):
         return dense(self.num_actions, self.noisy_sigma0, "Dense_0")(features)
 
 
+def dueling(value, advantage, axis: int = -1):
+    """``V + A - mean A`` over the actions' ``axis`` (Wang et al. 2016); numpy or jnp arrays, so
+    the flax heads and their numpy forwards share it."""
+    return value + advantage - advantage.mean(axis=axis, keepdims=True)
+
+
 class DuelingHead(nn.Module):
     """Dueling read-out (Wang et al. 2016): ``Q = V + (A - mean_a A)``.
 
@@ -164,7 +170,7 @@ class DuelingHead(nn.Module):
     def __call__(self, features):
         value = dense(1, self.noisy_sigma0, "value")(features)
         advantage = dense(self.num_actions, self.noisy_sigma0, "advantage")(features)
-        return value + advantage - advantage.mean(axis=-1, keepdims=True)
+        return dueling(value, advantage)
 
 
 def categorical_support(v_min: float, v_max: float, num_atoms: int) -> np.ndarray:
@@ -209,7 +215,7 @@ class CategoricalHead(nn.Module):
             return dense(self.num_actions * self.num_atoms, self.noisy_sigma0, "Dense_0")(features).reshape(shape)
         value = dense(self.num_atoms, self.noisy_sigma0, "value")(features)[:, None, :]
         advantage = dense(self.num_actions * self.num_atoms, self.noisy_sigma0, "advantage")(features).reshape(shape)
-        return value + advantage - advantage.mean(axis=1, keepdims=True)
+        return dueling(value, advantage, axis=-2)
 
     def __call__(self, features):
         return expected_q(self.logits(features), self.support)
