@@ -1,14 +1,16 @@
 """Actors: how a member turns Q-values and random numbers into actions, one seam.
 
-An actor's randomness comes in blocks: ``jaxdqn.core`` draws ``noise [K, E, W]`` uniforms in
-[0, 1) and the scheduled values ``[K]`` (epsilon, a temperature) of the next ``K`` vector steps in
-one call, because a per-step program that contains device RNG costs several times more than one
+An actor's randomness comes in blocks: ``jaxdqn.core`` draws ``noise [K, E, W]`` (uniforms in
+[0, 1), or standard normals) and the scheduled values ``[K]`` (epsilon, a temperature) of the
+next ``K`` vector steps in one call, because a per-step program that contains device RNG costs several times more than one
 that reads an array. The host then acts from them step by step, on Q-values it computed in numpy
 (``jaxdqn.host_acting``) or fetched from the device.
 
 An ``Actor`` bundles:
 
-- ``noise_width``: ``W``, the uniforms each env uses per step;
+- ``noise_width``: ``W``, the random numbers each env uses per step;
+- ``draw(key, shape) -> noise`` float32 (jnp): their distribution, ``jax.random.uniform`` or
+  ``jax.random.normal``;
 - ``value_name``: what the scheduled value is called in the logs (``"epsilon"``);
 - ``schedule(env_step [K] int32, hyper: Hyper) -> [K] float32`` (jnp, traced): the value at
   each vector step, from the member's hyperparameters;
@@ -22,9 +24,12 @@ An ``Actor`` bundles:
 ``xp`` is the array namespace: ``numpy`` on the host, ``jax.numpy`` in traced code, with the same
 float32 arithmetic, so the two give the same actions (``act``; the tests hold them equal).
 
-``ACTORS`` maps the names ``ExplorationConfig.actor`` may take to builders ``(ExplorationConfig,
-horizon) -> Actor`` (``horizon``: the schedules' length in vector steps); ``make_actor`` looks the
-config's up, and ``register_actor`` adds one.
+``ACTORS`` maps the names ``ExplorationConfig.policy`` may take to builders ``(ExplorationConfig,
+horizon, num_actions) -> Actor`` (``horizon``: the schedules' length in vector steps);
+``make_actor`` looks the config's up, and ``register_actor`` adds one. Built in:
+``epsilon-greedy``, ``boltzmann`` and ``value-noise`` (``jaxdqn.policy`` holds their arithmetic).
+Noisy nets need no actor noise: they explore through the network's own (``--network.noisy``,
+with epsilon at 0), and any of these actors may act on a noisy network's Q-values as well.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,6 +56,7 @@ class Actor(NamedTuple):
     prepare: Callable
     needs_q: Callable
     choose: Callable
+    draw: Callable = jax.random.uniform
 
 
 def act(actor: Actor, q, noise, value, xp=jnp):
@@ -92,37 +99,119 @@ def epsilon_choose(plan: EpsilonPlan, k: int, q, xp=jnp):
     return xp.where(plan.explores[k], plan.random_actions[k], policy.greedy_actions(q, xp))
 
 
+def annealed(value_fn: Callable, start: str, end: str) -> Callable:
+    """An actor's ``schedule``: ``value_fn(env_step, start, end, exploration_fraction)``
+    (``policy.anneal_schedule``) between the member's ``Hyper`` fields ``start`` and ``end``."""
+
+    def schedule(env_step, hyper: Hyper):
+        value = value_fn(env_step, getattr(hyper, start), getattr(hyper, end), hyper.exploration_fraction)
+        return value.astype(jnp.float32)
+
+    return schedule
+
+
 def epsilon_greedy(epsilon_fn: Callable) -> Actor:
     """Epsilon-greedy (Mnih et al. 2015): the greedy action w.p. ``1 - epsilon``, else a uniform
     one; ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` is the schedule
-    (``policy.epsilon_schedule``), read from each member's ``Hyper``."""
-
-    def schedule(env_step, hyper: Hyper):
-        epsilon = epsilon_fn(env_step, hyper.start_e, hyper.end_e, hyper.exploration_fraction)
-        return epsilon.astype(jnp.float32)
-
+    (``policy.anneal_schedule``), read from each member's ``Hyper``."""
     return Actor(
         noise_width=2,
         value_name="epsilon",
-        schedule=schedule,
+        schedule=annealed(epsilon_fn, "start_e", "end_e"),
         prepare=epsilon_prepare,
         needs_q=epsilon_needs_q,
         choose=epsilon_choose,
     )
 
 
-def epsilon_greedy_of(cfg: ExplorationConfig, horizon: int) -> Actor:
+class ScaledNoise(NamedTuple):
+    """A block of a rule that acts on every step: its random numbers ``noise [K, ..., E, W]``
+    and the scheduled value ``scale [K, ..., 1]`` (temperature, noise scale), step first."""
+
+    noise: Any
+    scale: Any
+
+
+def scaled_noise_prepare(noise, value, num_actions: int, xp=jnp) -> ScaledNoise:
+    """Moves the step axis first; nothing is decided before the Q-values are known."""
+    steps_first = noise.ndim - 3
+    noise, scale = xp.moveaxis(noise, steps_first, 0), xp.moveaxis(value, -1, 0)[..., None]
+    if xp is np:
+        noise = np.ascontiguousarray(noise)
+    return ScaledNoise(noise, scale)
+
+
+def every_step_needs_q(plan: ScaledNoise) -> np.ndarray:
+    """``[K]`` all True: every action of these rules depends on the Q-values."""
+    return np.ones(plan.noise.shape[0], bool)
+
+
+def boltzmann_choose(plan: ScaledNoise, k: int, q, xp=jnp):
+    """Step ``k``: ``policy.boltzmann`` with the step's uniform and temperature."""
+    return policy.boltzmann(q, plan.scale[k], plan.noise[k][..., 0], xp)
+
+
+def value_noise_choose(plan: ScaledNoise, k: int, q, xp=jnp):
+    """Step ``k``: ``policy.value_noise`` with the step's normals and noise scale."""
+    return policy.value_noise(q, plan.scale[k], plan.noise[k], xp)
+
+
+def boltzmann(temperature_fn: Callable) -> Actor:
+    """Boltzmann (softmax) exploration: ``pi(a|s) ~ exp(Q(s, a) / T)``, one uniform per choice
+    (``policy.boltzmann``), ``T`` from ``temperature_fn(env_step, start_temperature,
+    end_temperature, exploration_fraction)``."""
+    return Actor(
+        noise_width=1,
+        value_name="temperature",
+        schedule=annealed(temperature_fn, "start_temperature", "end_temperature"),
+        prepare=scaled_noise_prepare,
+        needs_q=every_step_needs_q,
+        choose=boltzmann_choose,
+    )
+
+
+def value_noise(eta_fn: Callable, num_actions: int) -> Actor:
+    """Value-noise exploration: ``argmax_a (Q(s, a) + eta * z_a)``, ``z`` standard normal per
+    action (``policy.value_noise``), ``eta`` from ``eta_fn(env_step, start_eta, end_eta,
+    exploration_fraction)``."""
+    return Actor(
+        noise_width=num_actions,
+        value_name="eta",
+        schedule=annealed(eta_fn, "start_eta", "end_eta"),
+        prepare=scaled_noise_prepare,
+        needs_q=every_step_needs_q,
+        choose=value_noise_choose,
+        draw=jax.random.normal,
+    )
+
+
+def epsilon_greedy_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
     """``epsilon_greedy`` with ``cfg.schedule``'s shape over ``horizon`` vector steps."""
-    return epsilon_greedy(policy.epsilon_schedule(cfg.schedule, horizon))
+    return epsilon_greedy(policy.anneal_schedule(cfg.schedule, horizon))
 
 
-# name -> builder (cfg: ExplorationConfig, horizon) -> Actor
-ACTORS = Registry("actor", "jaxdqn.actors.register_actor", {"epsilon_greedy": epsilon_greedy_of})
-# ``@register_actor(name)`` over a builder makes it ``ExplorationConfig(actor=name)``; register it
+def boltzmann_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
+    """``boltzmann`` with ``cfg.schedule``'s shape over ``horizon`` vector steps."""
+    return boltzmann(policy.anneal_schedule(cfg.schedule, horizon))
+
+
+def value_noise_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
+    """``value_noise`` for ``num_actions`` actions, ``cfg.schedule``'s shape over ``horizon``."""
+    return value_noise(policy.anneal_schedule(cfg.schedule, horizon), num_actions)
+
+
+# name -> builder (cfg: ExplorationConfig, horizon, num_actions) -> Actor
+ACTORS = Registry(
+    "policy",
+    "jaxdqn.actors.register_actor",
+    {"epsilon-greedy": epsilon_greedy_of, "boltzmann": boltzmann_of, "value-noise": value_noise_of},
+)
+# ``@register_actor(name)`` over a builder makes it ``ExplorationConfig(policy=name)``; register it
 # before a run that names it is built or resumed
 register_actor = ACTORS.register
 
 
-def make_actor(cfg: ExplorationConfig, horizon: int) -> Actor:
-    """The actor ``cfg.actor`` names, its schedules over ``horizon`` vector steps."""
-    return ACTORS.lookup(cfg.actor)(cfg, horizon)
+def make_actor(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
+    """The actor ``cfg.policy`` names for ``num_actions`` actions, its schedule over ``horizon``
+    vector steps."""
+    return ACTORS.lookup(cfg.policy)(cfg, horizon, num_actions)

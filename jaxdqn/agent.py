@@ -197,6 +197,7 @@ def update(
     tau: float,
     target_update_period: int,
     q_values: QFunction | None = None,
+    target_network: bool = True,
 ):
     """One gradient step of ``learner``'s loss: ``(state, batch, weights [B]) -> (state,
     priority [B], metrics)``.
@@ -204,7 +205,10 @@ def update(
     Minimises ``mean_b weights[b] * per_sample[b]``, then every ``target_update_period``
     updates sets ``target <- tau * online + (1 - tau) * target`` (``optax.incremental_update``;
     ``tau = 1`` is the hard copy). ``tau`` and the period come from the member's packed
-    ``Hyper`` where the state has one. Metrics: ``loss`` (the weighted mean), the learner's,
+    ``Hyper`` where the state has one. Without a ``target_network`` the target is the online
+    network after every update, so each loss bootstraps from the online parameters it starts
+    from (no gradient flows through ``target_params``): the ablation of the target network,
+    with every learner unchanged. Metrics: ``loss`` (the weighted mean), the learner's,
     and ``grad_norm``. The loss gets a key fresh for each update (``fold_in(state.key, step)``)
     where the learner draws noise or ``q_values`` has noisy layers, else ``None``.
     """
@@ -223,8 +227,11 @@ def update(
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     step = state.step + 1
-    synced = optax.incremental_update(params, state.target_params, tau)
-    target_params = jnp.where(step % target_update_period == 0, synced, state.target_params)
+    if target_network:
+        synced = optax.incremental_update(params, state.target_params, tau)
+        target_params = jnp.where(step % target_update_period == 0, synced, state.target_params)
+    else:
+        target_params = params
     clashes = RESERVED_METRICS & set(learner_metrics)
     if clashes:  # raised while tracing, before any compute
         raise ValueError(f"the learner's metrics {sorted(clashes)} use names reserved for {sorted(RESERVED_METRICS)}.")
@@ -241,7 +248,7 @@ def make_agent(
     ``learner`` defaults to the one ``cfg`` describes (``jaxdqn.learners.make_learner``: DQN or
     Double DQN, Huber or L2); pass another (built on ``Agent.q_values`` of the same network) to
     change the learning rule and keep everything else. ``cfg`` also gives the target update's
-    ``tau`` and period.
+    ``tau`` and period, or ``target_network=False``.
     """
 
     @functools.cache
@@ -274,6 +281,7 @@ def make_agent(
             tau=cfg.tau,
             target_update_period=cfg.target_update_period,
             q_values=q_values,
+            target_network=cfg.target_network,
         ),
         q_values=q_values,
         params_tree=params_tree,

@@ -134,8 +134,14 @@ class AgentConfig:
     """Gradient updates between target syncs."""
     tau: float = 1.0
     """At each sync: target <- tau * online + (1 - tau) * target (1.0 is a hard copy)."""
+    target_network: bool = True
+    """Bootstrap from a target network; without it (the ablation ``--agent.no-target-network``)
+    the bootstrap comes from the online network as it is before each update, gradient stopped,
+    and ``target_update_period`` and ``tau`` are unused."""
 
     def __post_init__(self):
+        if not isinstance(self.target_network, bool):
+            raise TypeError(f"target_network={self.target_network!r} must be a bool.")
         require(bool(self.learner) and isinstance(self.learner, str), "learner", self.learner, "name a learner")
         require(self.loss in ("huber", "l2"), "loss", self.loss, "choose 'huber' or 'l2'")
         require_finite("huber_delta", self.huber_delta, 0.0, math.inf, lo_open=True, hi_open=True)
@@ -164,15 +170,24 @@ class ReplayConfig:
     """Importance exponent at step 0, annealed linearly to 1 over ``total_steps``."""
     priority_eps: float = 1e-6
     """Added to |td| so that no valid row gets priority 0."""
-    sampler: str | None = None
-    """The sampler, by its name in ``jaxdqn.samplers.SAMPLERS`` (a fork registers its own with
-    ``register_sampler``); ``None``: ``prioritized`` with ``prioritized``, else ``uniform``."""
+    mode: str | None = None
+    """How batches are drawn, by the sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``uniform``,
+    ``prioritized``, ``latest`` (no experience replay: each update trains on the newest
+    ``batch_size`` transitions), or one a fork registers with ``register_sampler``; ``None``:
+    ``prioritized`` with ``prioritized``, else ``uniform``."""
 
     def __post_init__(self):
         if not isinstance(self.prioritized, bool):
             raise TypeError(f"prioritized={self.prioritized!r} must be a bool.")
-        if self.sampler is not None:
-            require(bool(self.sampler) and isinstance(self.sampler, str), "sampler", self.sampler, "name a sampler")
+        if self.mode is not None:
+            require(bool(self.mode) and isinstance(self.mode, str), "mode", self.mode, "name a sampler")
+            require(
+                not (self.prioritized and self.mode in ("uniform", "latest")),
+                "mode",
+                self.mode,
+                "it does not read priorities, so it cannot be combined with prioritized=True "
+                "(drop --replay.prioritized, or use mode='prioritized')",
+            )
         require_finite("alpha", self.alpha, 0.0, math.inf, hi_open=True)
         require_finite("beta0", self.beta0, 0.0, 1.0)
         require_finite("priority_eps", self.priority_eps, 0.0, math.inf, lo_open=True, hi_open=True)
@@ -185,37 +200,57 @@ class ReplayConfig:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ExplorationConfig:
-    """Exploration: the actor, and epsilon-greedy's optax schedule over env steps."""
+    """Exploration: the policy that acts during training, the annealing schedule of its scheduled
+    value (epsilon, temperature or noise scale) over env steps, and a count-based bonus."""
 
-    actor: str = "epsilon_greedy"
-    """The actor, by its name in ``jaxdqn.actors.ACTORS`` (a fork registers its own with
-    ``register_actor``)."""
+    policy: str = "epsilon-greedy"
+    """The actor, by its name in ``jaxdqn.actors.ACTORS``: ``epsilon-greedy``, ``boltzmann``
+    (softmax over Q / temperature), ``value-noise`` (argmax of Q plus Gaussian noise), or one a
+    fork registers with ``register_actor``."""
     start_e: float | None = None
     """Epsilon at step 0 (None: 1.0, or 0.0 with noisy nets, which explore through their noise)."""
     end_e: float | None = None
     """Epsilon after the decay (None: 0.05, or 0.0 with noisy nets)."""
+    start_temperature: float = 1.0
+    """Boltzmann temperature at step 0 (in units of Q; 0 is greedy)."""
+    end_temperature: float = 0.01
+    """Boltzmann temperature after the decay."""
+    start_eta: float = 1.0
+    """Value-noise scale (the std of the noise added to Q) at step 0."""
+    end_eta: float = 0.01
+    """Value-noise scale after the decay."""
     exploration_fraction: float = 0.5
     """Fraction of the schedule horizon (``schedule_steps``, or ``total_steps`` when that is unset)
-    over which epsilon decays from ``start_e`` to ``end_e``."""
+    over which the policy's value decays from its start to its end."""
     schedule: Literal["linear", "exponential"] = "linear"
-    """Shape of the decay; ``exponential`` needs ``end_e > 0``."""
+    """Shape of the decay; ``exponential`` needs a start and an end > 0."""
+    count_beta: float = 0.0
+    """Count-based bonus (Tang et al. 2017): ``count_beta / sqrt(n(phi(s')))`` is added to each
+    stored reward, ``n`` the visits of the successor's SimHash code; 0: off."""
+    count_bits: int = 64
+    """Bits ``k`` of the SimHash code ``phi(s) = sign(A s)`` (``A`` a fixed ``k x D`` Gaussian
+    matrix per seed), at most 64."""
 
     def __post_init__(self):
-        require(bool(self.actor) and isinstance(self.actor, str), "actor", self.actor, "name an actor")
+        require(bool(self.policy) and isinstance(self.policy, str), "policy", self.policy, "name an actor")
         for name in ("start_e", "end_e"):
             if getattr(self, name) is not None:
                 require_finite(name, getattr(self, name), 0.0, 1.0)
+        for name in ("start_temperature", "end_temperature", "start_eta", "end_eta"):
+            require_finite(name, getattr(self, name), 0.0, math.inf, hi_open=True)
         require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
         require(
             self.schedule in ("linear", "exponential"), "schedule", self.schedule, "choose 'linear' or 'exponential'"
         )
-        if self.schedule == "exponential" and self.start_e is not None and self.end_e is not None:
-            require(
-                self.end_e > 0 and self.start_e > 0,
-                "end_e",
-                self.end_e,
-                "an exponential schedule needs start_e > 0 and end_e > 0",
-            )
+        require_finite("count_beta", self.count_beta, 0.0, math.inf, hi_open=True)
+        require_int("count_bits", self.count_bits, 1)
+        require(self.count_bits <= 64, "count_bits", self.count_bits, "must be at most 64 (one uint64 code)")
+        scheduled = SCHEDULED_VALUES.get(self.policy)
+        if self.schedule == "exponential" and scheduled:
+            for name in scheduled:
+                value = getattr(self, name)
+                if value is not None:
+                    require(value > 0, name, value, f"an exponential schedule needs {' and '.join(scheduled)} > 0")
 
     def resolved(self, noisy: bool) -> ExplorationConfig:
         """This config with the unset epsilons at their defaults: 1.0 -> 0.05, or 0 for noisy nets."""
@@ -225,6 +260,14 @@ class ExplorationConfig:
             start_e=start if self.start_e is None else self.start_e,
             end_e=end if self.end_e is None else self.end_e,
         )
+
+
+# the built-in policies -> the fields their schedule runs between
+SCHEDULED_VALUES = {
+    "epsilon-greedy": ("start_e", "end_e"),
+    "boltzmann": ("start_temperature", "end_temperature"),
+    "value-noise": ("start_eta", "end_eta"),
+}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -341,7 +384,12 @@ SWEEPABLE = {
     "gamma": ("replay", "gamma"),
     "start_e": ("explore", "start_e"),
     "end_e": ("explore", "end_e"),
+    "start_temperature": ("explore", "start_temperature"),
+    "end_temperature": ("explore", "end_temperature"),
+    "start_eta": ("explore", "start_eta"),
+    "end_eta": ("explore", "end_eta"),
     "exploration_fraction": ("explore", "exploration_fraction"),
+    "count_beta": ("explore", "count_beta"),
     "tau": ("agent", "tau"),
     "target_update_period": ("agent", "target_update_period"),
     "huber_delta": ("agent", "huber_delta"),
@@ -384,11 +432,30 @@ SECTIONS = {
 }
 
 
+# (section, field) of configs saved by earlier versions -> (the field's name now, value map)
+RENAMED_CONFIG_FIELDS = {
+    ("replay", "sampler"): ("mode", {}),
+    ("explore", "actor"): ("policy", {"epsilon_greedy": "epsilon-greedy"}),
+}
+
+
+def renamed_fields(section: str, fields: dict) -> dict:
+    """``fields`` of ``section`` with the names of earlier versions (``RENAMED_CONFIG_FIELDS``)
+    replaced by today's."""
+    fields = dict(fields)
+    for (in_section, old), (new, values) in RENAMED_CONFIG_FIELDS.items():
+        if in_section == section and old in fields:
+            value = fields.pop(old)
+            fields[new] = values.get(value, value) if isinstance(value, str) else value
+    return fields
+
+
 def train_config_from_dict(data: dict) -> TrainConfig:
-    """Rebuild a ``TrainConfig`` from ``dataclasses.asdict`` output (e.g. a saved config.json);
-    validation runs as usual, an unknown field raises ``ValueError`` naming it."""
+    """Rebuild a ``TrainConfig`` from ``dataclasses.asdict`` output (e.g. a saved config.json,
+    also one of an earlier version whose fields were renamed since); validation runs as usual,
+    an unknown field raises ``ValueError`` naming it."""
     try:
-        sections = {name: cls(**data[name]) for name, cls in SECTIONS.items() if name in data}
+        sections = {name: cls(**renamed_fields(name, data[name])) for name, cls in SECTIONS.items() if name in data}
         return TrainConfig(**{**data, **sections})
     except TypeError as error:
         if "unexpected keyword argument" in str(error):

@@ -66,11 +66,12 @@ def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
 
 
 def exploration_member(spec: MemberSpec, noise_key, env_step, hyper_vector):
-    """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] uniforms,
-    values [K] float32, network_noise [K, E, D] or None)`` (``jaxdqn.actors``; the noise factors of
-    noisy layers, ``networks.noise_factors``, one draw per env and step)."""
+    """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] float32 (the
+    actor's ``draw``: uniforms or normals), values [K] float32, network_noise [K, E, D] or None)``
+    (``jaxdqn.actors``; the noise factors of noisy layers, ``networks.noise_factors``, one draw
+    per env and step)."""
     key, block_key = jax.random.split(noise_key)
-    noise = jax.random.uniform(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
+    noise = spec.actor.draw(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
     values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), Hyper.unpack(hyper_vector))
     network_noise = None
     if spec.network_noise:

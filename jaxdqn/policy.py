@@ -1,9 +1,13 @@
-"""Exploration: epsilon-greedy action selection and epsilon schedules (optax), and the
+"""Exploration arithmetic: epsilon-greedy, Boltzmann (softmax) and value-noise action selection,
+the annealing schedules of their epsilon, temperature and noise scale (optax), and the
 importance-exponent schedule of prioritised replay.
 
-Epsilon-greedy takes its randomness as two uniforms per state instead of a key: a per-step
-program that contains device RNG costs several times more than one without, so ``jaxdqn.core``
-draws these uniforms in blocks and ``Agent.act`` draws them from its key.
+Each rule takes its randomness as arrays (uniforms, standard normals) instead of a key: a
+per-step program that contains device RNG costs several times more than one without, so
+``jaxdqn.core`` draws them in blocks and ``Agent.act`` draws them from its key. Each is written
+once for an array namespace ``xp``: ``jax.numpy`` inside jitted code, ``numpy`` on the host, with
+the same float32 operations in the same order, so both take the same actions
+(``jaxdqn.actors`` builds the actors on them).
 """
 
 from __future__ import annotations
@@ -35,6 +39,39 @@ def random_actions(u_action, num_actions: int, xp=jnp):
     return xp.minimum((u_action * num_actions).astype(xp.int32), num_actions - 1)
 
 
+def boltzmann(q, temperature, u, xp=jnp):
+    """Softmax (Boltzmann) exploration: action ``a`` w.p. ``pi(a) = exp(q_a / T) / sum_b exp(q_b /
+    T)``, sampled by inverse CDF from one uniform per choice.
+
+    Shapes: ``q [..., N, A]``, ``temperature`` broadcastable to ``[..., N]`` (``T >= 0``),
+    ``u [..., N]`` uniforms in [0, 1) ``-> [..., N] int32``: the first ``a`` whose cumulative
+    weight exceeds ``u * sum_b w_b``, with ``w = exp((q - max_a q) / T)``. Subtracting the max
+    keeps every weight in (0, 1], so no temperature overflows; ``T = 0`` (and any ``T`` small
+    enough that the other weights underflow) is greedy, uniform among tied maxima. numpy and XLA
+    may round ``exp`` differently in the last bit, so the two forms can differ only where ``u``
+    lies within a rounding error of a CDF boundary.
+    """
+    temperature = xp.asarray(temperature, xp.float32)[..., None]
+    top = q.max(axis=-1, keepdims=True)
+    positive = temperature > 0
+    scaled = (q - top) / xp.where(positive, temperature, xp.float32(1))
+    scaled = xp.where(positive, scaled, xp.where(q == top, xp.float32(0), xp.float32(-xp.inf)))
+    cumulative = xp.cumsum(xp.exp(scaled), axis=-1)
+    below = cumulative < u[..., None] * cumulative[..., -1:]
+    return xp.minimum(below.sum(axis=-1), q.shape[-1] - 1).astype(xp.int32)
+
+
+def value_noise(q, eta, z, xp=jnp):
+    """Value-noise exploration: ``argmax_a (q_a + eta * z_a)``, Gaussian noise of scale ``eta``
+    on every action's value (``eta = 0`` is greedy).
+
+    Shapes: ``q [..., N, A]``, ``eta`` broadcastable to ``[..., N]``, ``z [..., N, A]`` standard
+    normals ``-> [..., N] int32``.
+    """
+    eta = xp.asarray(eta, xp.float32)[..., None]
+    return greedy_actions(q + eta * z, xp)
+
+
 def beta_schedule(total_steps: int):
     """Importance exponent of prioritised replay: ``beta(step, beta0)`` runs ``beta0 -> 1``
     linearly over ``total_steps`` env steps, then stays 1 (Schaul et al. 2016)."""
@@ -45,22 +82,23 @@ def beta_schedule(total_steps: int):
     return beta
 
 
-def epsilon_schedule(kind: str, total_steps: int):
-    """``epsilon(step, start_e, end_e, exploration_fraction)``: ``start_e -> end_e`` over
-    ``T = max(1, floor(exploration_fraction * total_steps))`` steps, then constant.
+def anneal_schedule(kind: str, total_steps: int):
+    """``value(step, start, end, fraction)``: ``start -> end`` over ``T = max(1, floor(fraction *
+    total_steps))`` steps, then constant; the schedule of epsilon, of the Boltzmann temperature
+    and of the value-noise scale alike.
 
-    ``linear``: ``start_e + (end_e - start_e) * min(t / T, 1)``; ``exponential``:
-    ``start_e * (end_e / start_e) ** min(t / T, 1)``, the same line in log space. Both are
-    ``optax.linear_schedule`` on the progress ``t / T``, so the values may be traced (one
-    member's hyperparameters, see ``jaxdqn.types.Hyper``).
+    ``linear``: ``start + (end - start) * min(t / T, 1)``; ``exponential``: ``start * (end /
+    start) ** min(t / T, 1)``, the same line in log space. Both are ``optax.linear_schedule`` on
+    the progress ``t / T``, so the values may be traced (one member's hyperparameters, see
+    ``jaxdqn.types.Hyper``).
     """
     if kind not in ("linear", "exponential"):
         raise ValueError(f"schedule={kind!r} is invalid: choose 'linear' or 'exponential'.")
 
-    def epsilon(step, start_e, end_e, exploration_fraction):
-        progress = step / jnp.maximum(1.0, jnp.floor(exploration_fraction * total_steps))
+    def value(step, start, end, fraction):
+        progress = step / jnp.maximum(1.0, jnp.floor(fraction * total_steps))
         if kind == "linear":
-            return optax.linear_schedule(start_e, end_e, 1)(progress)
-        return jnp.exp(optax.linear_schedule(jnp.log(start_e), jnp.log(end_e), 1)(progress))
+            return optax.linear_schedule(start, end, 1)(progress)
+        return jnp.exp(optax.linear_schedule(jnp.log(start), jnp.log(end), 1)(progress))
 
-    return epsilon
+    return value

@@ -76,7 +76,7 @@ def make_replay(
     n_step: int = 1,
     gamma: float = 0.99,
     prioritized: bool = False,
-    sampler: str | None = None,
+    mode: str | None = None,
     alpha: float = 0.6,
     priority_eps: float = 1e-6,
     sync_every: int = 1,
@@ -84,9 +84,9 @@ def make_replay(
     kernels: bool = True,
 ) -> Replay:
     """Ring buffer of ``capacity`` rows for each of ``num_envs`` envs, n-step at sample time,
-    sampled by ``sampler`` (a name in ``jaxdqn.samplers.SAMPLERS``; default ``"prioritized"``
-    with ``prioritized``, else ``"uniform"``); a prioritised sampler reads priorities
-    ``(|td| + priority_eps)**alpha``.
+    sampled in ``mode`` (a sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``"uniform"``,
+    ``"prioritized"``, ``"latest"``; default ``"prioritized"`` with ``prioritized``, else
+    ``"uniform"``); a prioritised sampler reads priorities ``(|td| + priority_eps)**alpha``.
 
     ``sync_every``: the rows per env usually added between two ``sync`` calls (the training
     period in vector steps); longer gaps are handled exactly, by a slower path.
@@ -100,10 +100,10 @@ def make_replay(
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")
     if not isinstance(frame_stack, int) or isinstance(frame_stack, bool) or not 1 <= frame_stack < capacity:
         raise ValueError(f"frame_stack={frame_stack!r} must be an int in [1, capacity={capacity}).")
-    name = sampler if sampler is not None else ("prioritized" if prioritized else "uniform")
+    name = mode if mode is not None else ("prioritized" if prioritized else "uniform")
     SAMPLERS.lookup(name)  # an unknown name is refused here, naming the registered ones
-    if sampler is not None and prioritized and not SAMPLERS[name].prioritized:
-        raise ValueError(f"prioritized=True with sampler={name!r}, which does not read priorities.")
+    if mode is not None and prioritized and not SAMPLERS[name].prioritized:
+        raise ValueError(f"prioritized=True with mode={name!r}, which does not read priorities.")
     spec = ReplaySpec(
         capacity=capacity,
         num_envs=num_envs,

@@ -4,7 +4,7 @@ A sampler is ``sample(spec, state, key, batch_size, beta, gamma) -> Batch`` (``b
 static; ``beta`` the importance exponent, ``gamma`` the discount, both possibly traced),
 registered by name in ``SAMPLERS`` with whether it reads the sum tree of priorities
 (``Sampler.prioritized``: the replay then keeps one, ``jaxdqn.priorities``). ``make_replay``
-picks one by ``ReplaySpec.sampler``; a new one is ``register_sampler(name, Sampler(...))``
+picks one by its ``mode`` (``ReplaySpec.sampler``, ``ReplayConfig.mode``); a new one is ``register_sampler(name, Sampler(...))``
 (a ``jaxdqn.registry.Registry``).
 
 n-step windows are built here, at sample time, from 1-step rows, so ``n`` can change without
@@ -23,6 +23,8 @@ invalid (RESET rows, or with stacked frames rows whose history was overwritten: 
 gets ``weight = 0`` and adds nothing to the loss. Four rather than eight, because the
 candidates' random bits (XLA:CPU runs threefry as a rolled loop) are a noticeable part of a small
 update.
+
+``latest``: no experience replay, the newest ``batch_size`` transitions (``sample_latest``).
 
 ``prioritized`` (Schaul et al. 2016): rows drawn stratified from the sum tree, ``P(i) = p_i / sum
 p``; a leaf is positive exactly while its row is valid, so sampling never sees a row without a
@@ -149,6 +151,18 @@ def sample_uniform(spec: ReplaySpec, state: ReplayState, key, batch_size: int, b
     return transitions(spec, state, rows, ok[pick, first], 0.0, gamma)  # weight 1 if valid, else 0
 
 
+def sample_latest(spec: ReplaySpec, state: ReplayState, key, batch_size: int, beta, gamma) -> Batch:
+    """No experience replay (the ablation "DQN without ER"): the newest ``batch_size`` rows that
+    have a successor, ``E`` per vector step going back from the newest, every env's; ``key`` and
+    ``beta`` are unused. A RESET row among them (or one whose history was overwritten) gets
+    ``weight = 0``, so an update may see a few fewer than ``batch_size`` transitions."""
+    draw = jnp.arange(batch_size)
+    back, envs = draw // spec.num_envs, draw % spec.num_envs
+    slots = (state.count - 2 - back) % spec.capacity
+    valid = ring.row_valid(spec, state, slots, envs) & (back < state.count - 1)
+    return transitions(spec, state, slots * spec.num_envs + envs, valid, 0.0, gamma)
+
+
 def sample_prioritized(spec: ReplaySpec, state: ReplayState, key, batch_size: int, beta, gamma) -> Batch:
     """Rows drawn stratified from the sum tree, then their transitions; on CPU (threefry keys, no
     frame stacking) both in one kernel call (``kernels.replay.prioritized_transitions``)."""
@@ -176,9 +190,13 @@ def sample_prioritized(spec: ReplaySpec, state: ReplayState, key, batch_size: in
 
 
 SAMPLERS = Registry(
-    "sampler",
+    "mode",
     "jaxdqn.samplers.register_sampler",
-    {"uniform": Sampler(sample_uniform), "prioritized": Sampler(sample_prioritized, prioritized=True)},
+    {
+        "uniform": Sampler(sample_uniform),
+        "prioritized": Sampler(sample_prioritized, prioritized=True),
+        "latest": Sampler(sample_latest),
+    },
 )
-# ``register_sampler(name, Sampler(...))`` makes it ``make_replay(sampler=name)``
+# ``register_sampler(name, Sampler(...))`` makes it ``make_replay(mode=name)`` (``--replay.mode name``)
 register_sampler = SAMPLERS.register

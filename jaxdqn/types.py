@@ -32,7 +32,12 @@ class Hyper(NamedTuple):
     gamma: Any
     start_e: Any
     end_e: Any
+    start_temperature: Any
+    end_temperature: Any
+    start_eta: Any
+    end_eta: Any
     exploration_fraction: Any
+    count_beta: Any  # the count-based bonus scale (read on the host)
     tau: Any
     target_update_period: Any  # a whole number of gradient updates
     huber_delta: Any

@@ -11,7 +11,7 @@ from jaxdqn.actors import act, epsilon_greedy, make_actor
 from jaxdqn.config import ExplorationConfig
 from jaxdqn.types import Hyper
 
-ACTOR = epsilon_greedy(policy.epsilon_schedule("linear", 100))
+ACTOR = epsilon_greedy(policy.anneal_schedule("linear", 100))
 
 
 def block(seed, members=3, steps=6, envs=4, width=2):
@@ -64,15 +64,17 @@ def test_the_schedule_reads_the_member_hyperparameters():
     assert values.dtype == jnp.float32
 
 
-def test_an_unknown_actor_is_refused_naming_the_registered_ones():
-    with pytest.raises(ValueError, match=r"actor='softmax' is unknown: choose one of \['epsilon_greedy'\]"):
-        make_actor(ExplorationConfig(actor="softmax"), 100)
-    with pytest.raises(ValueError, match="actor='' is invalid: name an actor"):
-        ExplorationConfig(actor="")
+def test_an_unknown_policy_is_refused_naming_the_registered_ones():
+    with pytest.raises(
+        ValueError, match=r"policy='softmax' is unknown: choose one of \['boltzmann', 'epsilon-greedy', 'value-noise'\]"
+    ):
+        make_actor(ExplorationConfig(policy="softmax"), 100, 2)
+    with pytest.raises(ValueError, match="policy='' is invalid: name an actor"):
+        ExplorationConfig(policy="")
 
 
 def test_make_actor_builds_epsilon_greedy_from_the_config():
-    actor = make_actor(ExplorationConfig(schedule="exponential", end_e=0.01), 100)
+    actor = make_actor(ExplorationConfig(schedule="exponential", end_e=0.01), 100, 2)
     assert actor.value_name == "epsilon" and actor.noise_width == 2
     hyper = Hyper(*([0.0] * len(Hyper._fields)))._replace(start_e=1.0, end_e=0.01, exploration_fraction=0.5)
     np.testing.assert_allclose(np.asarray(actor.schedule(jnp.array([0, 25, 50]), hyper)), [1.0, 0.1, 0.01], rtol=1e-5)

@@ -17,7 +17,7 @@ def test_every_api_name_resolves(name):
     "module, names",
     [
         ("jaxdqn.targets", ["q_learning", "double_q_learning", "n_step_target", "huber_loss", "l2_loss"]),
-        ("jaxdqn.policy", ["epsilon_greedy", "epsilon_schedule", "beta_schedule"]),
+        ("jaxdqn.policy", ["epsilon_greedy", "anneal_schedule", "beta_schedule"]),
         ("jaxdqn.sum_tree", ["init", "set", "get", "total", "sample", "find", "rebuild"]),
         ("jaxdqn.replay", ["make_replay", "Replay", "RESET", "pack_info"]),
         ("jaxdqn.agent", ["make_agent", "make_optimizer", "update"]),

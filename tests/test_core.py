@@ -13,7 +13,7 @@ from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host.loop import RowStage
 from jaxdqn.networks import make_network
-from jaxdqn.policy import beta_schedule, epsilon_schedule
+from jaxdqn.policy import beta_schedule, anneal_schedule
 from jaxdqn.replay import RESET, make_replay
 from jaxdqn.types import Hyper
 
@@ -24,7 +24,12 @@ HYPER = Hyper(
     gamma=0.9,
     start_e=1.0,
     end_e=0.1,
+    start_temperature=1.0,
+    end_temperature=0.01,
+    start_eta=1.0,
+    end_eta=0.01,
     exploration_fraction=0.5,
+    count_beta=0.0,
     tau=1.0,
     target_update_period=4,
     huber_delta=1.0,
@@ -58,7 +63,7 @@ def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=F
         replay=replay,
         num_envs=NUM_ENVS,
         batch_size=BATCH,
-        actor=epsilon_greedy(epsilon_schedule("linear", 60)),
+        actor=epsilon_greedy(anneal_schedule("linear", 60)),
         hyper=HYPER,
         gradient_steps=gradient_steps,
         noise_block=noise_block,
@@ -234,7 +239,7 @@ def test_exploration_draws_a_new_block_with_the_schedules_epsilons():
     first, second = np.asarray(first), np.asarray(second)
     assert first.shape == second.shape == (2, 16, NUM_ENVS, 2) and not np.array_equal(first, second)
     assert min(first.min(), second.min()) >= 0.0 and max(first.max(), second.max()) < 1.0
-    schedule = epsilon_schedule("linear", 60)
+    schedule = anneal_schedule("linear", 60)
     expected = [float(schedule(t, 1.0, 0.1, 0.5)) for t in range(32)]
     np.testing.assert_allclose(np.concatenate([epsilon[0], later[0]]), expected, rtol=1e-6)
     np.testing.assert_array_equal(epsilon[0], epsilon[1])  # one setting: the same schedule

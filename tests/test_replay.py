@@ -263,10 +263,10 @@ def sample_256(replay, state, key):
 
 
 def test_an_unknown_sampler_is_refused_naming_the_registered_ones():
-    with pytest.raises(ValueError, match=r"sampler='latest' is unknown: choose one of \['prioritized', 'uniform'\]"):
-        make_replay(capacity=8, num_envs=1, sampler="latest")
-    with pytest.raises(ValueError, match="prioritized=True with sampler='uniform', which does not read priorities"):
-        make_replay(capacity=8, num_envs=1, sampler="uniform", prioritized=True)
+    with pytest.raises(ValueError, match=r"mode='newest' is unknown: choose one of \['latest', 'prioritized', 'uniform'\]"):
+        make_replay(capacity=8, num_envs=1, mode="newest")
+    with pytest.raises(ValueError, match="prioritized=True with mode='uniform', which does not read priorities"):
+        make_replay(capacity=8, num_envs=1, mode="uniform", prioritized=True)
 
 
 def test_a_registered_sampler_is_what_sample_runs(monkeypatch):
@@ -277,7 +277,7 @@ def test_a_registered_sampler_is_what_sample_runs(monkeypatch):
         return samplers.transitions(spec, state, rows, jnp.ones(batch_size), 0.0, gamma)
 
     monkeypatch.setitem(samplers.SAMPLERS, "newest", samplers.Sampler(newest_row))
-    replay = make_replay(capacity=8, num_envs=1, sampler="newest")
+    replay = make_replay(capacity=8, num_envs=1, mode="newest")
     assert replay.spec.sampler == "newest" and not replay.prioritized and replay.sync is None
     state = replay.init(jnp.zeros(1))
     for t in range(5):

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdqn.policy import beta_schedule, epsilon_schedule
+from jaxdqn.policy import beta_schedule, anneal_schedule
 
 
 def test_beta_schedule_is_linear_from_beta0_to_one():
@@ -14,23 +14,23 @@ def test_beta_schedule_is_linear_from_beta0_to_one():
 
 
 def test_linear_epsilon_decays_over_the_fraction_then_stays():
-    epsilon = epsilon_schedule("linear", 1000)
+    epsilon = anneal_schedule("linear", 1000)
     got = [float(epsilon(t, 1.0, 0.1, 0.5)) for t in (0, 250, 500, 501, 10_000)]
     np.testing.assert_allclose(got, [1.0, 0.55, 0.1, 0.1, 0.1], rtol=1e-6)
 
 
 def test_exponential_epsilon_is_geometric():
-    epsilon = epsilon_schedule("exponential", 100)
+    epsilon = anneal_schedule("exponential", 100)
     got = [float(epsilon(t, 1.0, 0.01, 1.0)) for t in (0, 50, 100, 200)]
     np.testing.assert_allclose(got, [1.0, 0.1, 0.01, 0.01], rtol=1e-5)
 
 
 def test_schedules_take_traced_per_member_values():
-    epsilon = jax.jit(jax.vmap(epsilon_schedule("linear", 100), in_axes=(None, 0, 0, 0)))
+    epsilon = jax.jit(jax.vmap(anneal_schedule("linear", 100), in_axes=(None, 0, 0, 0)))
     got = epsilon(50, jnp.array([1.0, 0.5]), jnp.array([0.0, 0.1]), jnp.array([1.0, 0.25]))
     np.testing.assert_allclose(np.asarray(got), [0.5, 0.1], rtol=1e-6)
 
 
 def test_unknown_schedule_is_refused():
     with pytest.raises(ValueError, match="schedule='cosine' is invalid"):
-        epsilon_schedule("cosine", 10)
+        anneal_schedule("cosine", 10)

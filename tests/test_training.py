@@ -340,14 +340,14 @@ def test_a_run_samples_with_the_sampler_its_config_names(monkeypatch):
         return samplers.sample_uniform(spec, state, key, batch_size, beta, gamma)
 
     monkeypatch.setitem(samplers.SAMPLERS, "counting", samplers.Sampler(counting_uniform))
-    result = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="counting")), progress=False)
+    result = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, mode="counting")), progress=False)
     assert drawn and set(drawn) == {16} and result.state.replay.priority_nodes is None
-    named = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="prioritized")), progress=False)
+    named = train(small(replay=ReplayConfig(capacity=1000, batch_size=16, mode="prioritized")), progress=False)
     assert named.state.replay.priority_nodes is not None  # the name alone makes it prioritised
 
 
 def test_an_unknown_sampler_in_the_config_is_refused_before_training():
-    with pytest.raises(ValueError, match=r"sampler='latest' is unknown: choose one of \[.*'uniform'\]"):
-        train(small(replay=ReplayConfig(capacity=1000, batch_size=16, sampler="latest")), progress=False)
-    with pytest.raises(ValueError, match="sampler='' is invalid: name a sampler"):
-        ReplayConfig(sampler="")
+    with pytest.raises(ValueError, match=r"mode='newest' is unknown: choose one of \[.*'uniform'\]"):
+        train(small(replay=ReplayConfig(capacity=1000, batch_size=16, mode="newest")), progress=False)
+    with pytest.raises(ValueError, match="mode='' is invalid: name a sampler"):
+        ReplayConfig(mode="")

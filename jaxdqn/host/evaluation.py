@@ -99,12 +99,13 @@ def evaluate_run(
     try:
         with make_env(cfg.env_id, training=True) as trained_on:  # what the network was built for
             check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)
-        # greedy actions need the network only: the run's learner and actor (a fork's, perhaps not
-        # registered in this process) are not built
+        # greedy actions need the network only: the run's learner, actor and sampler (a fork's,
+        # perhaps not registered in this process) are not built
         acting_only = dataclasses.replace(
             cfg,
             agent=dataclasses.replace(cfg.agent, learner=AgentConfig().learner),
-            explore=dataclasses.replace(cfg.explore, actor=ExplorationConfig().actor),
+            explore=dataclasses.replace(cfg.explore, policy=ExplorationConfig().policy),
+            replay=dataclasses.replace(cfg.replay, mode=None),
         )
         core = build_core(acting_only, envs.num_actions, len(params), envs.obs_shape)
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)

@@ -28,6 +28,7 @@ import numpy as np
 
 from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
+from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
@@ -35,7 +36,7 @@ from jaxdqn.types import Rows, TrainState
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
 # LoopState fields that checkpoints of earlier versions lack (the field's default applies)
-ADDED_FIELDS = frozenset({"network_noise"})
+ADDED_FIELDS = frozenset({"network_noise", "count_codes", "count_visits", "episode_intrinsic"})
 
 
 class NonFiniteError(FloatingPointError):
@@ -57,6 +58,11 @@ class LoopState:
     scheduled: np.ndarray | None  # [S, K] float32 the actor's scheduled values (epsilon) of the block
     metrics: dict | None  # the latest update's metrics {name: [S]} (device arrays until fetched)
     network_noise: np.ndarray | None = None  # [S, K, E, D] float32 a noisy network's noise of the block
+    # count-based exploration (``jaxdqn.host.counts``), else None: the visit tables as arrays
+    # (``StateCounts.to_arrays``, refreshed at each checkpoint) and the bonus of the running episodes
+    count_codes: np.ndarray | None = None  # [S, N] uint64
+    count_visits: np.ndarray | None = None  # [S, N] int64
+    episode_intrinsic: np.ndarray | None = None  # [S, E] float64
 
     @classmethod
     def begin(cls, obs: np.ndarray, iteration: int = 0, num_evals: int = 0) -> LoopState:
@@ -251,25 +257,32 @@ def evaluate(greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, s
     return returns
 
 
-def finished_episodes(host: LoopState, reward, terminated, truncated, step: int) -> list[dict]:
-    """Add one vector step's ``reward [S, E]`` to the running episodes (not to reset steps) and
-    return a row for each episode it ended; those start afresh."""
+def finished_episodes(host: LoopState, reward, terminated, truncated, step: int, bonus=None) -> list[dict]:
+    """Add one vector step's ``reward [S, E]`` (and the count-based ``bonus [S, E]``, kept apart)
+    to the running episodes (not to reset steps) and return a row for each episode it ended
+    (with ``intrinsic_return`` where there is a bonus); those start afresh."""
     live = ~host.resetting
     np.add(host.episode_return, reward, out=host.episode_return, where=live)
+    if bonus is not None and host.episode_intrinsic is not None:
+        np.add(host.episode_intrinsic, bonus, out=host.episode_intrinsic, where=live)
     host.episode_length += live
     host.resetting = terminated | truncated
     if not host.resetting.any():
         return []
-    rows = [
-        {
+    rows = []
+    for s, e in zip(*np.nonzero(host.resetting)):
+        row = {
             "step": step,
             "seed": int(s),
             "episodic_return": float(host.episode_return[s, e]),
             "episodic_length": int(host.episode_length[s, e]),
         }
-        for s, e in zip(*np.nonzero(host.resetting))
-    ]
+        if host.episode_intrinsic is not None:
+            row["intrinsic_return"] = float(host.episode_intrinsic[s, e])
+        rows.append(row)
     host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
+    if host.episode_intrinsic is not None:
+        host.episode_intrinsic[host.resetting] = 0.0
     return rows
 
 
@@ -288,13 +301,26 @@ def metric_rows(host: LoopState, value_name: str, step: int, k: int) -> list[dic
 
 
 def training_loop(
-    cfg: TrainConfig, core: Core, state: TrainState, envs: HostEnvs, eval_envs: HostEnvs, start: LoopState | None = None
+    cfg: TrainConfig,
+    core: Core,
+    state: TrainState,
+    envs: HostEnvs,
+    eval_envs: HostEnvs,
+    start: LoopState | None = None,
+    counts: StateCounts | None = None,
 ) -> Iterator[Progress]:
     """Run env steps per seed up to ``cfg.total_steps``, from ``start`` (a restored run; default:
     reset the envs and begin); yield ``Progress`` at each log, evaluation and checkpoint period,
-    and once after the final evaluation, which always ends the run."""
+    and once after the final evaluation, which always ends the run. With ``counts`` (count-based
+    exploration), every successor is counted and its bonus added to the reward the replay stores;
+    the logged returns stay the env's."""
     loop, num_envs = cfg.loop, cfg.num_envs
     host = start if start is not None else LoopState.begin(envs.reset())
+    if counts is not None:
+        if host.count_codes is not None and host.count_visits is not None:
+            counts.load(host.count_codes, host.count_visits)
+        if host.episode_intrinsic is None:
+            host.episode_intrinsic = np.zeros(host.episode_return.shape)
     rows: list[dict] = []
     last = cfg.total_steps // num_envs - 1
 
@@ -332,11 +358,13 @@ def training_loop(
         if float_obs:  # uint8 frames and bool grids are finite
             check_finite("observation", obs, step)
         check_finite("reward", reward, step)
-        stage.put(host.obs, actions, reward, terminated, truncated, host.resetting)
+        bonus = None if counts is None else counts.bonus(obs)
+        stored = reward if bonus is None else reward + bonus
+        stage.put(host.obs, actions, stored, terminated, truncated, host.resetting)
         if stage.full:
             state = core.add_rows(state, *stage.take())
         host.obs, host.iteration = obs, it + 1
-        rows += finished_episodes(host, reward, terminated, truncated, step)
+        rows += finished_episodes(host, reward, terminated, truncated, step, bonus)
 
         final = it == last
         log_now = crossings(before, step, loop.log_every) > 0
@@ -344,6 +372,8 @@ def training_loop(
         checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
         if checkpoint_now and stage.count:  # a checkpoint holds every row so far
             state = core.add_rows(state, *stage.take())
+        if checkpoint_now and counts is not None:
+            host.count_codes, host.count_visits = counts.to_arrays()
         if log_now and host.metrics is not None:
             rows += metric_rows(host, core.actor.value_name, step, k)
         if eval_now:

@@ -32,15 +32,16 @@ from jaxdqn import host_acting
 from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
-from jaxdqn.host import distributed
+from jaxdqn.host import counts, distributed
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.envs import HostEnvs, check_same_observations
+from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule
 from jaxdqn.replay import make_replay
-from jaxdqn.types import TrainState
+from jaxdqn.types import Hyper, TrainState
 
 
 class TrainResult(NamedTuple):
@@ -100,7 +101,7 @@ def build_core(
         n_step=rc.n_step,
         gamma=rc.gamma,
         prioritized=rc.prioritized,
-        sampler=rc.sampler,
+        mode=rc.mode,
         alpha=rc.alpha,
         priority_eps=rc.priority_eps,
         sync_every=-(-cfg.loop.train_freq // cfg.num_envs),
@@ -112,7 +113,7 @@ def build_core(
         replay=replay,
         num_envs=cfg.num_envs,
         batch_size=rc.batch_size,
-        actor=make_actor(cfg.explore, vector_steps),
+        actor=make_actor(cfg.explore, vector_steps, num_actions),
         hyper=hyper_of(cfg),
         beta_fn=beta_schedule(vector_steps) if replay.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
@@ -242,6 +243,7 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
     seed = int(np.random.SeedSequence([cfg.seed, loop.iteration]).generate_state(1)[0])
     fresh = LoopState.begin(envs.reset(seed=seed), loop.iteration, loop.num_evals)
     fresh.metrics, fresh.noise, fresh.scheduled = loop.metrics, loop.noise, loop.scheduled
+    fresh.network_noise, fresh.count_codes, fresh.count_visits = loop.network_noise, loop.count_codes, loop.count_visits
     return core.mark_newest_reset(state), fresh
 
 
@@ -299,6 +301,22 @@ class Started(NamedTuple):
     loop: LoopState | None
     wall_s: float
     metrics_bytes: int
+
+
+def state_counts(cfg: TrainConfig, envs: HostEnvs, hyper_vectors: np.ndarray, seed_index) -> StateCounts | None:
+    """The visit counts of count-based exploration where some member's ``count_beta`` is
+    positive (``hyper_vectors [M, K]``, members of seed indices ``seed_index [M]``), else
+    ``None``."""
+    beta = hyper_vectors[:, Hyper._fields.index("count_beta")]
+    if not (beta > 0).any():
+        return None
+    if distributed.is_multi_process():
+        raise ValueError(
+            f"count_beta={float(beta.max())} is not supported in a multi-host run yet: its visit tables are "
+            "per-process host state; run count-based exploration in one process."
+        )
+    size = int(np.prod(envs.obs_shape))
+    return StateCounts(counts.projections(cfg.seed, seed_index, cfg.explore.count_bits, size), beta)
 
 
 def start_run(cfg, core, envs, eval_envs, init_args, checkpoints: RunCheckpoints | None, resuming: bool) -> Started:
@@ -394,8 +412,10 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         core = build_core(
             program_config(local, settings), envs.num_actions, num_members, envs.obs_shape, envs.frame_stack
         )
-        keys = core_lib.member_keys(cfg.seed, np.tile(np.arange(first_seed, first_seed + num_seeds), groups))
+        seed_index = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)
+        keys = core_lib.member_keys(cfg.seed, seed_index)
         init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
+        visit_counts = state_counts(cfg, envs, hyper_vectors, seed_index)
         started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
         state = started.state
         steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
@@ -410,7 +430,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             num_members=num_members,
         )
         clock = time.perf_counter()
-        for update in training_loop(local, core, state, envs, eval_envs, started.loop):
+        for update in training_loop(local, core, state, envs, eval_envs, started.loop, visit_counts):
             state, steps = update.state, update.step
             outputs.write(steps, label_members(update.rows, num_seeds, first_seed, is_sweep))
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
