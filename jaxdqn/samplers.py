@@ -4,8 +4,8 @@ A sampler is ``sample(spec, state, key, batch_size, beta, gamma) -> Batch`` (``b
 static; ``beta`` the importance exponent, ``gamma`` the discount, both possibly traced),
 registered by name in ``SAMPLERS`` with whether it reads the sum tree of priorities
 (``Sampler.prioritized``: the replay then keeps one, ``jaxdqn.priorities``). ``make_replay``
-picks one by its ``mode`` (``ReplaySpec.sampler``, ``ReplayConfig.mode``); a new one is ``register_sampler(name, Sampler(...))``
-(a ``jaxdqn.registry.Registry``).
+picks one by its ``mode`` (``ReplaySpec.sampler``, ``ReplayConfig.mode``); a new one is
+``register_sampler(name, Sampler(...))`` (a ``jaxdqn.registry.Registry``).
 
 n-step windows are built here, at sample time, from 1-step rows, so ``n`` can change without
 refilling and every sampler shares one path (``transitions``). A window from row ``i`` runs at

@@ -13,7 +13,7 @@ from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host.loop import RowStage
 from jaxdqn.networks import make_network
-from jaxdqn.policy import beta_schedule, anneal_schedule
+from jaxdqn.policy import anneal_schedule, beta_schedule
 from jaxdqn.replay import RESET, make_replay
 from jaxdqn.types import Hyper
 

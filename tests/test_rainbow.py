@@ -309,7 +309,7 @@ def test_noisy_nets_default_epsilon_to_zero_unless_set():
     assert (hyper_of(noisy).start_e, hyper_of(noisy).end_e) == (0.0, 0.0)
     chosen = TrainConfig(network=NetworkConfig(noisy=True), explore=ExplorationConfig(start_e=0.5))
     assert (hyper_of(chosen).start_e, hyper_of(chosen).end_e) == (0.5, 0.0)
-    with pytest.raises(ValueError, match="start_e=0.0 is invalid: an exponential schedule needs start_e and end_e > 0"):
+    with pytest.raises(ValueError, match=r"start_e=0.0 is invalid: an exponential schedule needs start_e and end_e"):
         TrainConfig(network=NetworkConfig(noisy=True), explore=ExplorationConfig(schedule="exponential"))
 
 

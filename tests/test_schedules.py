@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdqn.policy import beta_schedule, anneal_schedule
+from jaxdqn.policy import anneal_schedule, beta_schedule
 
 
 def test_beta_schedule_is_linear_from_beta0_to_one():

@@ -34,8 +34,8 @@ from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed
 from jaxdqn.host.checkpoint import RunCheckpoints
-from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.counts import StateCounts
+from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.networks import make_network
