@@ -111,8 +111,17 @@ def test_bind_rejects_parameters_of_another_network():
         host_q.bind(np.zeros((2, 5), np.float32))
 
 
-def test_training_acts_the_same_on_the_host_and_on_device():
-    cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3))
+@pytest.mark.parametrize(
+    "explore",
+    [
+        ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3),
+        ExplorationConfig(policy="boltzmann", start_temperature=2.0, end_temperature=0.1),
+        ExplorationConfig(policy="value-noise", start_eta=2.0, end_eta=0.1, count_beta=0.5),
+    ],
+    ids=["epsilon-greedy", "boltzmann", "value-noise-with-counts"],
+)
+def test_training_acts_the_same_on_the_host_and_on_device(explore):
+    cfg = counting_config(explore=explore)
     on_host = train(cfg, progress=False)
     on_device = train(dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, host_acting=False)), progress=False)
     np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
