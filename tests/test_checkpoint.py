@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import envs_for_tests
 import jax
@@ -223,6 +224,25 @@ def test_a_checkpoint_of_another_layout_is_refused_naming_the_fields(tmp_path, m
             ValueError,
             match=r"checkpoint 300 .* holds a loop with fields \[.*'resetting'.*\], but this "
             r"version of jaxdqn has \['iteration', 'pending_row'\]: written by another version",
+        ):
+            reader.restore(result.state)
+    finally:
+        reader.close()
+
+
+def test_a_checkpoint_of_other_hyperparameters_is_refused_naming_them(tmp_path, monkeypatch):
+    from jaxdqn.host import checkpoint
+
+    result = train(counting_config(out=str(tmp_path)), progress=False)
+
+    class FewerHyper(NamedTuple):  # as if this version had one hyperparameter only
+        learning_rate: float
+
+    monkeypatch.setattr(checkpoint, "Hyper", FewerHyper)
+    reader = RunCheckpoints(tmp_path, create=False)
+    try:
+        with pytest.raises(
+            ValueError, match=r"holds \d+ hyperparameters per member, but this version of jaxdqn has 1 \(learning_rate"
         ):
             reader.restore(result.state)
     finally:

@@ -34,7 +34,7 @@ import orbax.checkpoint as ocp
 
 from jaxdqn.host import distributed
 from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
-from jaxdqn.types import TrainState
+from jaxdqn.types import Hyper, TrainState
 
 CHECKPOINTS = "checkpoints"
 
@@ -162,7 +162,8 @@ class RunCheckpoints:
 
     def check_layout(self, step: int) -> None:
         """Raise ``ValueError`` if checkpoint ``step`` holds a training or loop state of other
-        fields than this version of jaxdqn has (a checkpoint of another version)."""
+        fields, or another number of ``Hyper`` values per member, than this version of jaxdqn
+        has (a checkpoint of another version)."""
         saved = self.manager.item_metadata(step)
         expected = {
             "train_state": set(TrainState._fields),  # the agent's field is saved empty
@@ -177,6 +178,13 @@ class RunCheckpoints:
                     f"checkpoint {step} in {self.directory} holds a {item} with fields {sorted(found)}, but this "
                     f"version of jaxdqn has {sorted(names)}: written by another version; resume it with that one."
                 )
+        saved_hyper = saved["train_state"].tree["hyper"].shape[-1]
+        if saved_hyper != len(Hyper._fields):
+            raise ValueError(
+                f"checkpoint {step} in {self.directory} holds {saved_hyper} hyperparameters per member, but this "
+                f"version of jaxdqn has {len(Hyper._fields)} ({', '.join(Hyper._fields)}): written by another "
+                "version; resume it with that one."
+            )
 
     def target(self, step: int, item: str, sharded: bool):
         """A restore target for ``item`` from its saved metadata: numpy arrays, or with
