@@ -461,3 +461,78 @@ def train_config_from_dict(data: dict) -> TrainConfig:
         if "unexpected keyword argument" in str(error):
             raise ValueError(f"saved config does not match this jaxdqn version: {error}") from error
         raise
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TabularConfig:
+    """A multi-seed tabular run (``jaxdqn tabular``, ``jaxdqn.host.tabular``): a ``[states,
+    actions]`` table per seed on an env with ``Discrete`` observations. Periods count env steps."""
+
+    env_id: str = "FrozenLake-v1"
+    """Gymnasium id of an env with Discrete observations and actions (toy-text envs)."""
+    algo: Literal["q-learning", "sarsa", "expected-sarsa", "double-q"] = "q-learning"
+    """The update (``jaxdqn.tabular``)."""
+    num_seeds: int = 8
+    """Independent seeds, vmapped in one process."""
+    total_steps: int = 100_000
+    """Env steps per seed."""
+    seed: int = 1
+    """Run seed (envs and exploration uniforms of seed ``s`` follow from it and ``s``)."""
+    out: str | None = None
+    """Output folder for config.json, metrics.jsonl, summary.json and tables.npy (None: none)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    alpha: float = 0.1
+    """Step size: ``alpha / n(s, a)**alpha_exponent`` at the pair's ``n``-th update."""
+    alpha_exponent: float = 0.0
+    """0: a constant step size; in (0.5, 1]: decaying as the Robbins-Monro conditions ask."""
+    q_init: float = 0.0
+    """Initial value of every entry (optimistic when above the returns)."""
+    policy: Literal["epsilon-greedy", "boltzmann"] = "epsilon-greedy"
+    """The acting policy (``jaxdqn.policy``)."""
+    start_e: float = 1.0
+    """Epsilon at step 0."""
+    end_e: float = 0.05
+    """Epsilon after the decay."""
+    start_temperature: float = 1.0
+    """Boltzmann temperature at step 0."""
+    end_temperature: float = 0.01
+    """Boltzmann temperature after the decay."""
+    exploration_fraction: float = 0.5
+    """Fraction of ``total_steps`` over which the policy's value decays."""
+    schedule: Literal["linear", "exponential"] = "linear"
+    """Shape of the decay."""
+    eval_every: int = 10_000
+    """Env steps between greedy evaluations (0: only at the end)."""
+    eval_episodes: int = 100
+    """Evaluation episodes per seed."""
+
+    def __post_init__(self):
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise TypeError(f"env_id={self.env_id!r} must be a non-empty gymnasium id such as 'FrozenLake-v1'.")
+        algos = ("q-learning", "sarsa", "expected-sarsa", "double-q")
+        require(self.algo in algos, "algo", self.algo, f"choose one of {algos}")
+        policies = ("epsilon-greedy", "boltzmann")
+        require(self.policy in policies, "policy", self.policy, f"choose one of {policies}")
+        require_int("num_seeds", self.num_seeds, 1)
+        require_int("total_steps", self.total_steps, 1)
+        require_int("seed", self.seed, 0)
+        require_finite("gamma", self.gamma, 0.0, 1.0)
+        require_finite("alpha", self.alpha, 0.0, 1.0, lo_open=True)
+        require_finite("alpha_exponent", self.alpha_exponent, 0.0, 1.0)
+        require_finite("q_init", self.q_init, -math.inf, math.inf, lo_open=True, hi_open=True)
+        for name in ("start_e", "end_e"):
+            require_finite(name, getattr(self, name), 0.0, 1.0)
+        for name in ("start_temperature", "end_temperature"):
+            require_finite(name, getattr(self, name), 0.0, math.inf, hi_open=True)
+        require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
+        require(
+            self.schedule in ("linear", "exponential"), "schedule", self.schedule, "choose 'linear' or 'exponential'"
+        )
+        if self.schedule == "exponential":
+            fields = SCHEDULED_VALUES[self.policy]
+            for name in fields:
+                value = getattr(self, name)
+                require(value > 0, name, value, f"an exponential schedule needs {' and '.join(fields)} > 0")
+        require_int("eval_every", self.eval_every, 0)
+        require_int("eval_episodes", self.eval_episodes, 1)

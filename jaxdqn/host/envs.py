@@ -51,7 +51,7 @@ def check_env_id(env_id: str) -> None:
 
 
 def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Space) -> None:
-    """DQN needs ``Discrete`` actions and a ``Box`` observation."""
+    """DQN needs ``Discrete`` actions and a ``Box`` or ``Discrete`` observation."""
     if isinstance(action_space, gym.spaces.Box):
         raise ValueError(
             f"env_id={env_id!r} has a continuous action space {action_space}; jaxdqn's value-based methods "
@@ -60,10 +60,10 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
         )
     if not isinstance(action_space, gym.spaces.Discrete):
         raise ValueError(f"env_id={env_id!r} has action space {action_space}; jaxdqn needs gymnasium.spaces.Discrete.")
-    if not isinstance(observation_space, gym.spaces.Box):
+    if not isinstance(observation_space, (gym.spaces.Box, gym.spaces.Discrete)):
         raise ValueError(
-            f"env_id={env_id!r} has observation space {observation_space}; jaxdqn needs gymnasium.spaces.Box "
-            "(wrap Discrete/Dict observations, e.g. with gymnasium.wrappers.FlattenObservation)."
+            f"env_id={env_id!r} has observation space {observation_space}; jaxdqn needs gymnasium.spaces.Box or "
+            "Discrete (wrap Dict/Tuple observations, e.g. with gymnasium.wrappers.FlattenObservation)."
         )
 
 
@@ -165,8 +165,10 @@ def check_same_observations(env_id: str, training: gym.Space, evaluation: gym.Sp
 
 
 def host_obs_dtype(space: gym.Space):
-    """uint8 frames and bool grids keep their dtype (the network scales them on device); any
-    other observation becomes float32."""
+    """uint8 frames and bool grids keep their dtype (the network scales them on device), a
+    Discrete observation (a state's index) becomes int32; any other observation float32."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.int32
     return space.dtype if space.dtype in (np.uint8, np.bool_) else np.float32
 
 

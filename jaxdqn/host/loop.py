@@ -235,18 +235,23 @@ def check_metrics(metrics: dict[str, np.ndarray], step: int) -> None:
             check_finite(f"training {name}", values, step)
 
 
-def evaluate(greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, seed: int) -> np.ndarray:
+def evaluate(
+    greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, seed: int, max_steps: int | None = None
+) -> np.ndarray:
     """One episode in each of the E eval envs of every seed -> returns ``[S, E]``.
 
     Greedy actions come from ``greedy_actions(params [S, P], obs [S, E, ...]) -> [S, E]``; with
     ``epsilon > 0`` a numpy generator seeded by ``seed`` replaces each with a uniform action
-    w.p. epsilon.
+    w.p. epsilon. ``max_steps``: episodes still running after that many steps count with the
+    return they have (for envs without a time limit, whose greedy policy may never end one).
     """
     rng = np.random.default_rng(seed)
     obs = envs.reset(seed=seed)
     returns = np.zeros(envs.shape)
     finished = np.zeros(envs.shape, bool)
-    while not finished.all():
+    steps = 0
+    while not finished.all() and (max_steps is None or steps < max_steps):
+        steps += 1
         actions = np.asarray(greedy_actions(params, obs))
         if epsilon > 0:
             explore = rng.uniform(size=actions.shape) < epsilon
