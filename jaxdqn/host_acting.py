@@ -199,12 +199,17 @@ def _q_network(module: QNetwork):
     if torso_of is None or head_of is None:
         return None
 
+    one_hot = np.eye(module.num_states, dtype=np.float32) if module.num_states else None
+
     def bind(params):
         torso, head = torso_of(params["torso"]), head_of(params["head"])
 
         def forward(obs, noise=None):
             """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
-            x = np.asarray(obs, np.float32)
+            if module.num_states:
+                x = one_hot[obs]
+            else:
+                x = np.asarray(obs, np.float32)
             if obs.dtype == np.uint8:
                 x = x / np.float32(255.0)
             if noise is None:

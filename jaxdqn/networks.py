@@ -221,23 +221,29 @@ class CategoricalHead(nn.Module):
         return expected_q(self.logits(features), self.support)
 
 
-def scale_inputs(obs):
-    """float32 network inputs: uint8 frames ``/ 255`` to [0, 1]; bool and float as they are."""
+def scale_inputs(obs, num_states: int | None = None):
+    """float32 network inputs: uint8 frames ``/ 255`` to [0, 1]; bool and float as they are; the
+    integer states ``obs [B]`` of a ``Discrete`` space of ``num_states`` one-hot, ``[B, num_states]``."""
+    if num_states:
+        return jax.nn.one_hot(obs, num_states, dtype=jnp.float32)
     return obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs.astype(jnp.float32)
 
 
 class QNetwork(nn.Module):
-    """``obs [B, *obs_shape]`` (scaled by ``scale_inputs``) ``-> Q [B, A]``."""
+    """``obs [B, *obs_shape]`` (scaled by ``scale_inputs``) ``-> Q [B, A]``. ``num_states``: the
+    observations are states of a ``Discrete`` space, ``obs [B]`` int, one-hot encoded here, so
+    the replay keeps one integer per row."""
 
     torso: nn.Module
     head: nn.Module
+    num_states: int | None = None
 
     def __call__(self, obs):
-        return self.head(self.torso(scale_inputs(obs)))
+        return self.head(self.torso(scale_inputs(obs, self.num_states)))
 
     def logits(self, obs):
         """``obs [B, *obs_shape] -> [B, A, N]``: the head's logits (a ``CategoricalHead``)."""
-        return self.head.logits(self.torso(scale_inputs(obs)))
+        return self.head.logits(self.torso(scale_inputs(obs, self.num_states)))
 
 
 NATURE_MIN_SIDE = 36  # the smallest frame side the Nature CNN's VALID convolutions accept
@@ -272,9 +278,12 @@ def pick_torso(obs_shape: tuple[int, ...] | None) -> str:
     return "nature" if min(obs_shape[:2]) >= NATURE_MIN_SIDE else "minatar"
 
 
-def make_network(cfg: NetworkConfig, num_actions: int, obs_shape: tuple[int, ...] | None = None) -> QNetwork:
+def make_network(
+    cfg: NetworkConfig, num_actions: int, obs_shape: tuple[int, ...] | None = None, num_states: int | None = None
+) -> QNetwork:
     """The Q-network that ``cfg`` describes for ``num_actions`` actions; ``torso="auto"`` picks
-    it from ``obs_shape`` (``pick_torso``)."""
+    it from ``obs_shape`` (``pick_torso``). ``num_states``: observations are the integer states
+    of a ``Discrete`` space of that size, one-hot encoded by the network (an MLP torso)."""
     kind = pick_torso(obs_shape) if cfg.torso == "auto" else cfg.torso
     sigma0 = cfg.noisy_sigma0 if cfg.noisy else None
     torso: nn.Module
@@ -289,4 +298,4 @@ def make_network(cfg: NetworkConfig, num_actions: int, obs_shape: tuple[int, ...
         head = CategoricalHead(num_actions, cfg.num_atoms, cfg.v_min, cfg.v_max, cfg.dueling, sigma0)
     else:
         head = (DuelingHead if cfg.dueling else QHead)(num_actions, noisy_sigma0=sigma0)
-    return QNetwork(torso=torso, head=head)
+    return QNetwork(torso=torso, head=head, num_states=num_states)

@@ -205,6 +205,9 @@ class HostEnvs:
         self.num_actions = int(typing.cast(gym.spaces.Discrete, self.vec.single_action_space).n)
         self.obs_dtype = host_obs_dtype(self.observation_space)
         self.obs_shape: tuple[int, ...] = tuple(self.observation_space.shape or ())
+        # a Discrete observation is a state's index: the network one-hot encodes it
+        space = self.observation_space
+        self.num_states = int(space.n) if isinstance(space, gym.spaces.Discrete) else None
 
     def env_seeds(self, seed: int) -> list[int]:
         """Each env's reset seed for the run seed ``seed``: ``seed`` + its index in its group's

@@ -107,7 +107,7 @@ def evaluate_run(
             explore=dataclasses.replace(cfg.explore, policy=ExplorationConfig().policy),
             replay=dataclasses.replace(cfg.replay, mode=None),
         )
-        core = build_core(acting_only, envs.num_actions, len(params), envs.obs_shape)
+        core = build_core(acting_only, envs.num_actions, len(params), envs.obs_shape, num_states=envs.num_states)
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()

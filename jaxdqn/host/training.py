@@ -85,12 +85,14 @@ def build_core(
     num_members: int | None = None,
     obs_shape: tuple[int, ...] | None = None,
     frame_stack: int = 1,
+    num_states: int | None = None,
 ) -> core_lib.Core:
     """Wire the pure pieces that ``cfg`` describes for ``num_members`` members (default:
     ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso) that stack
-    ``frame_stack`` frames on their last axis (stored once each by the replay); the
-    exploration schedule runs per vector step."""
-    network = make_network(cfg.network, num_actions, obs_shape)
+    ``frame_stack`` frames on their last axis (stored once each by the replay), or are the
+    integer states of a ``Discrete`` space of ``num_states``; the exploration schedule runs per
+    vector step."""
+    network = make_network(cfg.network, num_actions, obs_shape, num_states)
     acts_on_host = cfg.loop.host_acting and host_acting.supports(network)
     actor_placement, learner_placement = placements(num_members or cfg.num_seeds, acts_on_host)
     agent = make_agent(cfg.agent, network, make_optimizer(cfg.optim))
@@ -410,7 +412,12 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     try:
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
         core = build_core(
-            program_config(local, settings), envs.num_actions, num_members, envs.obs_shape, envs.frame_stack
+            program_config(local, settings),
+            envs.num_actions,
+            num_members,
+            envs.obs_shape,
+            envs.frame_stack,
+            envs.num_states,
         )
         seed_index = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)
         keys = core_lib.member_keys(cfg.seed, seed_index)
