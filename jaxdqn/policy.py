@@ -51,14 +51,21 @@ def boltzmann(q, temperature, u, xp=jnp):
     may round ``exp`` differently in the last bit, so the two forms can differ only where ``u``
     lies within a rounding error of a CDF boundary.
     """
+    cumulative = xp.cumsum(boltzmann_weights(q, temperature, xp), axis=-1)
+    below = cumulative < u[..., None] * cumulative[..., -1:]
+    return xp.minimum(below.sum(axis=-1), q.shape[-1] - 1).astype(xp.int32)
+
+
+def boltzmann_weights(q, temperature, xp=jnp):
+    """``[..., A]`` the unnormalised Boltzmann probabilities ``exp((q - max_a q) / T)`` of ``q
+    [..., A]`` at ``temperature`` (broadcastable to ``q.shape[:-1]``); at ``T = 0`` 1 on the
+    maxima and 0 elsewhere. An action of value ``-inf`` gets weight 0 (a masked action)."""
     temperature = xp.asarray(temperature, xp.float32)[..., None]
     top = q.max(axis=-1, keepdims=True)
     positive = temperature > 0
     scaled = (q - top) / xp.where(positive, temperature, xp.float32(1))
     scaled = xp.where(positive, scaled, xp.where(q == top, xp.float32(0), xp.float32(-xp.inf)))
-    cumulative = xp.cumsum(xp.exp(scaled), axis=-1)
-    below = cumulative < u[..., None] * cumulative[..., -1:]
-    return xp.minimum(below.sum(axis=-1), q.shape[-1] - 1).astype(xp.int32)
+    return xp.exp(scaled)
 
 
 def value_noise(q, eta, z, xp=jnp):

@@ -72,34 +72,41 @@ def acting_values(state: TabularState):
     return (state.q + state.q_b) / 2 if state.q_b.shape[0] else state.q
 
 
-def policy_probabilities(kind: str, q, value, xp=jnp):
-    """``pi(.|s) [..., A]`` of the acting policy at values ``q [..., A]``: epsilon-greedy at
-    epsilon ``value`` (the greedy mass on the first of tied maxima, the one
-    ``policy.greedy_actions`` picks) or Boltzmann at temperature ``value`` (``policy.boltzmann``'s
-    weights)."""
-    num_actions = q.shape[-1]
+def masked(q, valid):
+    """``q`` with the actions that are not ``valid`` (a state's action mask) at ``-inf``."""
+    return jnp.where(valid, q, -jnp.inf)
+
+
+def policy_probabilities(kind: str, q, valid, value):
+    """``pi(.|s) [A]`` of the acting policy at values ``q [A]`` over the ``valid [A]`` actions:
+    epsilon-greedy at epsilon ``value`` (the greedy mass on the first of tied maxima, the one
+    ``policy.greedy_actions`` picks) or Boltzmann at temperature ``value``
+    (``policy.boltzmann_weights``)."""
+    q = masked(q, valid)
     if kind == "boltzmann":
-        top = q.max(axis=-1, keepdims=True)
-        t = xp.asarray(value, xp.float32)
-        scaled = xp.where(t > 0, (q - top) / xp.where(t > 0, t, 1), xp.where(q == top, 0.0, -xp.inf))
-        weights = xp.exp(scaled)
-        return weights / weights.sum(axis=-1, keepdims=True)
-    greedy = xp.arange(num_actions) == policy.greedy_actions(q, xp)[..., None]
-    return value / num_actions + (1 - value) * greedy
+        weights = policy.boltzmann_weights(q, value)
+        return weights / weights.sum()
+    greedy = jnp.arange(q.shape[-1]) == policy.greedy_actions(q)
+    return value * valid / valid.sum() + (1 - value) * greedy
 
 
-def choose(kind: str, q, value, u):
-    """The acting policy's action at values ``q [A]`` from uniforms ``u [2]``: epsilon-greedy
-    (``policy.epsilon_greedy``) or Boltzmann (``policy.boltzmann``, from ``u[0]``)."""
+def choose(kind: str, q, valid, value, u):
+    """The acting policy's action at values ``q [A]`` over the ``valid [A]`` actions, from
+    uniforms ``u [2]``: Boltzmann (``policy.boltzmann`` from ``u[0]``) or epsilon-greedy, which
+    explores where ``u[0] < epsilon`` with the ``k``-th valid action, ``k = floor(u[1] *
+    n_valid)`` (with every action valid, exactly ``policy.epsilon_greedy``)."""
+    q = masked(q, valid)
     if kind == "boltzmann":
         return policy.boltzmann(q[None], value, u[:1])[0]
-    return policy.epsilon_greedy(q[None], value, u[:1], u[1:2])[0]
+    k = policy.random_actions(u[1], valid.sum())
+    uniform = jnp.argmax(jnp.cumsum(valid) > k).astype(jnp.int32)
+    return jnp.where(u[0] < value, uniform, policy.greedy_actions(q))
 
 
-def learn(algo: str, state: TabularState, t: Transition, target_value, coin, *, gamma, alpha, omega):
+def learn(algo: str, state: TabularState, t: Transition, target_value, coin, valid, *, gamma, alpha, omega):
     """``state`` after the update of ``algo`` from ``t`` (unchanged where ``t.learn`` is False);
     ``target_value`` is the bootstrap ``V(s')`` for the single-table algorithms, ``coin`` (a
-    uniform) picks the table Double Q-learning updates."""
+    uniform) picks the table Double Q-learning updates, ``valid [N, A]`` the action mask."""
     discount = gamma * (1.0 - t.terminated.astype(jnp.float32))
     n = state.visits[t.s, t.a] + t.learn.astype(jnp.int32)
     step_size = alpha / jnp.maximum(n, 1).astype(jnp.float32) ** omega
@@ -110,39 +117,47 @@ def learn(algo: str, state: TabularState, t: Transition, target_value, coin, *, 
         return state._replace(q=q, visits=visits)
     update_a = coin < 0.5
     first, second = jnp.where(update_a, state.q, state.q_b), jnp.where(update_a, state.q_b, state.q)
-    best = policy.greedy_actions(first[t.s_next])
+    best = policy.greedy_actions(masked(first[t.s_next], valid[t.s_next]))
     td = t.r + discount * second[t.s_next, best] - first[t.s, t.a]
     updated = first.at[t.s, t.a].add(jnp.where(t.learn, step_size * td, 0.0))
     q, q_b = jnp.where(update_a, updated, state.q), jnp.where(update_a, state.q_b, updated)
     return state._replace(q=q, q_b=q_b, visits=visits)
 
 
-def step(state: TabularState, t: Transition, u, value, *, algo: str, kind: str, gamma: float, alpha: float, omega):
+def step(state: TabularState, t: Transition, u, value, *, algo: str, kind: str, valid, gamma, alpha, omega):
     """Learn from ``t``, then choose the action at ``t.s_next`` (SARSA: choose first) ->
     ``(state, action [] int32)``; ``u [3]`` uniforms (two for the policy, one for Double
-    Q-learning's coin), ``value`` the policy's epsilon or temperature now."""
+    Q-learning's coin), ``value`` the policy's epsilon or temperature now, ``valid [N, A]`` the
+    actions each state allows."""
     hyper = dict(gamma=gamma, alpha=alpha, omega=omega)
+    allowed = valid[t.s_next]
     if algo == "sarsa":
-        a_next = choose(kind, acting_values(state)[t.s_next], value, u)
-        state = learn(algo, state, t, state.q[t.s_next, a_next], u[2], **hyper)
+        a_next = choose(kind, acting_values(state)[t.s_next], allowed, value, u)
+        state = learn(algo, state, t, state.q[t.s_next, a_next], u[2], valid, **hyper)
     else:
         row = state.q[t.s_next]
         if algo == "expected-sarsa":
-            target_value = jnp.sum(policy_probabilities(kind, row, value) * row)
+            target_value = jnp.sum(jnp.where(allowed, policy_probabilities(kind, row, allowed, value) * row, 0.0))
         else:
-            target_value = row.max()
-        state = learn(algo, state, t, target_value, u[2], **hyper)
-        a_next = choose(kind, acting_values(state)[t.s_next], value, u)
+            target_value = masked(row, allowed).max()
+        state = learn(algo, state, t, target_value, u[2], valid, **hyper)
+        a_next = choose(kind, acting_values(state)[t.s_next], allowed, value, u)
     return state._replace(step=state.step + 1), a_next
 
 
-def make_step(algo: str, kind: str, *, gamma: float, alpha: float, omega: float = 0.0) -> Callable:
-    """``step`` of one seed with its constants bound (``jax.vmap`` it over seeds)."""
+def make_step(algo: str, kind: str, valid, *, gamma: float, alpha: float, omega: float = 0.0) -> Callable:
+    """``step`` of one seed with its constants bound (``jax.vmap`` it over seeds); ``valid [N,
+    A]`` bool: the actions each state allows (all True for most envs; every state needs one)."""
     if algo not in ALGORITHMS:
         raise ValueError(f"algo={algo!r} is invalid: choose one of {ALGORITHMS}.")
     if kind not in POLICIES:
         raise ValueError(f"policy={kind!r} is invalid: the tabular actors are {POLICIES}.")
-    return functools.partial(step, algo=algo, kind=kind, gamma=gamma, alpha=alpha, omega=omega)
+    valid = np.asarray(valid, bool)
+    if valid.ndim != 2 or not valid.any(axis=1).all():
+        raise ValueError(f"valid of shape {valid.shape}: an [N, A] mask with at least one valid action per state.")
+    return functools.partial(
+        step, algo=algo, kind=kind, valid=jnp.asarray(valid), gamma=gamma, alpha=alpha, omega=omega
+    )
 
 
 def value_iteration(P: dict, gamma: float, tol: float = 1e-10, max_iterations: int = 100_000) -> np.ndarray:

@@ -56,6 +56,14 @@ def discrete_size(env_id: str, envs: HostEnvs) -> int:
     return int(space.n)
 
 
+def valid_actions(env_id: str, num_states: int, num_actions: int) -> np.ndarray:
+    """``[N, A]`` bool: the env's ``unwrapped.valid_actions`` where it declares which actions
+    each state allows (e.g. ``jaxdqn/MaximizationBias-v0``), else all True."""
+    with make_env(env_id) as env:
+        declared = getattr(env.unwrapped, "valid_actions", None)
+    return np.ones((num_states, num_actions), bool) if declared is None else np.asarray(declared, bool)
+
+
 def schedule_values(cfg: TabularConfig) -> np.ndarray:
     """``[total_steps]`` float32 epsilon (or temperature) at each env step."""
     start, end = (cfg.start_temperature, cfg.end_temperature) if cfg.policy == "boltzmann" else (cfg.start_e, cfg.end_e)
@@ -126,7 +134,10 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
         num_states = discrete_size(cfg.env_id, envs)
         one = tabular.init(num_states, envs.num_actions, cfg.algo, cfg.q_init)
         state = jax.tree.map(lambda leaf: jnp.stack([leaf] * num_seeds), one)
-        one_seed = tabular.make_step(cfg.algo, cfg.policy, gamma=cfg.gamma, alpha=cfg.alpha, omega=cfg.alpha_exponent)
+        valid = valid_actions(cfg.env_id, num_states, envs.num_actions)
+        one_seed = tabular.make_step(
+            cfg.algo, cfg.policy, valid, gamma=cfg.gamma, alpha=cfg.alpha, omega=cfg.alpha_exponent
+        )
         step = jax.jit(jax.vmap(one_seed), donate_argnums=0)
         values, uniforms = schedule_values(cfg), Uniforms(cfg.seed, num_seeds)
         if out:
