@@ -77,30 +77,37 @@ def masked(q, valid):
     return jnp.where(valid, q, -jnp.inf)
 
 
+def pick(among, u):
+    """The ``k``-th True entry of ``among [A]`` for ``k = floor(u * count)``: uniform over them
+    (``policy.random_actions`` over their count), int32."""
+    k = policy.random_actions(u, among.sum())
+    return jnp.argmax(jnp.cumsum(among) > k).astype(jnp.int32)
+
+
 def policy_probabilities(kind: str, q, valid, value):
-    """``pi(.|s) [A]`` of the acting policy at values ``q [A]`` over the ``valid [A]`` actions:
-    epsilon-greedy at epsilon ``value`` (the greedy mass on the first of tied maxima, the one
-    ``policy.greedy_actions`` picks) or Boltzmann at temperature ``value``
-    (``policy.boltzmann_weights``)."""
+    """``pi(.|s) [A]`` of the acting policy at values ``q [A]`` over the ``valid [A]`` actions
+    (``choose``'s): epsilon-greedy at epsilon ``value``, its greedy mass split among tied maxima,
+    or Boltzmann at temperature ``value`` (``policy.boltzmann_weights``)."""
     q = masked(q, valid)
     if kind == "boltzmann":
         weights = policy.boltzmann_weights(q, value)
         return weights / weights.sum()
-    greedy = jnp.arange(q.shape[-1]) == policy.greedy_actions(q)
-    return value * valid / valid.sum() + (1 - value) * greedy
+    ties = q == q.max()
+    return value * valid / valid.sum() + (1 - value) * ties / ties.sum()
 
 
 def choose(kind: str, q, valid, value, u):
     """The acting policy's action at values ``q [A]`` over the ``valid [A]`` actions, from
-    uniforms ``u [2]``: Boltzmann (``policy.boltzmann`` from ``u[0]``) or epsilon-greedy, which
-    explores where ``u[0] < epsilon`` with the ``k``-th valid action, ``k = floor(u[1] *
-    n_valid)`` (with every action valid, exactly ``policy.epsilon_greedy``)."""
+    uniforms ``u [4]``: Boltzmann (``policy.boltzmann`` from ``u[0]``; uniform among ties at
+    ``T = 0``), or epsilon-greedy: where ``u[0] < epsilon`` a valid action uniformly (from
+    ``u[1]``), else a greedy one, ties broken uniformly (from ``u[3]``). Breaking ties at random
+    matters for tables, which start all equal: the first of tied actions would be taken for
+    greedy every time (Sutton and Barto break ties randomly)."""
     q = masked(q, valid)
     if kind == "boltzmann":
         return policy.boltzmann(q[None], value, u[:1])[0]
-    k = policy.random_actions(u[1], valid.sum())
-    uniform = jnp.argmax(jnp.cumsum(valid) > k).astype(jnp.int32)
-    return jnp.where(u[0] < value, uniform, policy.greedy_actions(q))
+    greedy = pick(q == q.max(), u[3])
+    return jnp.where(u[0] < value, pick(valid, u[1]), greedy)
 
 
 def learn(algo: str, state: TabularState, t: Transition, target_value, coin, valid, *, gamma, alpha, omega):
@@ -126,9 +133,9 @@ def learn(algo: str, state: TabularState, t: Transition, target_value, coin, val
 
 def step(state: TabularState, t: Transition, u, value, *, algo: str, kind: str, valid, gamma, alpha, omega):
     """Learn from ``t``, then choose the action at ``t.s_next`` (SARSA: choose first) ->
-    ``(state, action [] int32)``; ``u [3]`` uniforms (two for the policy, one for Double
-    Q-learning's coin), ``value`` the policy's epsilon or temperature now, ``valid [N, A]`` the
-    actions each state allows."""
+    ``(state, action [] int32)``; ``u [4]`` uniforms (``u[0]``, ``u[1]``, ``u[3]`` for the
+    policy, ``u[2]`` Double Q-learning's coin), ``value`` the policy's epsilon or temperature
+    now, ``valid [N, A]`` the actions each state allows."""
     hyper = dict(gamma=gamma, alpha=alpha, omega=omega)
     allowed = valid[t.s_next]
     if algo == "sarsa":

@@ -27,12 +27,15 @@ from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from jaxdqn.host import atari, vector_cartpole
+from jaxdqn.host import atari, toy_envs, vector_cartpole
 
 
 def check_env_id(env_id: str) -> None:
     """Raise ``ValueError`` for an unregistered id, listing close registered ids. ``MinAtar/``
-    and Atari (``ALE/``, ``*NoFrameskip*``) ids register their package's envs first."""
+    and Atari (``ALE/``, ``*NoFrameskip*``) ids register their package's envs first, ``jaxdqn/``
+    ids jaxdqn's own (``jaxdqn.host.toy_envs``)."""
+    if env_id.startswith(toy_envs.NAMESPACE):
+        toy_envs.register()
     if env_id.startswith("MinAtar/") and env_id not in gym.registry:
         try:
             import minatar.gym

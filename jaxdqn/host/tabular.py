@@ -72,7 +72,7 @@ def schedule_values(cfg: TabularConfig) -> np.ndarray:
 
 
 class Uniforms:
-    """``[S, 3]`` uniforms per env step from one generator per seed, drawn ``BLOCK`` steps at a time."""
+    """``[S, 4]`` uniforms per env step from one generator per seed, drawn ``BLOCK`` steps at a time."""
 
     def __init__(self, seed: int, num_seeds: int):
         self.generators = [np.random.default_rng([seed, i, UNIFORM_STREAM]) for i in range(num_seeds)]
@@ -81,7 +81,7 @@ class Uniforms:
     def at(self, step: int) -> np.ndarray:
         k = step % BLOCK
         if k == 0 or not len(self.block):
-            self.block = np.stack([g.random((BLOCK, 3), np.float32) for g in self.generators], axis=1)
+            self.block = np.stack([g.random((BLOCK, 4), np.float32) for g in self.generators], axis=1)
         return self.block[k]
 
 
