@@ -10,6 +10,8 @@ and Barto's maximization-bias MDP (Example 6.7, Figure 6.5).
 
 from __future__ import annotations
 
+import typing
+
 import gymnasium as gym
 import numpy as np
 
@@ -24,7 +26,7 @@ class MaximizationBias(gym.Env):
     early on. The end state is 2. A allows two actions only: ``valid_actions [3, A]`` says so
     (``jaxdqn.tabular`` masks the others), and an invalid action at A is refused."""
 
-    metadata: dict = {"render_modes": []}
+    metadata: typing.ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, num_b_actions: int = 10):
         self.observation_space = gym.spaces.Discrete(3)
