@@ -8,6 +8,8 @@
 - ``jaxdqn train --resume DIR [--total-steps N]``: continue a saved run (or sweep).
 - ``jaxdqn sweep [train flags] --grid lr=1e-4,1e-3 gamma=0.98,0.99 [--random N]``: every
   setting x ``--num-seeds`` seeds in one process (``jaxdqn.host.sweeps``).
+- ``jaxdqn tabular [--preset NAME] [--report] [--FIELD VALUE ...]``: tyro over ``TabularConfig``
+  (``jaxdqn.host.tabular``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
 - ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
@@ -29,15 +31,16 @@ from pathlib import Path
 import jax
 import tyro
 
-from jaxdqn.config import TrainConfig
-from jaxdqn.presets import PRESETS, get_preset
+from jaxdqn.config import TabularConfig, TrainConfig
+from jaxdqn.presets import PRESETS, TABULAR_PRESETS, get_preset, get_tabular_preset
 
 USAGE = """usage: jaxdqn COMMAND [--help] [flags]
 
 commands:
   train   train DQN on S seeds in one process (jaxdqn train --resume DIR continues a saved run)
   sweep   train a grid (or random draws) of hyperparameter settings x S seeds in one process
-  eval    evaluate every seed of a saved run from a checkpoint
+  tabular tabular Q-learning and its family on envs with Discrete observations, S seeds in one process
+  eval    evaluate every seed of a saved run (a checkpoint, or a tabular run's tables)
   plot    learning curves of one or more runs as a PNG"""
 
 
@@ -190,6 +193,41 @@ def eval_command(argv: list[str]) -> int:
     return 0
 
 
+def tabular_command(argv: list[str]) -> int:
+    from jaxdqn.host.tabular import train_tabular
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default=None)
+    pre.add_argument("--report", action="store_true")
+    known, rest = pre.parse_known_args(argv)
+    description = (
+        "Tabular Q-learning, SARSA, Expected SARSA or Double Q-learning on an env with Discrete observations, "
+        f"many seeds in one process. --preset NAME picks the defaults (one of: {', '.join(TABULAR_PRESETS)}); "
+        "--report adds how far each seed's table is from Q* (value iteration of the env's model)."
+    )
+    try:
+        default = get_tabular_preset(known.preset) if known.preset else TabularConfig()
+        cfg = tyro.cli(TabularConfig, default=default, args=rest, prog="jaxdqn tabular", description=description)
+        result = train_tabular(cfg, report=known.report)
+    except SystemExit as exit_:
+        return int(exit_.code or 0)
+    except (ValueError, TypeError) as error:
+        return fail("tabular", error)
+    summary, stats = result.summary, result.summary["final_eval_return_stats"]
+    print(json.dumps({k: summary[k] for k in ("env_id", "algo", "num_seeds", "total_steps", "wall_s", "sps")}))
+    print(
+        f"final greedy return over {summary['num_seeds']} seeds: {stats['mean']:.3f} +- {stats['std']:.3f} "
+        f"(IQM {stats['iqm']:.3f}); wall {summary['wall_s']:.1f}s; {summary['sps']:,.0f} SPS"
+    )
+    if "q_error" in summary:
+        error = summary["q_error"]
+        print(f"max |Q - Q*| per seed, all states: {', '.join(f'{e:.2e}' for e in error['all_states'])}")
+        print(
+            f"max |Q - Q*| per seed, states the greedy policy visits: {', '.join(f'{e:.2e}' for e in error['visited_states'])}"
+        )
+    return 0
+
+
 def plot_command(argv: list[str]) -> int:
     from jaxdqn.host.plots import plot_runs
 
@@ -209,7 +247,13 @@ def plot_command(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": train_command, "sweep": sweep_command, "eval": eval_command, "plot": plot_command}
+COMMANDS = {
+    "train": train_command,
+    "sweep": sweep_command,
+    "tabular": tabular_command,
+    "eval": eval_command,
+    "plot": plot_command,
+}
 
 
 def use_two_cpu_devices() -> None:

@@ -22,6 +22,7 @@ from jaxdqn.config import (
     NetworkConfig,
     OptimizerConfig,
     ReplayConfig,
+    TabularConfig,
     TrainConfig,
 )
 
@@ -192,10 +193,49 @@ PRESETS["rainbow-atari"] = dataclasses.replace(
 )
 
 
-def get_preset(name: str) -> TrainConfig:
-    """The preset called ``name``; an unknown name lists the close matches and all presets."""
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, PRESETS, n=3, cutoff=0.4)
+# ``jaxdqn tabular --preset NAME``: toy-text envs, Q-learning (``--algo`` picks another update).
+# FrozenLake: gamma 0.99, epsilon 1 -> 0.01 over half the run; the slippery lakes need many more
+# steps and a smaller step size than the deterministic ones. CliffWalking: Sutton and Barto's
+# Example 6.6 (epsilon 0.1 throughout, alpha 0.5, undiscounted). Taxi: gamma 0.99, alpha 0.1.
+TABULAR_PRESETS: dict[str, TabularConfig] = {
+    "frozenlake": TabularConfig(env_id="FrozenLake-v1", total_steps=200_000, alpha=0.05, end_e=0.01, eval_every=20_000),
+    "frozenlake-deterministic": TabularConfig(
+        env_id="jaxdqn/FrozenLakeDeterministic-v1", total_steps=20_000, alpha=0.5, end_e=0.01, eval_every=2_000
+    ),
+    "frozenlake8x8": TabularConfig(
+        env_id="FrozenLake8x8-v1", total_steps=1_000_000, alpha=0.05, end_e=0.01, eval_every=100_000
+    ),
+    "frozenlake8x8-deterministic": TabularConfig(
+        env_id="jaxdqn/FrozenLake8x8Deterministic-v1", total_steps=100_000, alpha=0.5, end_e=0.01, eval_every=10_000
+    ),
+    "cliffwalking": TabularConfig(
+        env_id="CliffWalking-v1",
+        total_steps=20_000,
+        gamma=1.0,
+        alpha=0.5,
+        start_e=0.1,
+        end_e=0.1,
+        eval_every=2_000,
+        eval_episodes=1,
+    ),  # fmt: skip
+    "taxi": TabularConfig(env_id="Taxi-v4", total_steps=200_000, alpha=0.1, end_e=0.01, eval_every=20_000),
+}
+
+
+def lookup(name: str, presets: dict):
+    """The preset called ``name`` in ``presets``; an unknown name lists the close matches and all."""
+    if name not in presets:
+        close = difflib.get_close_matches(name, presets, n=3, cutoff=0.4)
         hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-        raise ValueError(f"preset={name!r} is unknown.{hint} Available presets: {', '.join(PRESETS)}.")
-    return PRESETS[name]
+        raise ValueError(f"preset={name!r} is unknown.{hint} Available presets: {', '.join(presets)}.")
+    return presets[name]
+
+
+def get_preset(name: str) -> TrainConfig:
+    """The ``jaxdqn train`` preset called ``name``."""
+    return lookup(name, PRESETS)
+
+
+def get_tabular_preset(name: str) -> TabularConfig:
+    """The ``jaxdqn tabular`` preset called ``name``."""
+    return lookup(name, TABULAR_PRESETS)

@@ -23,6 +23,7 @@ from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
 from jaxdqn.host.loop import evaluate
 from jaxdqn.host.metrics import summarize
+from jaxdqn.host.tabular import TABLES, evaluate_tables
 from jaxdqn.host.training import build_core
 
 
@@ -73,7 +74,8 @@ def evaluate_run(
     video=None,
     seed: int = 0,
 ) -> dict:
-    """Evaluate every seed of the run in ``run_dir`` at ``checkpoint`` (default: the latest).
+    """Evaluate every seed of the run in ``run_dir`` at ``checkpoint`` (default: the latest), or
+    of a ``jaxdqn tabular`` run its final tables (``jaxdqn.host.tabular.evaluate_tables``).
 
     Each seed plays ``episodes`` episodes (in parallel envs, seeded from ``seed``); with
     ``epsilon > 0`` each action is uniform w.p. epsilon. Returns ``returns [S][episodes]``,
@@ -85,6 +87,12 @@ def evaluate_run(
     require_int("episodes", episodes, 1)
     require_finite("epsilon", epsilon, 0.0, 1.0)
     require_int("seed", seed, 0)
+    if (Path(run_dir) / TABLES).is_file():  # a jaxdqn tabular run
+        if checkpoint is not None or video is not None:
+            raise ValueError(
+                f"run_dir={str(run_dir)!r} is a tabular run: it keeps its final tables only (no checkpoint=, video=)."
+            )
+        return evaluate_tables(run_dir, episodes, epsilon, seed)
     if video is not None:
         check_video_path(video)
     checkpoints = RunCheckpoints(run_dir, create=False)

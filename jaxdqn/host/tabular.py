@@ -213,7 +213,8 @@ def eval_rows(state, eval_envs: HostEnvs, seed: int, step: int, final: dict) -> 
 
 
 def evaluate_tables(run_dir, episodes: int, epsilon: float, seed: int) -> dict:
-    """``jaxdqn eval`` of a tabular run: ``episodes`` episodes per seed of the saved tables."""
+    """``jaxdqn eval`` of a tabular run: ``episodes`` episodes per seed of its saved tables (each
+    action uniform w.p. ``epsilon``), with ``jaxdqn.host.evaluation.evaluate_run``'s result."""
     run_dir = Path(run_dir)
     cfg = TabularConfig(**json.loads((run_dir / "config.json").read_text()))
     tables = np.load(run_dir / TABLES)
@@ -222,13 +223,14 @@ def evaluate_tables(run_dir, episodes: int, epsilon: float, seed: int) -> dict:
         returns = evaluate(greedy_actions, tables, envs, epsilon, seed, max_steps=EVAL_STEP_LIMIT)
     finally:
         envs.close()
-    per_seed = returns.mean(axis=1).tolist()
     return {
         "run_dir": str(run_dir),
         "env_id": cfg.env_id,
         "step": cfg.total_steps,
         "episodes": episodes,
         "epsilon": epsilon,
-        "per_seed": per_seed,
-        "stats": summarize(per_seed),
+        "seed": seed,
+        "returns": returns.tolist(),
+        "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
+        "over_seeds": summarize(returns.mean(axis=1)),
     }
