@@ -220,11 +220,8 @@ def tabular_command(argv: list[str]) -> int:
         f"(IQM {stats['iqm']:.3f}); wall {summary['wall_s']:.1f}s; {summary['sps']:,.0f} SPS"
     )
     if "q_error" in summary:
-        error = summary["q_error"]
-        print(f"max |Q - Q*| per seed, all states: {', '.join(f'{e:.2e}' for e in error['all_states'])}")
-        print(
-            f"max |Q - Q*| per seed, states the greedy policy visits: {', '.join(f'{e:.2e}' for e in error['visited_states'])}"
-        )
+        for name, key in (("all states", "all_states"), ("states the greedy policy visits", "visited_states")):
+            print(f"max |Q - Q*| per seed, {name}: {', '.join(f'{e:.2e}' for e in summary['q_error'][key])}")
     return 0
 
 

@@ -217,7 +217,7 @@ TABULAR_PRESETS: dict[str, TabularConfig] = {
         end_e=0.1,
         eval_every=2_000,
         eval_episodes=1,
-    ),  # fmt: skip
+    ),
     "taxi": TabularConfig(env_id="Taxi-v4", total_steps=200_000, alpha=0.1, end_e=0.01, eval_every=20_000),
 }
 
