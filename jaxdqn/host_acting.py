@@ -206,7 +206,7 @@ def _q_network(module: QNetwork):
 
         def forward(obs, noise=None):
             """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
-            if module.num_states:
+            if one_hot is not None:
                 x = one_hot[obs]
             else:
                 x = np.asarray(obs, np.float32)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,12 +51,12 @@ class Transition(NamedTuple):
     taken in, the reward, whether it terminated, the successor, and ``learn`` False for a reset
     step (its action was ignored; no transition)."""
 
-    s: jax.Array
-    a: jax.Array
-    r: jax.Array
-    terminated: jax.Array
-    s_next: jax.Array
-    learn: jax.Array
+    s: Any
+    a: Any
+    r: Any
+    terminated: Any
+    s_next: Any
+    learn: Any
 
 
 def init(num_states: int, num_actions: int, algo: str, q_init: float = 0.0) -> TabularState:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import typing
 from pathlib import Path
 from typing import NamedTuple
 
@@ -109,7 +110,7 @@ def q_error(env_id: str, tables: np.ndarray, gamma: float) -> dict:
     ``max |Q - Q*|`` over every entry, and over every action of the states its greedy policy
     visits (``reachable``)."""
     with make_env(env_id) as env:
-        model = env.unwrapped
+        model = typing.cast(typing.Any, env.unwrapped)
         if not hasattr(model, "P"):
             raise ValueError(f"env_id={env_id!r} has no model (env.unwrapped.P) to compute Q* from; drop --report.")
         P, start = model.P, np.asarray(model.initial_state_distrib)
@@ -148,7 +149,8 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
         host = LoopState.begin(envs.reset())  # [S, 1]: one env per seed
         obs = host.obs[:, 0]
         last = (obs, np.zeros(num_seeds, np.int32), np.zeros(num_seeds, np.float32), np.zeros(num_seeds, bool))
-        learns, num_evals, final = np.zeros(num_seeds, bool), 0, {}
+        learns, num_evals = np.zeros(num_seeds, bool), 0
+        final: dict[int, float] = {}
         clock = time.perf_counter()
         for it in range(cfg.total_steps + 1):  # the extra call learns the last step's transition
             s, a, r, terminated = last

@@ -10,8 +10,6 @@ and Barto's maximization-bias MDP (Example 6.7, Figure 6.5).
 
 from __future__ import annotations
 
-import typing
-
 import gymnasium as gym
 import numpy as np
 
@@ -26,9 +24,8 @@ class MaximizationBias(gym.Env):
     early on. The end state is 2. A allows two actions only: ``valid_actions [3, A]`` says so
     (``jaxdqn.tabular`` masks the others), and an invalid action at A is refused."""
 
-    metadata: typing.ClassVar[dict] = {"render_modes": []}
-
     def __init__(self, num_b_actions: int = 10):
+        self.metadata = {"render_modes": []}
         self.observation_space = gym.spaces.Discrete(3)
         self.action_space = gym.spaces.Discrete(num_b_actions)
         self.valid_actions = np.ones((3, num_b_actions), bool)
@@ -55,7 +52,7 @@ def register() -> None:
     """Register the ``jaxdqn/`` envs (once)."""
     if f"{NAMESPACE}MaximizationBias-v0" in gym.registry:
         return
-    gym.register(f"{NAMESPACE}MaximizationBias-v0", entry_point=MaximizationBias)
+    gym.register(f"{NAMESPACE}MaximizationBias-v0", entry_point="jaxdqn.host.toy_envs:MaximizationBias")
     lake = "gymnasium.envs.toy_text.frozen_lake:FrozenLakeEnv"
     gym.register(f"{NAMESPACE}FrozenLakeDeterministic-v1", lake, max_episode_steps=100, kwargs={"is_slippery": False})
     gym.register(
