@@ -4,7 +4,7 @@
 
 Every setting is the base below with one thing changed; the base is the ``cartpole`` preset
 (CleanRL's DQN: 120-84 MLP, Adam, batch 128, buffer 10k, an update every 10 steps, a target
-sync every 500 updates) with the study's annealed epsilon (0.99 -> 0.01 over 50% of the run),
+sync every 50 updates = 500 env steps) with the study's annealed epsilon (0.99 -> 0.01 over 50% of the run),
 Adam at 1e-3 (the middle of the study's three rates) and 100k env steps per seed (the study ran
 2,500 episodes, up to 1.25M steps), evaluated greedily (10 episodes) every 10k steps.
 
@@ -13,7 +13,8 @@ Adam at 1e-3 (the middle of the study's three rates) and 100k env steps per seed
 - ``exploration``: annealed epsilon and the count-based bonus (one sweep over ``count_beta``
   0 / 0.1), annealed softmax (T 0.99 -> 0.01 over 50%), value noise (eta 1 -> 0.01 over 50%);
 - ``target``: a target sync every 100 / 1000 / 5000 env steps (10 / 100 / 500 updates; one sweep);
-- ``train_freq``: an update every 3 / 5 / 10 env steps, the target period held at 5,000 env steps;
+- ``train_freq``: an update every 3 / 5 / 10 env steps, the target period held at 5,000 env steps
+  (the study's middle-to-slow setting; the base syncs every 500);
 - ``ablation``: DQN, DQN-TN (``--agent.no-target-network``), DQN-ER (``--replay.mode latest``:
   each update on the newest 128 transitions), DQN-TN-ER;
 - ``variants``: DQN, Double, Dueling, Double + Dueling.
@@ -103,10 +104,9 @@ STUDY_SAYS = {
 
 
 def run_dir(experiment: str, name: str, command: str, flags: list[str]) -> Path:
-    """``ROOT/EXPERIMENT/NAME``, or ``ROOT/base`` for the base itself (which several experiments
-    hold: it runs once)."""
-    is_base = command == "train" and flags in ([], every(10))
-    return ROOT / "base" if is_base else ROOT / experiment / name
+    """``ROOT/EXPERIMENT/NAME``, or ``ROOT/base`` for the base itself (which the ablation and the
+    variants both hold: it runs once)."""
+    return ROOT / "base" if command == "train" and not flags else ROOT / experiment / name
 
 
 def run(experiment: str, name: str, command: str, flags: list[str]) -> Path:
