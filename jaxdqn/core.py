@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import members
+from jaxdqn import members, tabular
 from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent
 from jaxdqn.host_acting import HostQ, supports
@@ -376,4 +376,21 @@ def make_core(
         actor=actor,
         noise_block=noise_block,
         compile_ahead=compile_ahead,
+    )
+
+
+class TabularCore(NamedTuple):
+    """Jitted, seed-batched entry points of a tabular run (``jaxdqn.tabular``): ``step(state [S],
+    transition [S], u [S, 4], value [S]) -> (state, actions [S])`` (the state donated) and
+    ``acting_values(state) -> [S, N, A]``."""
+
+    step: Callable
+    acting_values: Callable
+
+
+def make_tabular_core(step: Callable) -> TabularCore:
+    """``step`` of one seed (``tabular.make_step``) and ``tabular.acting_values``, vmapped over
+    seeds and jitted."""
+    return TabularCore(
+        step=jax.jit(jax.vmap(step), donate_argnums=0), acting_values=jax.jit(jax.vmap(tabular.acting_values))
     )

@@ -225,7 +225,7 @@ def scale_inputs(obs, num_states: int | None = None):
     """float32 network inputs: uint8 frames ``/ 255`` to [0, 1]; bool and float as they are; the
     integer states ``obs [B]`` of a ``Discrete`` space of ``num_states`` one-hot, ``[B, num_states]``."""
     if num_states:
-        return jax.nn.one_hot(obs, num_states, dtype=jnp.float32)
+        return jax.nn.one_hot(obs.astype(jnp.int32), num_states, dtype=jnp.float32)
     return obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs.astype(jnp.float32)
 
 

@@ -141,7 +141,7 @@ def test_cartpole_preset_is_cleanrl():
     "make, match",
     [
         (lambda: small(env_id="Pendulum-v1"), r"continuous action space Box.*actor-critic.*discretising"),
-        (lambda: small(env_id="FrozenLake-v1"), r"observation space Discrete\(16\).*Box"),
+        (lambda: small(env_id="Blackjack-v1"), r"observation space Tuple\(Discrete\(32\).*Box or Discrete"),
         (
             lambda: small(env_id="jaxdqn-test/NeedsExtra-v0"),
             r"needs a package that is not installed.*fakephysics.*\[box2d\]",

@@ -29,6 +29,7 @@ import numpy as np
 
 from jaxdqn import tabular
 from jaxdqn.config import TabularConfig
+from jaxdqn.core import TabularCore, make_tabular_core
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.loop import LoopState, crossings, evaluate, finished_episodes
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, summarize
@@ -139,7 +140,7 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
         one_seed = tabular.make_step(
             cfg.algo, cfg.policy, valid, gamma=cfg.gamma, alpha=cfg.alpha, omega=cfg.alpha_exponent
         )
-        step = jax.jit(jax.vmap(one_seed), donate_argnums=0)
+        programs = make_tabular_core(one_seed)
         values, uniforms = schedule_values(cfg), Uniforms(cfg.seed, num_seeds)
         if out:
             out.mkdir(parents=True, exist_ok=True)
@@ -156,7 +157,7 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
             s, a, r, terminated = last
             transition = tabular.Transition(s, a, r, terminated, obs, learns)
             value = np.full(num_seeds, values[min(it, cfg.total_steps - 1)])
-            state, actions = step(state, transition, uniforms.at(it), value)
+            state, actions = programs.step(state, transition, uniforms.at(it), value)
             if it == cfg.total_steps:
                 break
             actions = np.asarray(actions)
@@ -166,13 +167,13 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
             last, obs = (obs, actions, reward[:, 0], terminated[:, 0]), next_obs[:, 0]
             if cfg.eval_every and crossings(it, it + 1, cfg.eval_every) and it + 1 < cfg.total_steps:
                 num_evals += 1
-                rows += eval_rows(state, eval_envs, cfg.seed + 7919 * num_evals, it + 1, final)
+                rows += eval_rows(programs, state, eval_envs, cfg.seed + 7919 * num_evals, it + 1, final)
             if rows and writer:
                 writer.write(rows)
             if rows and bar:
                 bar.update(it + 1, rows)
         elapsed = time.perf_counter() - clock
-        rows = eval_rows(state, eval_envs, cfg.seed + 7919 * (num_evals + 1), cfg.total_steps, final)
+        rows = eval_rows(programs, state, eval_envs, cfg.seed + 7919 * (num_evals + 1), cfg.total_steps, final)
         if writer:
             writer.write(rows)
         if bar:
@@ -181,7 +182,7 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
         for closable in (bar, writer, envs, eval_envs):
             if closable:
                 closable.close()
-    tables = np.asarray(jax.vmap(tabular.acting_values)(state))
+    tables = np.asarray(programs.acting_values(state))
     returns = [final[m] for m in range(num_seeds)]
     summary = {
         "env_id": cfg.env_id,
@@ -202,10 +203,10 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
     return TabularResult(summary, tables, cfg)
 
 
-def eval_rows(state, eval_envs: HostEnvs, seed: int, step: int, final: dict) -> list[dict]:
+def eval_rows(programs: TabularCore, state, eval_envs: HostEnvs, seed: int, step: int, final: dict) -> list[dict]:
     """Greedy evaluation of every seed's table (``eval_episodes`` episodes each, in parallel
     envs, cut at ``EVAL_STEP_LIMIT`` steps); records each seed's mean in ``final``."""
-    tables = np.asarray(jax.vmap(tabular.acting_values)(state))
+    tables = np.asarray(programs.acting_values(state))
     returns = evaluate(greedy_actions, tables, eval_envs, 0.0, seed, max_steps=EVAL_STEP_LIMIT)
     final.update({s: float(r.mean()) for s, r in enumerate(returns)})
     return [
