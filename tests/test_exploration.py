@@ -177,15 +177,16 @@ def test_without_a_target_network_the_bootstrap_is_the_online_network_before_the
     agent = chain_agent(AgentConfig(target_network=False, target_update_period=1000))
     state = agent.init(jax.random.key(0), jnp.zeros(NUM_STATES))
     replay = make_replay(capacity=256, num_envs=1, gamma=GAMMA)
-    rows = replay.init(np.zeros(NUM_STATES, np.float32))
+    rows, add = replay.init(np.zeros(NUM_STATES, np.float32)), jax.jit(replay.add)
     for obs, a, r, term, trunc, reset in random_walk_rows(200, seed=1):
         flags = (np.array([term]), np.array([trunc]), np.array([reset]))
-        rows = replay.add(rows, obs[None], np.array([a]), np.array([r], np.float32), *flags)
+        rows = add(rows, obs[None], np.array([a]), np.array([r], np.float32), *flags)
     batch = replay.sample(rows, jax.random.key(2), 32)
+    loss, update = jax.jit(agent.learner.loss), jax.jit(agent.update)
     for _ in range(3):
         before = state.params
-        expected = agent.learner.loss(before, before, batch, None, None)[0]
-        state, _, metrics = agent.update(state, batch, jnp.ones(32))
+        expected = loss(before, before, batch, None, None)[0]
+        state, _, metrics = update(state, batch, jnp.ones(32))
         np.testing.assert_array_equal(np.asarray(state.target_params), np.asarray(state.params))
         np.testing.assert_allclose(float(metrics["loss"]), float(jnp.mean(expected)), rtol=1e-6)
 

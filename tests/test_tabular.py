@@ -143,6 +143,7 @@ def episodes_by_seed(run_dir):
     return by_seed
 
 
+@pytest.mark.slow
 def test_cliff_walking_reproduces_sutton_and_barto_example_6_6(tmp_path):
     """epsilon 0.1, alpha 0.5, undiscounted: Q-learning learns the path along the cliff (-13)
     in every seed, SARSA a safer one further up (-15 or -17) in most, and online SARSA earns
