@@ -115,8 +115,13 @@ def test_bind_rejects_parameters_of_another_network():
     "explore",
     [
         ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3),
-        ExplorationConfig(policy="boltzmann", start_temperature=2.0, end_temperature=0.1),
-        ExplorationConfig(policy="value-noise", start_eta=2.0, end_eta=0.1, count_beta=0.5),
+        # the actors' own forms agree in tests/test_exploration.py; these add the whole loop
+        pytest.param(
+            ExplorationConfig(policy="boltzmann", start_temperature=2.0, end_temperature=0.1), marks=pytest.mark.slow
+        ),
+        pytest.param(
+            ExplorationConfig(policy="value-noise", start_eta=2.0, end_eta=0.1, count_beta=0.5), marks=pytest.mark.slow
+        ),
     ],
     ids=["epsilon-greedy", "boltzmann", "value-noise-with-counts"],
 )

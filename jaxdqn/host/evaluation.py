@@ -22,7 +22,7 @@ from jaxdqn.config import (
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.envs import HostEnvs, check_same_observations, host_obs_dtype, make_env
 from jaxdqn.host.loop import evaluate
-from jaxdqn.host.metrics import summarize
+from jaxdqn.host.metrics import evaluation_result, summarize
 from jaxdqn.host.tabular import TABLES, evaluate_tables
 from jaxdqn.host.training import build_core
 
@@ -119,17 +119,7 @@ def evaluate_run(
         returns = evaluate(core.greedy_actions, params, envs, epsilon, seed)
     finally:
         envs.close()
-    result = {
-        "run_dir": str(run_dir),
-        "env_id": cfg.env_id,
-        "step": step,
-        "episodes": episodes,
-        "epsilon": epsilon,
-        "seed": seed,
-        "returns": returns.tolist(),
-        "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
-        "over_seeds": summarize(returns.mean(axis=1)),
-    }
+    result = evaluation_result(run_dir, cfg.env_id, step, episodes, epsilon, seed, returns)
     if settings is not None:
         means = returns.mean(axis=1).reshape(len(settings), cfg.num_seeds)
         result["settings"] = [{"params": values, **summarize(m)} for values, m in zip(settings, means)]

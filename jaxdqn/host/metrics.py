@@ -144,3 +144,20 @@ class ProgressBar:
 
     def close(self) -> None:
         self.bar.close()
+
+
+def evaluation_result(run_dir, env_id: str, step: int, episodes: int, epsilon: float, seed: int, returns) -> dict:
+    """``jaxdqn eval``'s result for ``returns [S, episodes]``: the settings, the returns, each
+    seed's mean and std and the statistics over the seeds' means (``summarize``)."""
+    returns = np.asarray(returns)
+    return {
+        "run_dir": str(run_dir),
+        "env_id": env_id,
+        "step": step,
+        "episodes": episodes,
+        "epsilon": epsilon,
+        "seed": seed,
+        "returns": returns.tolist(),
+        "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
+        "over_seeds": summarize(returns.mean(axis=1)),
+    }

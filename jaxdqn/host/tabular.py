@@ -32,7 +32,7 @@ from jaxdqn.config import TabularConfig
 from jaxdqn.core import TabularCore, make_tabular_core
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.loop import LoopState, crossings, evaluate, finished_episodes
-from jaxdqn.host.metrics import JsonlWriter, ProgressBar, summarize
+from jaxdqn.host.metrics import JsonlWriter, ProgressBar, evaluation_result, summarize
 from jaxdqn.policy import anneal_schedule
 
 UNIFORM_STREAM = 0x7AB1  # mixed into each seed's generator, apart from the envs' seeds
@@ -226,14 +226,4 @@ def evaluate_tables(run_dir, episodes: int, epsilon: float, seed: int) -> dict:
         returns = evaluate(greedy_actions, tables, envs, epsilon, seed, max_steps=EVAL_STEP_LIMIT)
     finally:
         envs.close()
-    return {
-        "run_dir": str(run_dir),
-        "env_id": cfg.env_id,
-        "step": cfg.total_steps,
-        "episodes": episodes,
-        "epsilon": epsilon,
-        "seed": seed,
-        "returns": returns.tolist(),
-        "per_seed": [{"mean": float(r.mean()), "std": float(r.std())} for r in returns],
-        "over_seeds": summarize(returns.mean(axis=1)),
-    }
+    return evaluation_result(run_dir, cfg.env_id, cfg.total_steps, episodes, epsilon, seed, returns)
