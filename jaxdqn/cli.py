@@ -220,8 +220,14 @@ def tabular_command(argv: list[str]) -> int:
         f"(IQM {stats['iqm']:.3f}); wall {summary['wall_s']:.1f}s; {summary['sps']:,.0f} SPS"
     )
     if "q_error" in summary:
-        for name, key in (("all states", "all_states"), ("states the greedy policy visits", "visited_states")):
-            print(f"max |Q - Q*| per seed, {name}: {', '.join(f'{e:.2e}' for e in summary['q_error'][key])}")
+        names = {
+            "all_states": "max |Q - Q*| per seed, all states",
+            "visited_states": "max |Q - Q*| per seed, states the greedy policy visits",
+            "visited_greedy": "max |Q - Q*| per seed, the greedy actions there",
+            "optimal_share": "share of those states whose greedy action is optimal",
+        }
+        for key, name in names.items():
+            print(f"{name}: {', '.join(f'{e:.3g}' for e in summary['q_error'][key])}")
     return 0
 
 

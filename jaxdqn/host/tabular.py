@@ -108,8 +108,10 @@ def reachable(P: dict, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
 
 def q_error(env_id: str, tables: np.ndarray, gamma: float) -> dict:
     """How far each seed's table is from ``Q*`` (``tabular.value_iteration`` of the env's model):
-    ``max |Q - Q*|`` over every entry, and over every action of the states its greedy policy
-    visits (``reachable``)."""
+    ``max |Q - Q*|`` over every entry (``all_states``), over every action of the states its
+    greedy policy visits (``visited_states``, ``reachable``) and over the greedy actions there
+    (``visited_greedy``); ``optimal_share``: the share of those states where the greedy action
+    is optimal (within 1e-6 of ``max_a Q*``)."""
     with make_env(env_id) as env:
         model = typing.cast(typing.Any, env.unwrapped)
         if not hasattr(model, "P"):
@@ -117,10 +119,15 @@ def q_error(env_id: str, tables: np.ndarray, gamma: float) -> dict:
         P, start = model.P, np.asarray(model.initial_state_distrib)
     q_star = tabular.value_iteration(P, gamma)
     errors = np.abs(tables - q_star)
-    visited = [reachable(P, start, table.argmax(axis=1)) for table in tables]
+    greedy = tables.argmax(axis=2)  # [S, N]
+    visited = [reachable(P, start, actions) for actions in greedy]
+    greedy_error = np.take_along_axis(errors, greedy[..., None], axis=2)[..., 0]  # [S, N]
+    optimal = np.take_along_axis(q_star[None], greedy[..., None], axis=2)[..., 0] >= q_star.max(axis=1) - 1e-6
     return {
         "all_states": errors.max(axis=(1, 2)).tolist(),
         "visited_states": [float(error[mask].max()) for error, mask in zip(errors, visited, strict=True)],
+        "visited_greedy": [float(error[mask].max()) for error, mask in zip(greedy_error, visited, strict=True)],
+        "optimal_share": [float(ok[mask].mean()) for ok, mask in zip(optimal, visited, strict=True)],
         "visited_count": [int(mask.sum()) for mask in visited],
     }
 
