@@ -117,7 +117,7 @@ def cliff() -> None:
         greedy = ", ".join(f"{r:g}" for r in result.summary["final_eval_return"])
         print(f"| {algo} | {greedy} | {returns[:, 100:].mean():.1f} |")
     ax.set(xlabel="episodes", ylabel="online return per episode (clipped at -100)", ylim=(-100, 0))
-    ax.set_title("CliffWalking-v1 (Sutton & Barto Ex. 6.6): 8 seeds, mean and 95% CI")
+    ax.set_title("CliffWalking-v1 (S&B Ex. 6.6): 8 seeds, 95% CI")
     ax.legend(loc="lower right")
     print(f"\n{save_figure(fig, PLOTS / 'tabular_cliffwalking.png', dpi=110)}\n")
 
@@ -143,7 +143,7 @@ def bias(num_seeds: int = 1000, total_steps: int = 500) -> None:
         print(f"| {algo} | {windows} | {wall:.0f} |")
     ax.axhline(5, color="gray", ls="--", lw=1, label="optimal (epsilon-greedy): 5%")
     ax.set(xlabel="episodes", ylabel="% left actions from A", ylim=(0, 100))
-    ax.set_title(f"Maximization bias (Sutton & Barto Fig. 6.5): {num_seeds} seeds, mean and 95% CI")
+    ax.set_title(f"Maximization bias (S&B Fig. 6.5): {num_seeds} seeds, 95% CI")
     ax.legend(loc="upper right")
     print(f"\n{save_figure(fig, PLOTS / 'tabular_maximization_bias.png', dpi=110)}\n")
 
