@@ -73,8 +73,9 @@ def acting_values(state: TabularState):
 
 
 def masked(q, valid):
-    """``q`` with the actions that are not ``valid`` (a state's action mask) at ``-inf``."""
-    return jnp.where(valid, q, -jnp.inf)
+    """``q`` with the actions that are not ``valid`` (a state's action mask, ``None``: all
+    valid) at ``-inf``."""
+    return q if valid is None else jnp.where(valid, q, -jnp.inf)
 
 
 def pick(among, u):
@@ -93,7 +94,8 @@ def policy_probabilities(kind: str, q, valid, value):
         weights = policy.boltzmann_weights(q, value)
         return weights / weights.sum()
     ties = q == q.max()
-    return value * valid / valid.sum() + (1 - value) * ties / ties.sum()
+    explore = value / q.shape[-1] if valid is None else value * valid / valid.sum()
+    return explore + (1 - value) * ties / ties.sum()
 
 
 def choose(kind: str, q, valid, value, u):
@@ -107,13 +109,15 @@ def choose(kind: str, q, valid, value, u):
     if kind == "boltzmann":
         return policy.boltzmann(q[None], value, u[:1])[0]
     greedy = pick(q == q.max(), u[3])
-    return jnp.where(u[0] < value, pick(valid, u[1]), greedy)
+    uniform = policy.random_actions(u[1], q.shape[-1]) if valid is None else pick(valid, u[1])
+    return jnp.where(u[0] < value, uniform, greedy)
 
 
 def learn(algo: str, state: TabularState, t: Transition, target_value, coin, valid, *, gamma, alpha, omega):
     """``state`` after the update of ``algo`` from ``t`` (unchanged where ``t.learn`` is False);
     ``target_value`` is the bootstrap ``V(s')`` for the single-table algorithms, ``coin`` (a
-    uniform) picks the table Double Q-learning updates, ``valid [N, A]`` the action mask."""
+    uniform) picks the table Double Q-learning updates, ``valid [N, A]`` the action mask
+    (``None``: every action valid)."""
     discount = gamma * (1.0 - t.terminated.astype(jnp.float32))
     n = state.visits[t.s, t.a] + t.learn.astype(jnp.int32)
     step_size = alpha / jnp.maximum(n, 1).astype(jnp.float32) ** omega
@@ -124,7 +128,7 @@ def learn(algo: str, state: TabularState, t: Transition, target_value, coin, val
         return state._replace(q=q, visits=visits)
     update_a = coin < 0.5
     first, second = jnp.where(update_a, state.q, state.q_b), jnp.where(update_a, state.q_b, state.q)
-    best = policy.greedy_actions(masked(first[t.s_next], valid[t.s_next]))
+    best = policy.greedy_actions(masked(first[t.s_next], None if valid is None else valid[t.s_next]))
     td = t.r + discount * second[t.s_next, best] - first[t.s, t.a]
     updated = first.at[t.s, t.a].add(jnp.where(t.learn, step_size * td, 0.0))
     q, q_b = jnp.where(update_a, updated, state.q), jnp.where(update_a, state.q_b, updated)
@@ -135,16 +139,17 @@ def step(state: TabularState, t: Transition, u, value, *, algo: str, kind: str, 
     """Learn from ``t``, then choose the action at ``t.s_next`` (SARSA: choose first) ->
     ``(state, action [] int32)``; ``u [4]`` uniforms (``u[0]``, ``u[1]``, ``u[3]`` for the
     policy, ``u[2]`` Double Q-learning's coin), ``value`` the policy's epsilon or temperature
-    now, ``valid [N, A]`` the actions each state allows."""
+    now, ``valid [N, A]`` the actions each state allows (``None``: all)."""
     hyper = dict(gamma=gamma, alpha=alpha, omega=omega)
-    allowed = valid[t.s_next]
+    allowed = None if valid is None else valid[t.s_next]
     if algo == "sarsa":
         a_next = choose(kind, acting_values(state)[t.s_next], allowed, value, u)
         state = learn(algo, state, t, state.q[t.s_next, a_next], u[2], valid, **hyper)
     else:
         row = state.q[t.s_next]
         if algo == "expected-sarsa":
-            target_value = jnp.sum(jnp.where(allowed, policy_probabilities(kind, row, allowed, value) * row, 0.0))
+            weighted = policy_probabilities(kind, row, allowed, value) * row
+            target_value = jnp.sum(weighted if allowed is None else jnp.where(allowed, weighted, 0.0))
         else:
             target_value = masked(row, allowed).max()
         state = learn(algo, state, t, target_value, u[2], valid, **hyper)
@@ -162,9 +167,9 @@ def make_step(algo: str, kind: str, valid, *, gamma: float, alpha: float, omega:
     valid = np.asarray(valid, bool)
     if valid.ndim != 2 or not valid.any(axis=1).all():
         raise ValueError(f"valid of shape {valid.shape}: an [N, A] mask with at least one valid action per state.")
-    return functools.partial(
-        step, algo=algo, kind=kind, valid=jnp.asarray(valid), gamma=gamma, alpha=alpha, omega=omega
-    )
+    # every action valid (most envs): no mask in the program, whose per-state picks cost time
+    mask = None if valid.all() else jnp.asarray(valid)
+    return functools.partial(step, algo=algo, kind=kind, valid=mask, gamma=gamma, alpha=alpha, omega=omega)
 
 
 def value_iteration(P: dict, gamma: float, tol: float = 1e-10, max_iterations: int = 100_000) -> np.ndarray:

@@ -29,7 +29,7 @@ import numpy as np
 
 from jaxdqn import tabular
 from jaxdqn.config import TabularConfig
-from jaxdqn.core import TabularCore, make_tabular_core
+from jaxdqn.core import TabularCore, make_tabular_core, pack_tabular_inputs
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.loop import LoopState, crossings, evaluate, finished_episodes
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, evaluation_result, summarize
@@ -164,7 +164,7 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
             s, a, r, terminated = last
             transition = tabular.Transition(s, a, r, terminated, obs, learns)
             value = np.full(num_seeds, values[min(it, cfg.total_steps - 1)])
-            state, actions = programs.step(state, transition, uniforms.at(it), value)
+            state, actions = programs.step(state, pack_tabular_inputs(transition, uniforms.at(it), value))
             if it == cfg.total_steps:
                 break
             actions = np.asarray(actions)
