@@ -264,3 +264,18 @@ def test_dqn_learns_the_deterministic_lake_from_one_hot_observations():
     result = train(cfg, progress=False)
     assert result.state.replay.obs.dtype == jnp.int32  # the replay keeps the state's index
     assert result.summary["final_eval_return"] == [1.0] * 4
+
+
+def test_a_nan_reward_stops_a_tabular_run_naming_the_step_and_seed(monkeypatch):
+    from jaxdqn.host.loop import NonFiniteError
+
+    original = toy_envs.MaximizationBias.step
+
+    def nan_from_b(self, action):  # B's rewards become NaN
+        obs, reward, terminated, truncated, info = original(self, action)
+        return obs, float("nan") if reward != 0.0 else reward, terminated, truncated, info
+
+    monkeypatch.setattr(toy_envs.MaximizationBias, "step", nan_from_b)
+    cfg = TabularConfig(env_id="jaxdqn/MaximizationBias-v0", num_seeds=2, total_steps=50, eval_every=0, eval_episodes=1)
+    with pytest.raises(NonFiniteError, match=r"non-finite reward at env step \d+ in seed \d"):
+        train_tabular(cfg, progress=False)

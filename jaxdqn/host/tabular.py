@@ -31,7 +31,7 @@ from jaxdqn import tabular
 from jaxdqn.config import TabularConfig
 from jaxdqn.core import TabularCore, make_tabular_core, pack_tabular_inputs
 from jaxdqn.host.envs import HostEnvs, make_env
-from jaxdqn.host.loop import LoopState, crossings, evaluate, finished_episodes
+from jaxdqn.host.loop import LoopState, check_finite, crossings, evaluate, finished_episodes
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, evaluation_result, summarize
 from jaxdqn.policy import anneal_schedule
 
@@ -133,7 +133,9 @@ def q_error(env_id: str, tables: np.ndarray, gamma: float) -> dict:
 
 
 def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = False) -> TabularResult:
-    """Run ``cfg`` and write its output folder; ``report`` adds ``q_error`` (needs the env's model)."""
+    """Run ``cfg`` and write its output folder; ``report`` adds ``q_error`` (needs the env's model).
+    A non-Discrete observation space is refused before any compute, and a NaN/Inf reward stops
+    the run (``NonFiniteError`` naming the step and seed)."""
     num_seeds = cfg.num_seeds
     envs = HostEnvs(cfg.env_id, num_seeds, 1, seed=cfg.seed)
     eval_envs = HostEnvs(cfg.env_id, num_seeds, cfg.eval_episodes, seed=cfg.seed + 1, training=False)
@@ -170,6 +172,7 @@ def train_tabular(cfg: TabularConfig, *, progress: bool = True, report: bool = F
             actions = np.asarray(actions)
             learns = ~host.resetting[:, 0]  # a reset step's action was ignored: no transition
             next_obs, reward, terminated, truncated = envs.step(actions[:, None])
+            check_finite("reward", reward, it + 1)  # a NaN reward would poison the table for good
             rows = finished_episodes(host, reward, terminated, truncated, it + 1)
             last, obs = (obs, actions, reward[:, 0], terminated[:, 0]), next_obs[:, 0]
             if cfg.eval_every and crossings(it, it + 1, cfg.eval_every) and it + 1 < cfg.total_steps:
