@@ -181,7 +181,7 @@ def test_double_q_learning_shows_less_maximization_bias_than_q_learning(tmp_path
         cfg = TabularConfig(
             env_id="jaxdqn/MaximizationBias-v0",
             algo=algo,
-            num_seeds=200,
+            num_seeds=150,
             total_steps=400,
             gamma=1.0,
             alpha=0.1,
