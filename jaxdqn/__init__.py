@@ -3,22 +3,24 @@ vmapped in one process; gymnasium stepped on the host.
 
 The API is the names in ``__all__``, importable from ``jaxdqn`` itself, by layer:
 
-- configuration: the ``*Config`` dataclasses, ``PRESETS`` and ``get_preset``;
+- configuration: the ``*Config`` dataclasses, ``PRESETS`` and ``get_preset`` (``jaxdqn train``),
+  ``TABULAR_PRESETS`` and ``get_tabular_preset`` (``jaxdqn tabular``);
 - the pure pieces, one seam each: networks (``make_network``; host acting for a module with a
   numpy forward, ``register_numpy_forward``), learners (``Learner``, ``make_learner``,
   ``register_learner``), the agent (``make_agent``, ``make_optimizer``), actors (``Actor``,
   ``epsilon_greedy``, ``make_actor``, ``register_actor``), the replay
   (``make_replay``, ``ReplaySpec``; samplers: ``Sampler``, ``register_sampler``), and the modules
-  ``targets`` (TD kernels and losses), ``policy`` (action rules and schedules) and ``sum_tree``;
+  ``targets`` (TD kernels and losses), ``policy`` (action rules and schedules), ``sum_tree`` and
+  ``tabular`` (Q-learning and its family over tables, value iteration);
 - the batched, jitted core: ``make_core``, ``Core``, ``seed_keys``, ``member_keys``;
 - runs (the host layer, loaded on first use, so importing the pure core does not load
-  gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``.
+  gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``, ``train_tabular``.
 
 Everything else is importable from its module (``jaxdqn.ring``, ``jaxdqn.host.loop``, ...) for
 forks and tests, without the promise that it keeps its name.
 """
 
-from jaxdqn import policy, sum_tree, targets
+from jaxdqn import policy, sum_tree, tabular, targets
 from jaxdqn.actors import Actor, epsilon_greedy, make_actor, register_actor
 from jaxdqn.agent import Agent, make_agent, make_optimizer
 from jaxdqn.config import (
@@ -28,13 +30,14 @@ from jaxdqn.config import (
     NetworkConfig,
     OptimizerConfig,
     ReplayConfig,
+    TabularConfig,
     TrainConfig,
 )
 from jaxdqn.core import Core, make_core, member_keys, seed_keys
 from jaxdqn.host_acting import register_numpy_forward
 from jaxdqn.learners import Learner, make_learner, register_learner
 from jaxdqn.networks import make_network
-from jaxdqn.presets import PRESETS, get_preset
+from jaxdqn.presets import PRESETS, TABULAR_PRESETS, get_preset, get_tabular_preset
 from jaxdqn.replay import Replay, ReplaySpec, make_replay
 from jaxdqn.samplers import Sampler, register_sampler
 
@@ -42,17 +45,22 @@ HOST_NAMES = ("train", "sweep", "resume", "TrainResult")
 
 
 def __getattr__(name: str):
-    """``train``, ``sweep``, ``resume`` and ``TrainResult`` load the host layer (gymnasium) on
-    first use, so importing the pure core does not."""
+    """``train``, ``sweep``, ``resume``, ``TrainResult`` and ``train_tabular`` load the host
+    layer (gymnasium) on first use, so importing the pure core does not."""
     if name in HOST_NAMES:
         from jaxdqn.host import training
 
         return getattr(training, name)
+    if name == "train_tabular":
+        from jaxdqn.host import tabular as host_tabular
+
+        return host_tabular.train_tabular
     raise AttributeError(f"module 'jaxdqn' has no attribute {name!r}")
 
 
 __all__ = [
     "PRESETS",
+    "TABULAR_PRESETS",
     "Actor",
     "Agent",
     "AgentConfig",
@@ -66,10 +74,12 @@ __all__ = [
     "ReplayConfig",
     "ReplaySpec",
     "Sampler",
+    "TabularConfig",
     "TrainConfig",
     "TrainResult",
     "epsilon_greedy",
     "get_preset",
+    "get_tabular_preset",
     "make_actor",
     "make_agent",
     "make_core",
@@ -87,6 +97,8 @@ __all__ = [
     "seed_keys",
     "sum_tree",
     "sweep",
+    "tabular",
     "targets",
     "train",
+    "train_tabular",
 ]
