@@ -238,19 +238,10 @@ class ExplorationConfig:
                 require_finite(name, getattr(self, name), 0.0, 1.0)
         for name in ("start_temperature", "end_temperature", "start_eta", "end_eta"):
             require_finite(name, getattr(self, name), 0.0, math.inf, hi_open=True)
-        require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
-        require(
-            self.schedule in ("linear", "exponential"), "schedule", self.schedule, "choose 'linear' or 'exponential'"
-        )
         require_finite("count_beta", self.count_beta, 0.0, math.inf, hi_open=True)
         require_int("count_bits", self.count_bits, 1)
         require(self.count_bits <= 64, "count_bits", self.count_bits, "must be at most 64 (one uint64 code)")
-        scheduled = SCHEDULED_VALUES.get(self.policy)
-        if self.schedule == "exponential" and scheduled:
-            for name in scheduled:
-                value = getattr(self, name)
-                if value is not None:
-                    require(value > 0, name, value, f"an exponential schedule needs {' and '.join(scheduled)} > 0")
+        require_schedule(self)
 
     def resolved(self, noisy: bool) -> ExplorationConfig:
         """This config with the unset epsilons at their defaults: 1.0 -> 0.05, or 0 for noisy nets."""
@@ -268,6 +259,20 @@ SCHEDULED_VALUES = {
     "boltzmann": ("start_temperature", "end_temperature"),
     "value-noise": ("start_eta", "end_eta"),
 }
+
+
+def require_schedule(cfg) -> None:
+    """Check the annealing fields that ``ExplorationConfig`` and ``TabularConfig`` share: the
+    fraction, the shape, and for an exponential shape a start and end > 0 of the value the
+    config's policy schedules (``SCHEDULED_VALUES``; unset epsilons are checked once resolved)."""
+    require_finite("exploration_fraction", cfg.exploration_fraction, 0.0, 1.0)
+    require(cfg.schedule in ("linear", "exponential"), "schedule", cfg.schedule, "choose 'linear' or 'exponential'")
+    fields = SCHEDULED_VALUES.get(cfg.policy, ())
+    if cfg.schedule == "exponential":
+        for name in fields:
+            value = getattr(cfg, name)
+            if value is not None:
+                require(value > 0, name, value, f"an exponential schedule needs {' and '.join(fields)} > 0")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -525,14 +530,6 @@ class TabularConfig:
             require_finite(name, getattr(self, name), 0.0, 1.0)
         for name in ("start_temperature", "end_temperature"):
             require_finite(name, getattr(self, name), 0.0, math.inf, hi_open=True)
-        require_finite("exploration_fraction", self.exploration_fraction, 0.0, 1.0)
-        require(
-            self.schedule in ("linear", "exponential"), "schedule", self.schedule, "choose 'linear' or 'exponential'"
-        )
-        if self.schedule == "exponential":
-            fields = SCHEDULED_VALUES[self.policy]
-            for name in fields:
-                value = getattr(self, name)
-                require(value > 0, name, value, f"an exponential schedule needs {' and '.join(fields)} > 0")
+        require_schedule(self)
         require_int("eval_every", self.eval_every, 0)
         require_int("eval_episodes", self.eval_episodes, 1)
