@@ -25,6 +25,7 @@ from jaxdqn.actors import Actor, epsilon_greedy, make_actor, register_actor
 from jaxdqn.agent import Agent, make_agent, make_optimizer
 from jaxdqn.config import (
     AgentConfig,
+    EnvConfig,
     ExplorationConfig,
     LoopConfig,
     NetworkConfig,
@@ -65,6 +66,7 @@ __all__ = [
     "Agent",
     "AgentConfig",
     "Core",
+    "EnvConfig",
     "ExplorationConfig",
     "Learner",
     "LoopConfig",

@@ -12,6 +12,8 @@
   (``jaxdqn.host.tabular``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
+- ``jaxdqn doctor DIR [--json]``: the run's red flags (``jaxdqn.host.doctor``); exit status 0
+  when there is none, 1 when there is one or more.
 - ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
   one process of a multi-host run (``jaxdqn.host.distributed``).
 
@@ -41,7 +43,8 @@ commands:
   sweep   train a grid (or random draws) of hyperparameter settings x S seeds in one process
   tabular tabular Q-learning and its family on envs with Discrete observations, S seeds in one process
   eval    evaluate every seed of a saved run (a checkpoint, or a tabular run's tables)
-  plot    learning curves of one or more runs as a PNG"""
+  plot    learning curves of one or more runs as a PNG
+  doctor  the red flags of a run (the DQN debugging checklist): exit 0 when there is none, 1 otherwise"""
 
 
 def fail(command: str, error: Exception) -> int:
@@ -250,12 +253,32 @@ def plot_command(argv: list[str]) -> int:
     return 0
 
 
+def doctor_command(argv: list[str]) -> int:
+    from jaxdqn.host.doctor import diagnose, report
+
+    parser = argparse.ArgumentParser(
+        prog="jaxdqn doctor",
+        description="The red flags of a finished or running run, in the DQN debugging checklist's order, with the "
+        "evidence per seed and what to try. Exit status: 0 no red flag, 1 one or more, 2 an error.",
+    )
+    parser.add_argument("run_dir", help="a run folder written by jaxdqn train --out")
+    parser.add_argument("--json", action="store_true", help="print the red-flag rows as JSON instead")
+    args = parser.parse_args(argv)
+    try:
+        diagnosis = diagnose(args.run_dir)
+    except (ValueError, TypeError, OSError) as error:
+        return fail("doctor", error)
+    print(json.dumps(diagnosis.flags, indent=2) if args.json else report(diagnosis))
+    return 1 if diagnosis.flags else 0
+
+
 COMMANDS = {
     "train": train_command,
     "sweep": sweep_command,
     "tabular": tabular_command,
     "eval": eval_command,
     "plot": plot_command,
+    "doctor": doctor_command,
 }
 
 

@@ -276,6 +276,34 @@ def require_schedule(cfg) -> None:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """What the replay stores of the env's rewards: ``clip(scale * normalize(r), -reward_clip,
+    reward_clip)``, each step optional. The logged returns (``episodic_return``, evaluation) stay
+    the env's own, so runs with and without a transform compare; Q-values are in the stored units."""
+
+    reward_scale: float = 1.0
+    """Multiply every reward by this (e.g. 0.01 for rewards in the hundreds)."""
+    reward_clip: float | None = None
+    """Clip the (normalised, scaled) reward to ``[-reward_clip, reward_clip]`` (None: no clipping;
+    1 is the Atari papers' sign-like clip)."""
+    normalize_reward: bool = False
+    """Divide each reward by the running std of the discounted return, per seed, as gymnasium's
+    ``NormalizeReward`` does (no mean is subtracted, so a reward's sign is kept)."""
+
+    def __post_init__(self):
+        require_finite("reward_scale", self.reward_scale, 0.0, math.inf, lo_open=True, hi_open=True)
+        if self.reward_clip is not None:
+            require_finite("reward_clip", self.reward_clip, 0.0, math.inf, lo_open=True, hi_open=True)
+        if not isinstance(self.normalize_reward, bool):
+            raise TypeError(f"normalize_reward={self.normalize_reward!r} must be a bool.")
+
+    @property
+    def transforms(self) -> bool:
+        """Whether the stored rewards differ from the env's."""
+        return self.normalize_reward or self.reward_scale != 1.0 or self.reward_clip is not None
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class LoopConfig:
     """The host training loop. Periods count env steps per seed (one vector step of ``num_envs``
     envs is ``num_envs`` steps); a period fires each time the step counter crosses a multiple."""
@@ -334,6 +362,7 @@ class TrainConfig:
     """Checkpoints kept (the oldest are deleted)."""
     tensorboard: bool = False
     """Also write TensorBoard scalars to ``out/tensorboard`` (needs ``out`` and tensorboardX)."""
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     optim: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
@@ -428,6 +457,7 @@ def with_hyper(cfg: TrainConfig, values: dict) -> TrainConfig:
 
 
 SECTIONS = {
+    "env": EnvConfig,
     "network": NetworkConfig,
     "optim": OptimizerConfig,
     "agent": AgentConfig,

@@ -76,7 +76,7 @@ def q_learning_loss(
     ``td = r_t + discount_t * q_target(obs_t)[a*] - q(obs_tm1)[a_tm1]`` with ``a* = argmax_a
     q_target(obs_t)`` (``targets.q_learning``) or, with ``double``, ``a* = argmax_a q(obs_t)``
     (``targets.double_q_learning``: the online network picks, the target network values).
-    Returns ``(loss(td) [B], |td| [B], {q_mean, q_max, td_abs_mean})``. ``q_values(params [P],
+    Returns ``(loss(td) [B], |td| [B], {q_mean, q_max, q_state_std, td_abs_mean})``. ``q_values(params [P],
     obs [N, ...], key) -> [N, A]`` is the agent's network; ``key`` (noisy layers only) gives the
     online, selector and target passes independent noise.
     """
@@ -99,8 +99,15 @@ def q_learning_loss(
         q_tm1 = q_values(params, batch.obs_tm1, online_key)
         td = jax.vmap(targets.q_learning)(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
     td_abs = jnp.abs(td)
-    metrics = {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "td_abs_mean": jnp.mean(td_abs)}
+    metrics = {**value_metrics(q_tm1), "td_abs_mean": jnp.mean(td_abs)}
     return elementwise_loss(loss, td, delta), td_abs, metrics
+
+
+def value_metrics(q_tm1: jax.Array) -> dict[str, jax.Array]:
+    """What the red-flag checks read of the batch's Q-values ``q_tm1 [B, A]``: their mean and
+    max, and ``q_state_std``, the std over the batch of ``max_a Q(s, a)``, which is 0 exactly
+    when the network ignores its input (dead units)."""
+    return {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "q_state_std": jnp.std(jnp.max(q_tm1, axis=-1))}
 
 
 def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | None, *, q_values, double: bool):
@@ -111,7 +118,7 @@ def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | No
     ``q_values`` is the agent's ``QFunction`` over a ``CategoricalHead`` (``q_values.logits``,
     ``q_values.support``); the support is the same at ``tm1`` and ``t``, and n-step returns
     arrive folded into ``r_t``/``discount_t``. Returns ``(cross-entropy [B], cross-entropy [B],
-    {q_mean, q_max, cross_entropy_mean})``: the priority of prioritised replay is the
+    {q_mean, q_max, q_state_std, cross_entropy_mean})``: the priority of prioritised replay is the
     cross-entropy (Rainbow's choice). ``hyper`` is unused.
     """
     online_key, selector_key, target_key = pass_keys(key, 3)
@@ -128,7 +135,7 @@ def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | No
             atoms, logits_tm1, batch.a_tm1, batch.r_t, batch.discount_t, atoms, logits_t
         )
     q_tm1 = expected_q(logits_tm1, atoms)
-    metrics = {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "cross_entropy_mean": jnp.mean(cross_entropy)}
+    metrics = {**value_metrics(q_tm1), "cross_entropy_mean": jnp.mean(cross_entropy)}
     return cross_entropy, cross_entropy, metrics
 
 

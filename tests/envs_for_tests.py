@@ -96,6 +96,23 @@ class BrokenEnv(gym.Env):
         return obs, float("nan") if bad and self.broken == "reward" else 0.0, False, False, {}
 
 
+class SingleFrameEnv(gym.Env):
+    """One 36x36 grey frame per observation (its brightness is the step count); reward 1 per
+    step, 20 steps an episode: a pixel env without frame stacking."""
+
+    observation_space = gym.spaces.Box(0, 255, (36, 36, 1), np.uint8)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros((36, 36, 1), np.uint8), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full((36, 36, 1), 10 * self.t, np.uint8), 1.0, self.t >= 20, False, {}
+
+
 class MissingDependencyEnv(gym.Env):
     """Stands for an env whose optional package is not installed."""
 
@@ -110,3 +127,4 @@ def register():
         gym.register("jaxdqn-test/NanObs-v0", entry_point=BrokenEnv, kwargs={"broken": "obs"})
         gym.register("jaxdqn-test/NanReward-v0", entry_point=BrokenEnv, kwargs={"broken": "reward"})
         gym.register("jaxdqn-test/NeedsExtra-v0", entry_point=MissingDependencyEnv)
+        gym.register("jaxdqn-test/SingleFrame-v0", entry_point=SingleFrameEnv)

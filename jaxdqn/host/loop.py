@@ -30,13 +30,24 @@ from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
+from jaxdqn.host.rewards import RewardTransform, empty_reward_stats, update_reward_stats
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
 # LoopState fields that checkpoints of earlier versions lack (the field's default applies)
-ADDED_FIELDS = frozenset({"network_noise", "count_codes", "count_visits", "episode_intrinsic"})
+ADDED_FIELDS = frozenset(
+    {
+        "network_noise",
+        "count_codes",
+        "count_visits",
+        "episode_intrinsic",
+        "reward_stats",
+        "reward_normalizer",
+        "episode_stored",
+    }
+)
 
 
 class NonFiniteError(FloatingPointError):
@@ -63,6 +74,13 @@ class LoopState:
     count_codes: np.ndarray | None = None  # [S, N] uint64
     count_visits: np.ndarray | None = None  # [S, N] int64
     episode_intrinsic: np.ndarray | None = None  # [S, E] float64
+    # the stored rewards' min, max, sum of squares and count so far (``rewards.update_reward_stats``;
+    # what the red-flag checks know of the rewards)
+    reward_stats: np.ndarray | None = None  # [S, 4] float64
+    # with a reward transform (``EnvConfig``): its state (``RewardTransform.state``) and the
+    # stored return of the running episodes
+    reward_normalizer: np.ndarray | None = None  # [S, E + 3] float64
+    episode_stored: np.ndarray | None = None  # [S, E] float64
 
     @classmethod
     def begin(cls, obs: np.ndarray, iteration: int = 0, num_evals: int = 0) -> LoopState:
@@ -196,6 +214,7 @@ class Progress(NamedTuple):
     rows: list  # metric rows (dicts with "step" and "seed") since the last Progress
     state: TrainState
     checkpoint: LoopState | None  # the loop's state when a checkpoint is due here, else None
+    reward_stats: np.ndarray | None = None  # [S, 4] the stored rewards' statistics so far (LoopState's)
 
 
 def crossings(before: int, after: int, period: int) -> int:
@@ -262,14 +281,17 @@ def evaluate(
     return returns
 
 
-def finished_episodes(host: LoopState, reward, terminated, truncated, step: int, bonus=None) -> list[dict]:
-    """Add one vector step's ``reward [S, E]`` (and the count-based ``bonus [S, E]``, kept apart)
-    to the running episodes (not to reset steps) and return a row for each episode it ended
-    (with ``intrinsic_return`` where there is a bonus); those start afresh."""
+def finished_episodes(host: LoopState, reward, terminated, truncated, step: int, bonus=None, stored=None) -> list[dict]:
+    """Add one vector step's ``reward [S, E]`` (and the count-based ``bonus [S, E]``, kept apart;
+    and, with a reward transform, the ``stored [S, E]`` rewards) to the running episodes (not to
+    reset steps) and return a row for each episode it ended (with ``intrinsic_return`` where
+    there is a bonus, ``stored_return`` where there is a transform); those start afresh."""
     live = ~host.resetting
     np.add(host.episode_return, reward, out=host.episode_return, where=live)
     if bonus is not None and host.episode_intrinsic is not None:
         np.add(host.episode_intrinsic, bonus, out=host.episode_intrinsic, where=live)
+    if stored is not None and host.episode_stored is not None:
+        np.add(host.episode_stored, stored, out=host.episode_stored, where=live)
     host.episode_length += live
     host.resetting = terminated | truncated
     if not host.resetting.any():
@@ -284,10 +306,13 @@ def finished_episodes(host: LoopState, reward, terminated, truncated, step: int,
         }
         if host.episode_intrinsic is not None:
             row["intrinsic_return"] = float(host.episode_intrinsic[s, e])
+        if host.episode_stored is not None:
+            row["stored_return"] = float(host.episode_stored[s, e])
         rows.append(row)
     host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
-    if host.episode_intrinsic is not None:
-        host.episode_intrinsic[host.resetting] = 0.0
+    for running in (host.episode_intrinsic, host.episode_stored):
+        if running is not None:
+            running[host.resetting] = 0.0
     return rows
 
 
@@ -305,6 +330,28 @@ def metric_rows(host: LoopState, value_name: str, step: int, k: int) -> list[dic
     ]
 
 
+def begin_host(
+    cfg: TrainConfig, envs: HostEnvs, start: LoopState | None, counts: StateCounts | None
+) -> tuple[LoopState, RewardTransform | None]:
+    """The loop's host state (``start``, or fresh episodes of ``envs``) with the running sums
+    that count-based exploration and a reward transform add, and the transform (``None``: the
+    replay stores the env's rewards); ``counts`` and the transform take their saved state."""
+    host = start if start is not None else LoopState.begin(envs.reset())
+    if counts is not None:
+        if host.count_codes is not None and host.count_visits is not None:
+            counts.load(host.count_codes, host.count_visits)
+        if host.episode_intrinsic is None:
+            host.episode_intrinsic = np.zeros(host.episode_return.shape)
+    if not cfg.env.transforms:
+        return host, None
+    transform = RewardTransform(cfg.env, cfg.replay.gamma, envs.shape)
+    if host.reward_normalizer is not None:
+        transform.load(host.reward_normalizer)
+    if host.episode_stored is None:
+        host.episode_stored = np.zeros(host.episode_return.shape)
+    return host, transform
+
+
 def training_loop(
     cfg: TrainConfig,
     core: Core,
@@ -320,12 +367,8 @@ def training_loop(
     exploration), every successor is counted and its bonus added to the reward the replay stores;
     the logged returns stay the env's."""
     loop, num_envs = cfg.loop, cfg.num_envs
-    host = start if start is not None else LoopState.begin(envs.reset())
-    if counts is not None:
-        if host.count_codes is not None and host.count_visits is not None:
-            counts.load(host.count_codes, host.count_visits)
-        if host.episode_intrinsic is None:
-            host.episode_intrinsic = np.zeros(host.episode_return.shape)
+    host, transform = begin_host(cfg, envs, start, counts)
+    reward_stats = empty_reward_stats(envs.shape[0]) if host.reward_stats is None else host.reward_stats
     rows: list[dict] = []
     last = cfg.total_steps // num_envs - 1
 
@@ -340,6 +383,16 @@ def training_loop(
 
     float_obs = np.issubdtype(envs.obs_dtype, np.floating)
     stage = run_stage(cfg, envs)
+
+    def take_rows() -> tuple[Rows, int]:
+        """The staged rows, their stored rewards taken into the statistics first (once per
+        write, not per step; reset rows, reward 0 and never a transition, do not count)."""
+        nonlocal reward_stats
+        if stage.count:
+            count = stage.count
+            reward_stats = update_reward_stats(reward_stats, stage.reward[:, :count], stage.reset[:, :count])
+        return stage.take()
+
     acting = Acting(core, state, np.zeros(envs.obs_shape, envs.obs_dtype), envs.num_actions)
     if host.noise is not None and host.scheduled is not None:  # a restored run, mid-block
         acting.new_block(host.noise, host.scheduled, host.network_noise)
@@ -356,33 +409,41 @@ def training_loop(
         if step > loop.learning_starts:
             updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
             for _ in range(updates):  # dispatched; the envs step meanwhile
-                state, host.metrics = core.train_step(state, *stage.take(), it + 1)
+                state, host.metrics = core.train_step(state, *take_rows(), it + 1)
             if updates:
                 acting.bind(state)  # ready: the previous update's result
         obs, reward, terminated, truncated = envs.step(actions)
         if float_obs:  # uint8 frames and bool grids are finite
             check_finite("observation", obs, step)
         check_finite("reward", reward, step)
+        stored = reward if transform is None else transform(reward, terminated, host.resetting)
         bonus = None if counts is None else counts.bonus(obs)
-        stored = reward if bonus is None else reward + bonus
+        if bonus is not None:
+            stored = stored + bonus
         stage.put(host.obs, actions, stored, terminated, truncated, host.resetting)
         if stage.full:
-            state = core.add_rows(state, *stage.take())
+            state = core.add_rows(state, *take_rows())
         host.obs, host.iteration = obs, it + 1
-        rows += finished_episodes(host, reward, terminated, truncated, step, bonus)
+        rows += finished_episodes(
+            host, reward, terminated, truncated, step, bonus, None if transform is None else stored
+        )
 
         final = it == last
         log_now = crossings(before, step, loop.log_every) > 0
         eval_now = final or (loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0)
         checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
         if checkpoint_now and stage.count:  # a checkpoint holds every row so far
-            state = core.add_rows(state, *stage.take())
+            state = core.add_rows(state, *take_rows())
         if checkpoint_now and counts is not None:
             host.count_codes, host.count_visits = counts.to_arrays()
+        if checkpoint_now:
+            host.reward_stats = reward_stats
+        if checkpoint_now and transform is not None:
+            host.reward_normalizer = transform.state()
         if log_now and host.metrics is not None:
             rows += metric_rows(host, core.actor.value_name, step, k)
         if eval_now:
             rows += eval_rows(step)
         if log_now or eval_now or checkpoint_now:
-            yield Progress(step, rows, state, host if checkpoint_now else None)
+            yield Progress(step, rows, state, host if checkpoint_now else None, reward_stats)
             rows = []

@@ -124,11 +124,16 @@ class ProgressBar:
     def __init__(self, total_steps: int, num_seeds: int, initial: int = 0, stream=sys.stderr):
         from tqdm import tqdm
 
-        self.num_seeds, self.last = num_seeds, initial
+        self.num_seeds, self.last, self.stream = num_seeds, initial, stream
         self.recent: list[float] = []
         self.bar = tqdm(total=total_steps, initial=initial, unit="step", file=stream, dynamic_ncols=True)
 
     def update(self, step: int, rows: list[dict]) -> None:
+        for row in rows:
+            if "red_flag" in row:  # a line above the bar
+                from jaxdqn.host.red_flags import describe
+
+                self.bar.write(describe(row), file=self.stream)
         returns = [r["episodic_return"] for r in rows if "episodic_return" in r]
         self.recent = (self.recent + returns)[-10 * self.num_seeds :]
         evals = [r["eval_return"] for r in rows if "eval_return" in r]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -32,7 +33,7 @@ from jaxdqn import host_acting
 from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
-from jaxdqn.host import counts, distributed
+from jaxdqn.host import counts, distributed, red_flags
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
@@ -246,6 +247,7 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
     fresh = LoopState.begin(envs.reset(seed=seed), loop.iteration, loop.num_evals)
     fresh.metrics, fresh.noise, fresh.scheduled = loop.metrics, loop.noise, loop.scheduled
     fresh.network_noise, fresh.count_codes, fresh.count_visits = loop.network_noise, loop.count_codes, loop.count_visits
+    fresh.reward_stats, fresh.reward_normalizer = loop.reward_stats, loop.reward_normalizer
     return core.mark_newest_reset(state), fresh
 
 
@@ -321,6 +323,38 @@ def state_counts(cfg: TrainConfig, envs: HostEnvs, hyper_vectors: np.ndarray, se
     return StateCounts(counts.projections(cfg.seed, seed_index, cfg.explore.count_bits, size), beta)
 
 
+def run_settings_flags(cfg: TrainConfig, settings: list[dict] | None, envs: HostEnvs, show: bool) -> list[dict]:
+    """The settings red flags of the run (of each setting of a sweep, labelled with it), each
+    printed as a line when ``show`` (by the first process of a multi-host run)."""
+    observed = (envs.obs_shape, envs.obs_dtype, envs.frame_stack)
+    if settings is None:
+        rows = red_flags.settings_flags(cfg, *observed)
+    else:
+        rows = [
+            row
+            for k, values in enumerate(settings)
+            for row in red_flags.settings_flags(with_hyper(cfg, values), *observed, setting=k)
+        ]
+    if show and distributed.is_main():
+        for row in rows:
+            print(red_flags.describe(row), file=sys.stderr)
+    return rows
+
+
+def member_monitor(cfg: TrainConfig, hyper_vectors: np.ndarray, num_seeds: int, first_seed: int, is_sweep: bool):
+    """The live red-flag checks of this process's members, labelled as ``label_members`` labels
+    their rows, each with its own discount (``hyper_vectors [M, K]``)."""
+    labels = [(m // num_seeds if is_sweep else None, first_seed + m % num_seeds) for m in range(len(hyper_vectors))]
+    return red_flags.Monitor(cfg, labels, hyper_vectors[:, Hyper._fields.index("gamma")])
+
+
+def written_rows(path: Path, size: int) -> list[dict]:
+    """The rows of the first ``size`` bytes of a ``metrics.jsonl`` (what a checkpoint kept)."""
+    with open(path, "rb") as file:
+        text = file.read(size).decode("utf-8")
+    return [json.loads(line) for line in text.splitlines() if line]
+
+
 def start_run(cfg, core, envs, eval_envs, init_args, checkpoints: RunCheckpoints | None, resuming: bool) -> Started:
     """Initialise the state (the update and the evaluation compiling meanwhile on the other
     core) and, when ``resuming``, restore the latest checkpoint over it (and the envs' state, or
@@ -365,6 +399,9 @@ def write_run_dir(run_dir: Path, out: Path, summary: dict) -> None:
     ``summary.json`` and, for a sweep, ``sweep.csv``."""
     if run_dir != out:  # a multi-host run: the merged folder beside the processes' parts
         distributed.merge_metrics(run_dir)
+        merged = red_flags.read_rows(run_dir / "metrics.jsonl")
+        own = [row for row in summary["red_flags"] if "seed" not in row]  # the settings flags
+        summary["red_flags"] = own + [row for row in merged if "red_flag" in row]
         for name in ("config.json", "sweep.json"):
             if (out / name).exists():
                 (run_dir / name).write_text((out / name).read_text())
@@ -408,7 +445,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         training=False,
         first_seed=first_seed,
     )
-    outputs, last_eval = None, {}
+    outputs, last_eval, live_flags = None, {}, []
     try:
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
         core = build_core(
@@ -419,6 +456,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             envs.frame_stack,
             envs.num_states,
         )
+        settings_flags = run_settings_flags(cfg, settings if is_sweep else None, envs, progress)
         seed_index = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)
         keys = core_lib.member_keys(cfg.seed, seed_index)
         init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
@@ -426,6 +464,9 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
         state = started.state
         steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
+        monitor = member_monitor(cfg, hyper_vectors, num_seeds, first_seed, is_sweep)
+        if resuming and out and (out / "metrics.jsonl").exists():  # the checks go on where they were
+            live_flags = monitor.replay(written_rows(out / "metrics.jsonl", started.metrics_bytes))
         outputs = Outputs(
             cfg,
             out,
@@ -439,7 +480,10 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         clock = time.perf_counter()
         for update in training_loop(local, core, state, envs, eval_envs, started.loop, visit_counts):
             state, steps = update.state, update.step
-            outputs.write(steps, label_members(update.rows, num_seeds, first_seed, is_sweep))
+            rows = label_members(update.rows, num_seeds, first_seed, is_sweep)
+            flagged = monitor.observe(rows, update.reward_stats)
+            outputs.write(steps, rows + flagged)
+            live_flags += flagged
             last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
             if checkpoints and outputs.writer and update.checkpoint:
                 meta = {
@@ -459,6 +503,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     sps = (steps - first_step) * num_members / elapsed
     summary = run_summary(cfg, steps, sps, started.wall_s + elapsed, state, final, settings, is_sweep)
     summary["acting"] = "host" if core.host_q else "device"  # where the loop computed Q-values
+    summary["red_flags"] = settings_flags + live_flags
     if run_dir and out and distributed.is_main():
         write_run_dir(run_dir, out, summary)
     return TrainResult(summary=summary, state=state, config=cfg, settings=settings)
