@@ -56,7 +56,7 @@ def test_update_returns_td_and_metrics_and_syncs_target_on_period():
     for i in range(1, 7):
         state, td, metrics = update(state, random_batch(jax.random.key(i)), jnp.ones(16))
         assert td.shape == (16,)
-        assert set(metrics) == {"loss", "q_mean", "q_max", "td_abs_mean", "grad_norm"}
+        assert set(metrics) == {"loss", "q_mean", "q_max", "q_state_std", "td_abs_mean", "grad_norm"}
         assert all(np.isfinite(float(v)) for v in metrics.values())
         if i in (1, 2):
             np.testing.assert_array_equal(state.target_params, initial)

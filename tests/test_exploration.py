@@ -234,8 +234,10 @@ def online_chain_run(agent_cfg, mode, batch_size, steps=8000):
 )
 def test_the_ablations_still_reach_q_star_on_the_chain_mdp(agent_cfg, mode):
     """On the chain (deterministic, a few states) neither a target network nor replay is needed:
-    every ablation converges to Q*, trained online on the random walk's rows."""
-    np.testing.assert_allclose(online_chain_run(agent_cfg, mode, batch_size=16), q_star(), rtol=0.05)
+    every ablation converges to Q*, trained online on the random walk's rows. Without a target
+    network, uniform replay keeps oscillating about Q* for longer (6% off at 8,000 steps on one
+    CPU, 0.1-1% from 24,000 on), hence the long run."""
+    np.testing.assert_allclose(online_chain_run(agent_cfg, mode, batch_size=16, steps=24_000), q_star(), rtol=0.05)
 
 
 def test_latest_batches_are_the_newest_transitions_of_every_env():

@@ -283,7 +283,7 @@ def test_the_categorical_learner_returns_the_cross_entropy_as_priority():
     )
     per_sample, priority, metrics = agent.learner.loss(state.params, state.target_params, batch, None, None)
     np.testing.assert_array_equal(per_sample, priority)
-    assert set(metrics) == {"q_mean", "q_max", "cross_entropy_mean"} and float(per_sample.min()) > 0
+    assert set(metrics) == {"q_mean", "q_max", "q_state_std", "cross_entropy_mean"} and float(per_sample.min()) > 0
 
 
 # --- config, presets, flags ----------------------------------------------------------------------

@@ -195,22 +195,17 @@ def test_q_collapsed_fires_on_constant_values_and_on_values_stuck_near_zero():
     assert learning.observe(rows, ones()) == []  # 1.0 at the 5th log: above 5% of 15.8
 
 
-def test_loss_rising_counts_the_loss_against_the_values_it_fits():
-    """The l2 loss of an error as large as mean Q = 10 is 50: a rise from 0.5 to 10 (0.01 to 0.2
-    of it) is flagged, the same rise while Q grows from 10 to 50 is not."""
-    losses = [0.5, 0.5, 0.5, 1.0, 2.0, 4.0, 6.0, 10.0, 10.0, 10.0]
+def test_loss_rising_needs_two_orders_to_above_a_tenth_of_the_values_range():
+    """Rewards in [1, 1] at gamma 0.99: values in [0, 100]; the l2 loss of an error of 10 is 50."""
     m = monitor()
-    assert names(m.observe([metric(1000 * i, loss=x, q_mean=10.0) for i, x in enumerate(losses, 1)], ones())) == [
-        "loss-rising"
-    ]
-    fitting = monitor()
-    rows = [metric(1000 * i, loss=x, q_mean=10.0 + 40.0 * i / 10, q_max=60.0) for i, x in enumerate(losses, 1)]
-    assert fitting.observe(rows, ones()) == []
-    small = monitor()  # 10x, but only to 1% of the values' loss
-    losses = [0.05, 0.05, 0.05, *([0.5] * 7)]
-    assert small.observe([metric(1000 * i, loss=x, q_mean=10.0) for i, x in enumerate(losses, 1)], ones()) == []
+    losses = [0.5, 0.5, 0.5, 1.0, 5.0, 20.0, 40.0, 60.0, 80.0, 90.0]
+    flagged = m.observe([metric(1000 * i, loss=x) for i, x in enumerate(losses, 1)], ones())
+    assert names(flagged) == ["loss-rising"] and "rose from 0.5 to 80" in flagged[0]["evidence"]
+    fitting = monitor()  # 100x while the values grow from 0: a healthy CartPole's loss
+    losses = [0.02, 0.02, 0.02, 0.1, 0.5, 1.0, 2.0, 4.0, 5.0, 6.0]
+    assert fitting.observe([metric(1000 * i, loss=x) for i, x in enumerate(losses, 1)], ones()) == []
     c51 = monitor(network={"distributional": True})  # a cross-entropy is bounded
-    losses = [0.01, 0.01, 0.01, *([2.0] * 7)]
+    losses = [0.5, 0.5, 0.5, *([90.0] * 7)]
     assert c51.observe([metric(1000 * i, loss=x) for i, x in enumerate(losses, 1)], ones()) == []
 
 
@@ -401,13 +396,13 @@ def test_rewards_scaled_by_1000_trip_the_reward_flag(tmp_path):
 
 
 def test_a_single_frame_pixel_env_is_flagged_before_compute(tmp_path, capsys):
-    cfg = counting_config(env_id="jaxdqn-test/SingleFrame-v0", replay=ReplayConfig(capacity=100_000, batch_size=16))
+    cfg = counting_config(env_id="jaxdqn-test/SingleFrame-v0", replay=ReplayConfig(capacity=1000, batch_size=16))
     flags = train(dataclasses.replace(cfg, out=str(tmp_path / "frames")), progress=True).summary["red_flags"]
     assert "single-frame" in names(flags)
     assert "red flag single-frame (step 0): observations (36, 36, 1) uint8 are one frame" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("preset", ["cartpole", "cartpole-fast"])
+@pytest.mark.parametrize("preset", ["cartpole", pytest.param("cartpole-fast", marks=pytest.mark.slow)])
 def test_healthy_presets_raise_no_flag_and_doctor_exits_0(tmp_path, preset, capsys):
     cfg = get_preset(preset)
     if preset == "cartpole":  # the preset, shortened: learning from 2k steps, logs every 1k

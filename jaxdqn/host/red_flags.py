@@ -140,8 +140,8 @@ OVERESTIMATION_LOGS = 2  # consecutive logs the gap must hold for
 FLAT_LOGS = 5  # consecutive logs Q must stay flat for
 FLAT_FRACTION = 0.05  # "near zero": below 5% of the returns' size
 LOSS_WINDOW = 10  # logs
-LOSS_GROWTH = 10.0  # an order of magnitude ...
-LOSS_LEVEL = 0.1  # ... to at least a tenth of the loss of an error as large as the values
+LOSS_GROWTH = 100.0  # two orders of magnitude ...
+LOSS_LEVEL = 0.1  # ... to above the loss of a TD error of a tenth of the values' range
 COLLAPSE_KEPT = 0.25  # the latest evaluations kept less than a quarter of the best's gain
 
 
@@ -298,7 +298,7 @@ class Monitor:
                 if reward_stats is not None:
                     found += self.check_evals(member)
             if "loss" in row:
-                member.losses.append((row["loss"], abs(row.get("q_mean", 0.0))))
+                member.losses.append(row["loss"])
                 if "q_mean" in row and "q_max" in row:
                     member.q.append((row["q_max"], row["q_mean"]))
                     member.q_state_std.append(row.get("q_state_std", math.nan))
@@ -323,7 +323,6 @@ class Monitor:
         (``stats``: the member's row of ``observe``'s ``reward_stats``)."""
         found = []
         r_min, r_max, rms = float(stats[0]), float(stats[1]), math.sqrt(stats[2] / stats[3])
-        r_abs = max(abs(r_min), abs(r_max))
         if rms > MAX_REWARD:
             evidence = f"the stored rewards' root mean square is {rms:.4g} (range [{r_min:.4g}, {r_max:.4g}])"
             found.append(("large-rewards", evidence))
@@ -334,8 +333,9 @@ class Monitor:
         if g is not None and member.q:
             found += check_overestimation(member, g, r_min, r_max, gamma)
             found += check_flat(member, g)
-        if self.check_loss and len(member.losses) == LOSS_WINDOW:
-            found += check_loss(member, lambda q: elementwise_loss(self.cfg, max(q, r_abs)))
+        if self.check_loss and len(member.losses) == LOSS_WINDOW and gamma < 1.0:
+            low, high = value_bounds(r_min, r_max, gamma)
+            found += check_loss(member, elementwise_loss(self.cfg, LOSS_LEVEL * (high - low)))
         return found
 
     @staticmethod
@@ -362,11 +362,17 @@ class Monitor:
         return []
 
 
+def value_bounds(r_min: float, r_max: float, gamma: float) -> tuple[float, float]:
+    """``[min(0, r_min), max(0, r_max)] / (1 - gamma)``: every policy's discounted value lies
+    there when every reward lies in ``[r_min, r_max]`` (``gamma < 1``)."""
+    return min(0.0, r_min) / (1 - gamma), max(0.0, r_max) / (1 - gamma)
+
+
 def check_divergence(member: MemberHistory, r_min: float, r_max: float, gamma: float) -> list[tuple[str, str]]:
     """Q outside ``[min(0, r_min), max(0, r_max)] / (1 - gamma)`` (every policy's value lies
     there) by more than that interval's width, or outside it and doubling at each of the last
     ``GROWTH_LOGS`` logs."""
-    low, high = min(0.0, r_min) / (1 - gamma), max(0.0, r_max) / (1 - gamma)
+    low, high = value_bounds(r_min, r_max, gamma)
     width = high - low
     if width <= 0:  # no reward yet: no bound
         return []
@@ -388,8 +394,8 @@ def check_overestimation(member: MemberHistory, g: float, r_min: float, r_max: f
     logs, by more than a tenth of the value range (so near-zero returns do not trip it), and
     still inside that range (outside it, the values diverge: ``check_divergence``)."""
     recent = [q_mean for _, q_mean in list(member.q)[-OVERESTIMATION_LOGS:]]
-    high = max(0.0, r_max) / (1 - gamma) if gamma < 1 else math.inf
-    width = high - min(0.0, r_min) / (1 - gamma) if gamma < 1 else math.inf
+    low, high = value_bounds(r_min, r_max, gamma) if gamma < 1 else (-math.inf, math.inf)
+    width = high - low
     if g <= 0 or len(recent) < OVERESTIMATION_LOGS:
         return []
     if all(OVERESTIMATION_RATIO * g < q <= high and q - g > 0.1 * width for q in recent):
@@ -428,20 +434,15 @@ def check_flat(member: MemberHistory, g: float) -> list[tuple[str, str]]:
     return []
 
 
-def check_loss(member: MemberHistory, value_loss) -> list[tuple[str, str]]:
-    """The loss as a share of ``value_loss(|mean Q|)``, the loss of an error as large as the
-    values (or the largest reward, if larger): its median over the last 3 logs of a
-    ``LOSS_WINDOW`` window ``LOSS_GROWTH`` times that of the first 3, and at least
-    ``LOSS_LEVEL``. A DQN loss grows with the values it fits, so the raw loss rising is no
-    sign; TD errors growing faster than the values are."""
-    shares = [loss / value_loss(q) for loss, q in member.losses]
-    early, late = float(np.median(shares[:3])), float(np.median(shares[-3:]))
-    if late > LOSS_GROWTH * early and late >= LOSS_LEVEL:
-        losses = [loss for loss, _ in member.losses]
-        evidence = (
-            f"the loss went from {np.median(losses[:3]):.3g} to {np.median(losses[-3:]):.3g} over {LOSS_WINDOW} logs, "
-            f"from {early:.2g} to {late:.2g} of the loss of an error as large as the values"
-        )
+def check_loss(member: MemberHistory, level: float) -> list[tuple[str, str]]:
+    """The median loss of the last 3 logs of a ``LOSS_WINDOW`` window ``LOSS_GROWTH`` times that
+    of its first 3, and above ``level``, the loss of one TD error of ``LOSS_LEVEL`` of the
+    values' range. A DQN loss grows a lot while the values grow from 0 to theirs, but the errors
+    of a healthy run stay a small part of those values."""
+    losses = list(member.losses)
+    early, late = float(np.median(losses[:3])), float(np.median(losses[-3:]))
+    if late > LOSS_GROWTH * early and late > level:
+        evidence = f"the loss rose from {early:.3g} to {late:.3g} over {LOSS_WINDOW} logs (above {level:.3g})"
         return [("loss-rising", evidence)]
     return []
 
