@@ -273,6 +273,7 @@ def test_a_checkpoint_of_the_earlier_loop_layout_resumes(tmp_path, monkeypatch):
     assert resumed.summary["total_steps"] == 300
 
 
+@pytest.mark.slow
 def test_a_noisy_distributional_run_resumes_bit_for_bit(tmp_path):
     """Resumed mid-block (the checkpoint at 150 steps falls inside the first block of network
     noise), a Rainbow-style run continues exactly as the run that was never interrupted."""

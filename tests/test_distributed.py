@@ -101,6 +101,7 @@ def episodes_of(run_dir, seeds):
     }
 
 
+@pytest.mark.slow
 def test_a_seeds_env_stream_does_not_depend_on_the_seeds_beside_it(tmp_path):
     """The default cartpole preset runs its 8 envs in one numpy-vectorised CartPole: seed i's
     warm-up episodes must still be those of seed i in a 2-seed run (2 gym.make envs) and in

@@ -148,6 +148,7 @@ def test_host_acting_shards_enough_members_over_the_two_cpu_devices():
     assert actor == learner and set(learner.device_set) == set(jax.devices()[:2])
 
 
+@pytest.mark.slow
 def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
     from jaxdqn.host import training
 

@@ -342,6 +342,7 @@ def test_rainbow_presets_hold_the_published_settings():
     assert atari.agent.target_update_period * atari.loop.train_freq == 8_000 and atari.loop.learning_starts == 20_000
 
 
+@pytest.mark.slow
 def test_a_rainbow_run_acts_the_same_on_the_host_and_on_device():
     cfg = counting_config(
         network=NetworkConfig(hidden_sizes=(16,), dueling=True, distributional=True, num_atoms=11, noisy=True),

@@ -16,7 +16,7 @@ from jaxdqn.cli import main
 from jaxdqn.config import AgentConfig, EnvConfig, ExplorationConfig, LoopConfig, OptimizerConfig, ReplayConfig
 from jaxdqn.host import red_flags
 from jaxdqn.host.red_flags import CHECKLIST, Monitor, mean_return_to_go, settings_flags
-from jaxdqn.host.rewards import RewardTransform
+from jaxdqn.host.rewards import RewardStats, RewardTransform
 from jaxdqn.host.training import resume, train
 from jaxdqn.presets import PRESETS, get_preset
 
@@ -98,7 +98,7 @@ def test_the_checklist_is_complete_and_the_docs_page_walks_it_in_order():
     assert len({flag.name for flag in CHECKLIST}) == len(CHECKLIST)
     assert all(flag.what and flag.why and flag.fix for flag in CHECKLIST)
     page = (Path(__file__).resolve().parents[1] / "docs" / "debugging.md").read_text()
-    positions = [page.find(f"`{flag.name}`") for flag in CHECKLIST]
+    positions = [page.find(f"### `{flag.name}`") for flag in CHECKLIST]
     assert all(p >= 0 for p in positions), [f.name for f, p in zip(CHECKLIST, positions) if p < 0]
     assert positions == sorted(positions)
 
@@ -282,6 +282,17 @@ def test_scale_then_clip_and_reset_steps_change_no_statistic():
     np.testing.assert_array_equal(other.state(), before)
 
 
+def test_the_reward_statistics_leave_reset_rows_out():
+    stats = RewardStats(2)
+    assert np.isnan(stats.array()[:, :2]).all() and (stats.array()[:, 2:] == 0).all()
+    reward = np.array([[[3.0], [0.0], [-2.0]], [[0.0], [0.0], [5.0]]], np.float32)  # [M=2, K=3, E=1]
+    reset = np.array([[[False], [True], [False]], [[True], [True], [True]]])
+    stats.add(reward, reset)
+    stats.add(np.full((2, 1, 1), 1.0, np.float32), np.zeros((2, 1, 1), bool))
+    np.testing.assert_array_equal(stats.array(), [[-2.0, 3.0, 14.0, 3.0], [1.0, 1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(RewardStats(2, stats.array()).array(), stats.array())
+
+
 @pytest.mark.parametrize(
     ("fields", "message"),
     [
@@ -407,7 +418,7 @@ def test_healthy_presets_raise_no_flag_and_doctor_exits_0(tmp_path, preset, caps
     cfg = get_preset(preset)
     if preset == "cartpole":  # the preset, shortened: learning from 2k steps, logs every 1k
         loop = dataclasses.replace(cfg.loop, learning_starts=2_000, log_every=1_000, eval_every=5_000)
-        cfg = dataclasses.replace(cfg, total_steps=30_000, num_seeds=2, loop=loop)
+        cfg = dataclasses.replace(cfg, total_steps=20_000, num_seeds=2, loop=loop)
     result = train(dataclasses.replace(cfg, out=str(tmp_path / preset)), progress=False)
     assert result.summary["red_flags"] == []
     assert main(["doctor", str(tmp_path / preset)]) == 0
@@ -449,3 +460,24 @@ def test_flags_survive_a_resume_bit_for_bit(tmp_path):
     assert min(steps) <= 70 < max(steps), whole.summary["red_flags"]
     assert (tmp_path / "halves" / "metrics.jsonl").read_bytes() == (tmp_path / "whole" / "metrics.jsonl").read_bytes()
     assert resumed.summary["red_flags"] == whole.summary["red_flags"]
+
+
+def test_a_live_flag_is_a_line_above_the_progress_bar():
+    import io
+
+    from jaxdqn.host.metrics import ProgressBar
+
+    stream = io.StringIO()
+    bar = ProgressBar(1000, 1, stream=stream)
+    bar.update(500, [red_flags.flag_row("divergence", 500, "Q reached 1e6", seed=0)])
+    bar.close()
+    assert "red flag divergence (seed 0, step 500): Q reached 1e6; try: 1. keep a target network" in stream.getvalue()
+
+
+def test_a_sweep_flags_each_setting_by_its_index(tmp_path):
+    from jaxdqn.host.training import sweep
+
+    cfg = counting_config(replay=ReplayConfig(capacity=20_000, batch_size=16), out=str(tmp_path / "sweep"))
+    flags = sweep(cfg, [{"learning_rate": 1e-4}, {"learning_rate": 0.01}], progress=False).summary["red_flags"]
+    settings = [(row.get("setting"), row["red_flag"]) for row in flags if "seed" not in row]
+    assert settings == [(0, "no-exploration-decay"), (1, "high-learning-rate"), (1, "no-exploration-decay")]

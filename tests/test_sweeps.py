@@ -110,6 +110,7 @@ def test_a_bad_setting_value_is_refused_before_any_compute():
         sweep(counting_config(), [], progress=False)
 
 
+@pytest.mark.slow
 def test_sweep_cli_writes_members_table_and_per_setting_plot_lines(tmp_path, capsys):
     out = tmp_path / "sweep"
     args = ["sweep", "--env-id", "jaxdqn-test/Counting-v0", "--num-seeds", "2", "--num-envs", "2"]
@@ -174,6 +175,7 @@ def run_on_devices(count: int) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_members_are_sharded_over_devices_with_the_results_of_one_device():
     sharded, single = run_on_devices(4), run_on_devices(1)
     assert sharded["devices"] == 4 and single["devices"] == 1
@@ -194,6 +196,7 @@ def test_members_that_do_not_divide_over_the_devices_are_refused(monkeypatch):
         training.placements(4)
 
 
+@pytest.mark.slow
 def test_sweeping_the_clip_norm_clips_even_when_the_base_does_not(tmp_path):
     base = counting_config(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_episodes=1))
     assert base.optim.max_grad_norm is None

@@ -30,7 +30,7 @@ from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
-from jaxdqn.host.rewards import RewardTransform, empty_reward_stats, update_reward_stats
+from jaxdqn.host.rewards import RewardStats, RewardTransform
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
@@ -74,7 +74,7 @@ class LoopState:
     count_codes: np.ndarray | None = None  # [S, N] uint64
     count_visits: np.ndarray | None = None  # [S, N] int64
     episode_intrinsic: np.ndarray | None = None  # [S, E] float64
-    # the stored rewards' min, max, sum of squares and count so far (``rewards.update_reward_stats``;
+    # the stored rewards' min, max, sum of squares and count so far (``rewards.RewardStats``;
     # what the red-flag checks know of the rewards)
     reward_stats: np.ndarray | None = None  # [S, 4] float64
     # with a reward transform (``EnvConfig``): its state (``RewardTransform.state``) and the
@@ -368,7 +368,7 @@ def training_loop(
     the logged returns stay the env's."""
     loop, num_envs = cfg.loop, cfg.num_envs
     host, transform = begin_host(cfg, envs, start, counts)
-    reward_stats = empty_reward_stats(envs.shape[0]) if host.reward_stats is None else host.reward_stats
+    reward_stats = RewardStats(envs.shape[0], host.reward_stats)
     rows: list[dict] = []
     last = cfg.total_steps // num_envs - 1
 
@@ -385,12 +385,9 @@ def training_loop(
     stage = run_stage(cfg, envs)
 
     def take_rows() -> tuple[Rows, int]:
-        """The staged rows, their stored rewards taken into the statistics first (once per
-        write, not per step; reset rows, reward 0 and never a transition, do not count)."""
-        nonlocal reward_stats
+        """The staged rows, their stored rewards added to the statistics first."""
         if stage.count:
-            count = stage.count
-            reward_stats = update_reward_stats(reward_stats, stage.reward[:, :count], stage.reset[:, :count])
+            reward_stats.add(stage.reward[:, : stage.count], stage.reset[:, : stage.count])
         return stage.take()
 
     acting = Acting(core, state, np.zeros(envs.obs_shape, envs.obs_dtype), envs.num_actions)
@@ -437,7 +434,7 @@ def training_loop(
         if checkpoint_now and counts is not None:
             host.count_codes, host.count_visits = counts.to_arrays()
         if checkpoint_now:
-            host.reward_stats = reward_stats
+            host.reward_stats = reward_stats.array()
         if checkpoint_now and transform is not None:
             host.reward_normalizer = transform.state()
         if log_now and host.metrics is not None:
@@ -445,5 +442,5 @@ def training_loop(
         if eval_now:
             rows += eval_rows(step)
         if log_now or eval_now or checkpoint_now:
-            yield Progress(step, rows, state, host if checkpoint_now else None, reward_stats)
+            yield Progress(step, rows, state, host if checkpoint_now else None, reward_stats.array())
             rows = []

@@ -279,7 +279,7 @@ class Monitor:
     def observe(self, rows: list[dict], reward_stats: np.ndarray | None) -> list[dict]:
         """Take in ``rows`` in order and return the red-flag rows they raise; ``reward_stats
         [M, 4]``: each member's smallest and largest stored reward so far, the sum of their
-        squares and their count (``jaxdqn.host.rewards.update_reward_stats``; ``None``: check
+        squares and their count (``jaxdqn.host.rewards.RewardStats``; ``None``: check
         nothing)."""
         flags = []
         for row in rows:

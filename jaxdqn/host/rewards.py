@@ -60,27 +60,38 @@ class RewardTransform:
         self.mean, self.var, self.count = (np.array(state[:, i]) for i in (-3, -2, -1))
 
 
-def empty_reward_stats(num_members: int) -> np.ndarray:
-    """``[M, 4]``: each member's smallest and largest stored reward (NaN before the first), the
-    sum of their squares and their count; what the red-flag checks know of the rewards."""
-    stats = np.zeros((num_members, 4))
-    stats[:, :2] = np.nan
-    return stats
+class RewardStats:
+    """Each member's smallest and largest stored reward (NaN before the first), the sum of their
+    squares and their count: what the red-flag checks know of the rewards, ``[M, 4]``.
 
+    ``add`` keeps a copy of each write's rewards and ``array`` reduces them when asked (at a log
+    or a checkpoint), so a write costs two small copies rather than the reductions."""
 
-def update_reward_stats(stats: np.ndarray, reward: np.ndarray, reset: np.ndarray) -> np.ndarray:
-    """``stats`` with the rewards ``[M, ...]`` of the rows that are no reset row (``reset``,
-    same shape) taken in."""
-    live = ~reset
-    axes = tuple(range(1, reward.ndim))
-    low = np.where(live, reward, np.inf).min(axis=axes)
-    high = np.where(live, reward, -np.inf).max(axis=axes)
-    return np.stack(
-        [
-            np.fmin(stats[:, 0], np.where(np.isinf(low), np.nan, low)),
-            np.fmax(stats[:, 1], np.where(np.isinf(high), np.nan, high)),
-            stats[:, 2] + np.where(live, np.square(reward, dtype=np.float64), 0.0).sum(axis=axes),
-            stats[:, 3] + live.sum(axis=axes),
-        ],
-        axis=1,
-    )
+    def __init__(self, num_members: int, saved: np.ndarray | None = None):
+        if saved is None:
+            saved = np.zeros((num_members, 4))
+            saved[:, :2] = np.nan
+        self.stats = np.array(saved, np.float64)
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, reward: np.ndarray, reset: np.ndarray) -> None:
+        """The rewards ``[M, K, E]`` of written rows; those of reset rows (``reset [M, K, E]``:
+        reward 0, never a transition) do not count."""
+        self.pending.append((reward.copy(), reset.copy()))
+
+    def array(self) -> np.ndarray:
+        """``[M, 4]``: the statistics of every reward added so far (a copy)."""
+        if self.pending:
+            rewards, resets = zip(*self.pending, strict=True)
+            reward, reset = np.concatenate(rewards, axis=1), np.concatenate(resets, axis=1)
+            self.pending.clear()
+            flat, live = reward.reshape(len(reward), -1), ~reset.reshape(len(reset), -1)
+            low = np.where(live, flat, np.inf).min(axis=1)
+            high = np.where(live, flat, -np.inf).max(axis=1)
+            low[np.isinf(low)], high[np.isinf(high)] = np.nan, np.nan  # +-inf: no reward yet
+            squares = np.where(live, flat, 0.0).astype(np.float64) ** 2
+            np.fmin(self.stats[:, 0], low, out=self.stats[:, 0])
+            np.fmax(self.stats[:, 1], high, out=self.stats[:, 1])
+            self.stats[:, 2] += squares.sum(axis=1)
+            self.stats[:, 3] += live.sum(axis=1)
+        return self.stats.copy()
