@@ -1,5 +1,7 @@
 """Tiny gymnasium envs whose correct transitions are known, registered for the tests."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.utils import EzPickle
@@ -46,6 +48,17 @@ def counting_config(**kwargs) -> TrainConfig:
     )
     base.update(kwargs)
     return TrainConfig(**base)
+
+
+def whole_and_resumed(cfg: TrainConfig, tmp_path, split: int):
+    """Train ``cfg`` whole into ``tmp_path/whole``, and into ``tmp_path/halves`` stopped at
+    ``split`` steps and resumed to the end; return both results."""
+    from jaxdqn.host.training import resume, train
+
+    whole = train(dataclasses.replace(cfg, out=str(tmp_path / "whole")), progress=False)
+    halves = dataclasses.replace(cfg, out=str(tmp_path / "halves"), total_steps=split, schedule_steps=cfg.total_steps)
+    train(halves, progress=False)
+    return whole, resume(tmp_path / "halves", total_steps=cfg.total_steps, progress=False)
 
 
 def check_counting_rows(replay, capacity: int) -> int:

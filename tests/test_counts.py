@@ -12,7 +12,7 @@ from envs_for_tests import counting_config
 
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.counts import StateCounts, projections, simhash
-from jaxdqn.host.training import resume, train
+from jaxdqn.host.training import train
 from jaxdqn.replay import RESET
 
 envs_for_tests.register()
@@ -117,10 +117,7 @@ def test_a_run_with_counts_resumes_bit_for_bit(tmp_path):
         replay=ReplayConfig(capacity=1000, batch_size=16),
         loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=150, eval_episodes=2),
     )
-    whole = train(dataclasses.replace(cfg, out=str(tmp_path / "whole")), progress=False)
-    halves = dataclasses.replace(cfg, out=str(tmp_path / "halves"), total_steps=150, schedule_steps=300)
-    train(halves, progress=False)
-    resumed = resume(tmp_path / "halves", total_steps=300, progress=False)
+    whole, resumed = envs_for_tests.whole_and_resumed(cfg, tmp_path, split=150)
     np.testing.assert_array_equal(np.asarray(resumed.state.replay.info), np.asarray(whole.state.replay.info))
     np.testing.assert_array_equal(np.asarray(resumed.state.agent.params), np.asarray(whole.state.agent.params))
     assert (tmp_path / "halves" / "metrics.jsonl").read_bytes() == (tmp_path / "whole" / "metrics.jsonl").read_bytes()

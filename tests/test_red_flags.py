@@ -10,14 +10,14 @@ import envs_for_tests
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_for_tests import counting_config
+from envs_for_tests import counting_config, whole_and_resumed
 
 from jaxdqn.cli import main
 from jaxdqn.config import AgentConfig, EnvConfig, ExplorationConfig, LoopConfig, OptimizerConfig, ReplayConfig
 from jaxdqn.host import red_flags
 from jaxdqn.host.red_flags import CHECKLIST, Monitor, mean_return_to_go, settings_flags
 from jaxdqn.host.rewards import RewardStats, RewardTransform
-from jaxdqn.host.training import resume, train
+from jaxdqn.host.training import train
 from jaxdqn.presets import PRESETS, get_preset
 
 VECTOR = ((4,), np.float32, 1)
@@ -452,10 +452,7 @@ def test_flags_survive_a_resume_bit_for_bit(tmp_path):
         explore=ExplorationConfig(start_e=1.0, end_e=0.1),
         loop=LoopConfig(learning_starts=32, train_freq=2, log_every=25, eval_every=70, eval_episodes=2),
     )
-    whole = train(dataclasses.replace(cfg, out=str(tmp_path / "whole")), progress=False)
-    halves = dataclasses.replace(cfg, out=str(tmp_path / "halves"), total_steps=70, schedule_steps=300)
-    train(halves, progress=False)
-    resumed = resume(tmp_path / "halves", total_steps=300, progress=False)
+    whole, resumed = whole_and_resumed(cfg, tmp_path, split=70)
     steps = [row["step"] for row in whole.summary["red_flags"] if "seed" in row]
     assert min(steps) <= 70 < max(steps), whole.summary["red_flags"]
     assert (tmp_path / "halves" / "metrics.jsonl").read_bytes() == (tmp_path / "whole" / "metrics.jsonl").read_bytes()

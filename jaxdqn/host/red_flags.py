@@ -398,15 +398,16 @@ def check_overestimation(member: MemberHistory, g: float, r_min: float, r_max: f
     width = high - low
     if g <= 0 or len(recent) < OVERESTIMATION_LOGS:
         return []
-    if all(OVERESTIMATION_RATIO * g < q <= high and q - g > 0.1 * width for q in recent):
-        return [
-            (
-                "overestimation",
-                f"mean Q {recent[-1]:.4g} is {recent[-1] / g:.0f}x the discounted return-to-go {g:.4g} "
-                f"of the last {len(member.returns_to_go)} episodes",
-            )
-        ]
-    return []
+    if not all(OVERESTIMATION_RATIO * g < q <= high and q - g > 0.1 * width for q in recent):
+        return []
+    q = recent[-1]
+    episodes = len(member.returns_to_go)
+    return [
+        (
+            "overestimation",
+            f"mean Q {q:.4g} is {q / g:.0f}x the discounted return-to-go {g:.4g} of the last {episodes} episodes",
+        )
+    ]
 
 
 def check_flat(member: MemberHistory, g: float) -> list[tuple[str, str]]:
@@ -422,16 +423,11 @@ def check_flat(member: MemberHistory, g: float) -> list[tuple[str, str]]:
         evidence = f"every sampled state had the same Q-values (max {q_max:.4g}, mean {q_mean:.4g})"
         evidence += f" for {FLAT_LOGS} logs"
         return [("q-collapsed", evidence)]
-    if g != 0 and all(max(abs(q_max), abs(q_mean)) < FLAT_FRACTION * abs(g) for q_max, q_mean in recent):
-        q_max, q_mean = recent[-1]
-        return [
-            (
-                "q-collapsed",
-                f"Q stayed near zero (max {q_max:.3g}, mean {q_mean:.3g}) for {FLAT_LOGS} logs while the episodes' "
-                f"discounted return-to-go was {g:.3g}",
-            )
-        ]
-    return []
+    if g == 0 or not all(max(abs(q_max), abs(q_mean)) < FLAT_FRACTION * abs(g) for q_max, q_mean in recent):
+        return []
+    q_max, q_mean = recent[-1]
+    evidence = f"Q stayed near zero (max {q_max:.3g}, mean {q_mean:.3g}) for {FLAT_LOGS} logs"
+    return [("q-collapsed", f"{evidence} while the episodes' discounted return-to-go was {g:.3g}")]
 
 
 def check_loss(member: MemberHistory, level: float) -> list[tuple[str, str]]:
