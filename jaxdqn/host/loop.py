@@ -12,7 +12,9 @@ written changes no result, since sampling only ever follows a write of all stage
 Training metrics (whatever the agent's update and its learner return) stay on device and are
 fetched every ``log_every`` steps, each checked for NaN/Inf, and logged with the actor's scheduled
 value under its name (``epsilon``); episode
-statistics are kept in numpy. The generator yields a ``Progress`` at every log or evaluation,
+statistics are kept in numpy. The rewards the replay stores are the env's after
+``EnvConfig``'s transform (``jaxdqn.host.rewards``), and each write's rewards go into the
+statistics the red-flag checks read. The generator yields a ``Progress`` at every log or evaluation,
 so callers decide what to print or write; at a checkpoint period it also hands over the
 ``LoopState`` (iteration, pending outcome, running episodes, counters) to save.
 """
