@@ -259,7 +259,7 @@ class Monitor:
     """The live checks over a run's rows (``observe``), for members labelled ``labels[m]``
     (``(setting or None, seed)``, as the rows carry them) with discount ``gammas[m]``.
 
-    The checks read only the rows and the range of the stored rewards, so a resumed run
+    The checks read only the rows and the statistics of the stored rewards, so a resumed run
     rebuilds its monitor from the rows it had written (``replay``) and flags as the unbroken run.
     """
 
