@@ -15,10 +15,10 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from jaxdqn.config import train_config_from_dict, with_hyper
-from jaxdqn.host import atari
-from jaxdqn.host.envs import host_obs_dtype, make_env
-from jaxdqn.host.red_flags import CHECKLIST, FLAGS, read_rows, settings_flags
+from jaxdqn.config import train_config_from_dict
+from jaxdqn.host.envs import frame_stack_of, host_obs_dtype, make_env
+from jaxdqn.host.plots import read_rows
+from jaxdqn.host.red_flags import CHECKLIST, FLAGS, run_settings_flags
 
 
 class Diagnosis(NamedTuple):
@@ -39,7 +39,7 @@ def observation_of(env_id: str) -> tuple[tuple[int, ...], type, int] | None:
         return None
     try:
         space = env.observation_space
-        return tuple(space.shape or ()), host_obs_dtype(space), atari.FRAME_STACK if atari.is_atari(env_id) else 1
+        return tuple(space.shape or ()), host_obs_dtype(space), frame_stack_of(env_id)
     finally:
         env.close()
 
@@ -61,16 +61,8 @@ def diagnose(run_dir) -> Diagnosis:
     if observed is None:
         notes.append(f"{cfg.env_id} could not be built here, so the single-frame check was skipped")
         observed = ((), np.float32, 1)
-    if settings is None:
-        flags = settings_flags(cfg, *observed)
-    else:
-        flags = [
-            row
-            for k, values in enumerate(settings)
-            for row in settings_flags(with_hyper(cfg, values), *observed, setting=k)
-        ]
-    metrics = run_dir / "metrics.jsonl"
-    rows = read_rows(metrics) if metrics.exists() else []
+    flags = run_settings_flags(cfg, settings, *observed)
+    rows = read_rows(run_dir) if (run_dir / "metrics.jsonl").exists() else []
     flags += [row for row in rows if "red_flag" in row]
     step = max((row["step"] for row in rows), default=0)
     return Diagnosis(run_dir, cfg.env_id, step, cfg.total_steps, flags, notes)

@@ -167,6 +167,12 @@ def check_same_observations(env_id: str, training: gym.Space, evaluation: gym.Sp
         )
 
 
+def frame_stack_of(env_id: str) -> int:
+    """Frames stacked on the observation's last axis: ``atari.FRAME_STACK`` for Atari ids
+    (``jaxdqn.host.atari``'s preprocessing), else 1."""
+    return atari.FRAME_STACK if atari.is_atari(env_id) else 1
+
+
 def host_obs_dtype(space: gym.Space):
     """uint8 frames and bool grids keep their dtype (the network scales them on device), a
     Discrete observation (a state's index) becomes int32; any other observation float32."""
@@ -202,7 +208,7 @@ class HostEnvs:
         self.seed = seed
         self.env_offsets = np.tile(np.arange(first_seed * num_envs, (first_seed + num_seeds) * num_envs), groups)
         self.vec = make_vector_env(env_id, groups * num_seeds * num_envs, training)
-        self.frame_stack = atari.FRAME_STACK if atari.is_atari(env_id) else 1  # frames on the obs's last axis
+        self.frame_stack = frame_stack_of(env_id)
         self.observation_space = self.vec.single_observation_space
         check_spaces(env_id, self.observation_space, self.vec.single_action_space)
         self.num_actions = int(typing.cast(gym.spaces.Discrete, self.vec.single_action_space).n)

@@ -21,14 +21,13 @@ constants below; ``docs/debugging.md`` says why each is where it is.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 
-from jaxdqn.config import SCHEDULED_VALUES, TrainConfig
+from jaxdqn.config import SCHEDULED_VALUES, TrainConfig, with_hyper
+from jaxdqn.learners import elementwise_loss
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +197,18 @@ def settings_flags(cfg: TrainConfig, obs_shape: tuple[int, ...], obs_dtype, fram
     return rows
 
 
+def run_settings_flags(cfg: TrainConfig, settings: list[dict] | None, *observed) -> list[dict]:
+    """``settings_flags`` of a run, or of each setting of a sweep (``settings``: its
+    ``SWEEPABLE`` values), labelled with its index; ``observed``: shape, dtype, frame stack."""
+    if settings is None:
+        return settings_flags(cfg, *observed)
+    return [
+        row
+        for k, values in enumerate(settings)
+        for row in settings_flags(with_hyper(cfg, values), *observed, setting=k)
+    ]
+
+
 def flag_exploration(cfg: TrainConfig, flag) -> None:
     """The two exploration flags: a scheduled value that never changes (noisy nets explore by
     their noise, so their epsilon of 0 is no flag), or one that decays within less than
@@ -218,11 +229,10 @@ def flag_exploration(cfg: TrainConfig, flag) -> None:
         )
 
 
-def elementwise_loss(cfg: TrainConfig, error: float) -> float:
-    """The configured TD loss of one error of size ``error`` (``jaxdqn.learners``' l2 or Huber)."""
-    if cfg.agent.loss == "l2" or error <= cfg.agent.huber_delta:
-        return 0.5 * error**2
-    return cfg.agent.huber_delta * (error - 0.5 * cfg.agent.huber_delta)
+def one_error_loss(cfg: TrainConfig, error: float) -> float:
+    """The configured TD loss of one error of size ``error`` (``learners.elementwise_loss``; an
+    eager call, made once per log and seed, not per step)."""
+    return float(elementwise_loss(cfg.agent.loss, error, cfg.agent.huber_delta))
 
 
 def mean_return_to_go(episode_return: float, length: int, gamma: float) -> float:
@@ -335,7 +345,7 @@ class Monitor:
             found += check_flat(member, g)
         if self.check_loss and len(member.losses) == LOSS_WINDOW and gamma < 1.0:
             low, high = value_bounds(r_min, r_max, gamma)
-            found += check_loss(member, elementwise_loss(self.cfg, LOSS_LEVEL * (high - low)))
+            found += check_loss(member, one_error_loss(self.cfg, LOSS_LEVEL * (high - low)))
         return found
 
     @staticmethod
@@ -441,14 +451,3 @@ def check_loss(member: MemberHistory, level: float) -> list[tuple[str, str]]:
         evidence = f"the loss rose from {early:.3g} to {late:.3g} over {LOSS_WINDOW} logs (above {level:.3g})"
         return [("loss-rising", evidence)]
     return []
-
-
-def read_rows(path: Path) -> list[dict]:
-    """The rows of a ``metrics.jsonl`` (a running run's last line may be cut: it is skipped)."""
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows

@@ -39,6 +39,7 @@ from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
+from jaxdqn.host.plots import read_rows
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule
 from jaxdqn.replay import make_replay
@@ -326,15 +327,7 @@ def state_counts(cfg: TrainConfig, envs: HostEnvs, hyper_vectors: np.ndarray, se
 def run_settings_flags(cfg: TrainConfig, settings: list[dict] | None, envs: HostEnvs, show: bool) -> list[dict]:
     """The settings red flags of the run (of each setting of a sweep, labelled with it), each
     printed as a line when ``show`` (by the first process of a multi-host run)."""
-    observed = (envs.obs_shape, envs.obs_dtype, envs.frame_stack)
-    if settings is None:
-        rows = red_flags.settings_flags(cfg, *observed)
-    else:
-        rows = [
-            row
-            for k, values in enumerate(settings)
-            for row in red_flags.settings_flags(with_hyper(cfg, values), *observed, setting=k)
-        ]
+    rows = red_flags.run_settings_flags(cfg, settings, envs.obs_shape, envs.obs_dtype, envs.frame_stack)
     if show and distributed.is_main():
         for row in rows:
             print(red_flags.describe(row), file=sys.stderr)
@@ -399,7 +392,7 @@ def write_run_dir(run_dir: Path, out: Path, summary: dict) -> None:
     ``summary.json`` and, for a sweep, ``sweep.csv``."""
     if run_dir != out:  # a multi-host run: the merged folder beside the processes' parts
         distributed.merge_metrics(run_dir)
-        merged = red_flags.read_rows(run_dir / "metrics.jsonl")
+        merged = read_rows(run_dir)
         own = [row for row in summary["red_flags"] if "seed" not in row]  # the settings flags
         summary["red_flags"] = own + [row for row in merged if "red_flag" in row]
         for name in ("config.json", "sweep.json"):
