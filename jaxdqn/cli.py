@@ -73,9 +73,19 @@ def parse_resume(argv: list[str]) -> argparse.Namespace | None:
     known, _ = pre.parse_known_args(argv)
     if known.resume is None:
         return None
-    resume = argparse.ArgumentParser(prog="jaxdqn train --resume DIR", exit_on_error=False)
-    resume.add_argument("--resume", required=True)
-    resume.add_argument("--total-steps", type=int, default=None)
+    resume = argparse.ArgumentParser(
+        prog="jaxdqn train",
+        description="Continue a saved run (or sweep) from its latest checkpoint, with its saved config.",
+        exit_on_error=False,
+    )
+    resume.add_argument("--resume", required=True, metavar="DIR", help="the run folder (jaxdqn train --out DIR)")
+    resume.add_argument(
+        "--total-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="go on to N env steps per seed (default: the saved run's)",
+    )
     args, unknown = resume.parse_known_args(argv)
     if unknown:
         raise ValueError(
@@ -84,15 +94,21 @@ def parse_resume(argv: list[str]) -> argparse.Namespace | None:
     return args
 
 
+def parse_train(argv: list[str]) -> TrainConfig | argparse.Namespace:
+    """A ``TrainConfig``, or the ``--resume`` arguments when ``--resume`` is given."""
+    resumed = parse_resume(argv)
+    return parse_train_config(argv) if resumed is None else resumed
+
+
 def train_command(argv: list[str]) -> int:
     from jaxdqn.host.training import resume, train
 
     try:
-        resumed = parse_resume(argv)
-        if resumed is not None:
-            result = resume(resumed.resume, total_steps=resumed.total_steps)
+        parsed = parse_train(argv)
+        if isinstance(parsed, argparse.Namespace):
+            result = resume(parsed.resume, total_steps=parsed.total_steps)
         else:
-            result = train(parse_train_config(argv))
+            result = train(parsed)
     except SystemExit as exit_:  # tyro has printed the help, or the flag error with its message
         return int(exit_.code or 0)
     except (ValueError, TypeError, argparse.ArgumentError) as error:
@@ -112,15 +128,28 @@ def parse_sweep(argv: list[str]):
     sweep's own, everything else is a ``jaxdqn train`` flag."""
     from jaxdqn.host.sweeps import grid, random_settings
 
-    pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
-    pre.add_argument("--grid", nargs="+", default=None)
-    pre.add_argument("--random", type=int, default=None)
+    pre = argparse.ArgumentParser(
+        prog="jaxdqn sweep",
+        usage="jaxdqn sweep [train flags] (--grid NAME=V1,V2 ... | --random N --grid NAME=LO:HI[:log] ...)",
+        description="Every setting x --num-seeds seeds in one process. Every jaxdqn train flag sets what the "
+        "settings share (jaxdqn train --help lists them); NAME is a sweepable hyperparameter (lr, gamma, tau, "
+        "start_e, ...), its field name or its config path (optim.learning_rate).",
+        add_help=False,
+        exit_on_error=False,
+    )
+    pre.add_argument(
+        "--grid",
+        nargs="+",
+        default=None,
+        metavar="NAME=VALUES",
+        help="values per hyperparameter: "
+        "V1,V2,... for a grid (every combination), LO:HI or LO:HI:log for a range with --random",
+    )
+    pre.add_argument("--random", type=int, default=None, metavar="N", help="N random draws from the --grid ranges")
     known, rest = pre.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
-        print(
-            "jaxdqn sweep [train flags] --grid NAME=V1,V2 [NAME=V1,V2 ...] | --random N --grid NAME=LO:HI[:log] ...\n"
-            "  runs every setting x --num-seeds seeds in one process; the train flags are below.\n"
-        )
+        pre.print_help()
+        raise SystemExit(0)
     cfg = parse_train_config(rest)
     if not known.grid:
         raise ValueError("jaxdqn sweep needs --grid NAME=VALUES ... (e.g. --grid lr=1e-4,1e-3 gamma=0.98,0.99)")
@@ -196,9 +225,8 @@ def eval_command(argv: list[str]) -> int:
     return 0
 
 
-def tabular_command(argv: list[str]) -> int:
-    from jaxdqn.host.tabular import train_tabular
-
+def parse_tabular(argv: list[str]) -> tuple[TabularConfig, bool]:
+    """``(TabularConfig, report)`` from tabular flags; ``--preset`` supplies the defaults."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=None)
     pre.add_argument("--report", action="store_true")
@@ -208,10 +236,17 @@ def tabular_command(argv: list[str]) -> int:
         f"many seeds in one process. --preset NAME picks the defaults (one of: {', '.join(TABULAR_PRESETS)}); "
         "--report adds how far each seed's table is from Q* (value iteration of the env's model)."
     )
+    default = get_tabular_preset(known.preset) if known.preset else TabularConfig()
+    cfg = tyro.cli(TabularConfig, default=default, args=rest, prog="jaxdqn tabular", description=description)
+    return cfg, known.report
+
+
+def tabular_command(argv: list[str]) -> int:
+    from jaxdqn.host.tabular import train_tabular
+
     try:
-        default = get_tabular_preset(known.preset) if known.preset else TabularConfig()
-        cfg = tyro.cli(TabularConfig, default=default, args=rest, prog="jaxdqn tabular", description=description)
-        result = train_tabular(cfg, report=known.report)
+        cfg, report = parse_tabular(argv)
+        result = train_tabular(cfg, report=report)
     except SystemExit as exit_:
         return int(exit_.code or 0)
     except (ValueError, TypeError) as error:
@@ -234,9 +269,7 @@ def tabular_command(argv: list[str]) -> int:
     return 0
 
 
-def plot_command(argv: list[str]) -> int:
-    from jaxdqn.host.plots import plot_runs
-
+def parse_plot(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="jaxdqn plot", description="Learning curves (eval and training returns) of one or more runs."
     )
@@ -244,7 +277,13 @@ def plot_command(argv: list[str]) -> int:
     parser.add_argument("--out", required=True, help="the PNG file to write")
     parser.add_argument("--iqm", action="store_true", help="interquartile mean over seeds instead of the mean")
     parser.add_argument("--labels", nargs="+", default=None, help="legend labels, one per run (default: folder names)")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def plot_command(argv: list[str]) -> int:
+    from jaxdqn.host.plots import plot_runs
+
+    args = parse_plot(argv)
     try:
         path = plot_runs(args.run_dirs, args.out, use_iqm=args.iqm, labels=args.labels)
     except (ValueError, TypeError) as error:
@@ -253,9 +292,7 @@ def plot_command(argv: list[str]) -> int:
     return 0
 
 
-def doctor_command(argv: list[str]) -> int:
-    from jaxdqn.host.doctor import diagnose, report
-
+def parse_doctor(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="jaxdqn doctor",
         description="The red flags of a finished or running run, in the DQN debugging checklist's order, with the "
@@ -263,13 +300,41 @@ def doctor_command(argv: list[str]) -> int:
     )
     parser.add_argument("run_dir", help="a run folder written by jaxdqn train --out")
     parser.add_argument("--json", action="store_true", help="print the red-flag rows as JSON instead")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def doctor_command(argv: list[str]) -> int:
+    from jaxdqn.host.doctor import diagnose, report
+
+    args = parse_doctor(argv)
     try:
         diagnosis = diagnose(args.run_dir)
     except (ValueError, TypeError, OSError) as error:
         return fail("doctor", error)
     print(json.dumps(diagnosis.flags, indent=2) if args.json else report(diagnosis))
     return 1 if diagnosis.flags else 0
+
+
+PARSERS = {
+    "train": parse_train,
+    "sweep": parse_sweep,
+    "tabular": parse_tabular,
+    "eval": parse_eval,
+    "plot": parse_plot,
+    "doctor": parse_doctor,
+}
+
+
+def parse_command(argv: list[str]):
+    """What ``jaxdqn ARGV`` would run, parsed and validated but not run: ``(command, parsed)``.
+    Raises what the command would report (``ValueError``, or ``SystemExit`` for a flag error), so
+    a documented command line can be checked without training (``tests/test_docs.py``)."""
+    if not argv or argv[0] not in PARSERS:
+        raise ValueError(f"unknown command {argv[:1]}; available: {', '.join(PARSERS)}")
+    command, rest = argv[0], list(argv[1:])
+    if command in ("train", "sweep"):
+        _, rest = split_process_flags(rest)
+    return command, PARSERS[command](rest)
 
 
 COMMANDS = {
@@ -320,9 +385,9 @@ def use_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
-def join_processes(argv: list[str]) -> list[str]:
-    """Strip ``--coordinator HOST:PORT --num-processes N --process-id I`` (a multi-host run,
-    ``jaxdqn.host.distributed``) from ``argv`` and join the other processes; the rest of ``argv``."""
+def split_process_flags(argv: list[str]) -> tuple[argparse.Namespace | None, list[str]]:
+    """``--coordinator HOST:PORT --num-processes N --process-id I`` (one process of a multi-host
+    run, ``jaxdqn.host.distributed``), or ``None`` when absent; and the rest of ``argv``."""
     pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
     pre.add_argument("--coordinator", default=None)
     pre.add_argument("--num-processes", type=int, default=None)
@@ -331,7 +396,14 @@ def join_processes(argv: list[str]) -> list[str]:
     given = [known.coordinator is not None, known.num_processes is not None, known.process_id is not None]
     if any(given) and not all(given):
         raise ValueError("a multi-host run needs all of --coordinator HOST:PORT --num-processes N --process-id I")
-    if all(given):
+    return (known if all(given) else None), rest
+
+
+def join_processes(argv: list[str]) -> list[str]:
+    """Strip the multi-host flags (``split_process_flags``) from ``argv`` and join the other
+    processes; the rest of ``argv``."""
+    known, rest = split_process_flags(argv)
+    if known is not None:
         from jaxdqn.host import distributed
 
         distributed.initialize(known.coordinator, known.num_processes, known.process_id)

@@ -341,7 +341,7 @@ class TrainConfig:
     """A whole multi-seed training run."""
 
     env_id: str = "CartPole-v1"
-    """Gymnasium environment id (Discrete actions, Box observations)."""
+    """Gymnasium environment id (Discrete actions; Box or Discrete observations)."""
     num_seeds: int = 8
     """Independent seeds trained side by side in one process (vmapped)."""
     num_envs: int = 1

@@ -1,0 +1,140 @@
+"""The README's and the docs' commands parse: every ``jaxdqn`` command line in a ``bash`` block is
+parsed and validated by the command line itself (``jaxdqn.cli.parse_command``, nothing trained),
+every ``pip install`` names extras the project declares, every ``python benchmarks/X.py`` exists,
+and every ``python`` block compiles. The site's link rules (``docs/hooks.py``) are checked here
+too; ``mkdocs build --strict`` itself runs in ``.ci/run``."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import shlex
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from jaxdqn import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", ROOT / "benchmarks" / "RESULTS.md", *sorted((ROOT / "docs").rglob("*.md"))]
+BLOCK = re.compile(r"^( *)```(\w+)\n(.*?)^\1```", re.S | re.M)
+SEPARATORS = {"&&", "||", ";", "|"}
+
+
+def blocks(page: Path, language: str) -> list[str]:
+    """The page's fenced blocks of one language, dedented."""
+    found = []
+    for indent, lang, body in BLOCK.findall(page.read_text()):
+        if lang == language:
+            found.append("\n".join(line[len(indent) :] for line in body.splitlines()))
+    return found
+
+
+def commands(script: str) -> list[list[str]]:
+    """Simple commands of a shell snippet: continuation lines joined, comments dropped, split at
+    ``&&``, ``;`` and pipes, leading ``NAME=value`` assignments removed."""
+    found: list[list[str]] = []
+    for line in script.replace("\\\n", " ").splitlines():
+        current: list[str] = []
+        for token in [*shlex.split(line, comments=True), ";"]:
+            if token in SEPARATORS:
+                while current and re.fullmatch(r"[A-Z_]+=.*", current[0]):
+                    current.pop(0)
+                if current:
+                    found.append(current)
+                current = []
+            else:
+                current.append(token)
+    return found
+
+
+def documented(program: str) -> list[tuple[str, list[str]]]:
+    """``(page, argv)`` of every documented command line that starts with ``program``."""
+    return [
+        (page.relative_to(ROOT).as_posix(), argv)
+        for page in PAGES
+        for script in blocks(page, "bash")
+        for argv in commands(script)
+        if argv[: len(program.split())] == program.split()
+    ]
+
+
+JAXDQN = documented("jaxdqn")
+PYTHON = [(page, argv) for page, argv in documented("python") if argv[1:2] != ["-m"]]
+PIP = documented("python -m pip") + documented("pip")
+
+
+def test_the_pages_document_commands_of_every_kind():
+    named = {argv[1] for _, argv in JAXDQN}
+    assert {"train", "sweep", "tabular", "eval", "plot", "doctor"} <= named
+    assert len(JAXDQN) >= 30 and PYTHON and PIP
+
+
+@pytest.mark.parametrize(("page", "argv"), JAXDQN, ids=[f"{p}: {' '.join(a)[:70]}" for p, a in JAXDQN])
+def test_every_documented_jaxdqn_command_parses(page, argv):
+    try:
+        command, parsed = cli.parse_command(argv[1:])
+    except SystemExit as exit_:  # a flag error: argparse or tyro printed it
+        pytest.fail(f"{page}: `{' '.join(argv)}` does not parse (exit status {exit_.code})")
+    assert command == argv[1] and parsed is not None
+
+
+def test_parse_command_refuses_what_the_command_line_refuses(capsys):
+    with pytest.raises(SystemExit):
+        cli.parse_command(["train", "--replay.n-stepp", "3"])
+    assert "--replay.n-step INT" in capsys.readouterr().err  # tyro names the flag meant
+    with pytest.raises(SystemExit):
+        cli.parse_command(["train", "--replay.gamma", "1.5"])
+    assert "gamma=1.5 is invalid" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown command"):
+        cli.parse_command(["trian"])
+    with pytest.raises(ValueError, match="--resume continues a run"):
+        cli.parse_command(["train", "--resume", "runs/x", "--num-seeds", "4"])
+    with pytest.raises(ValueError, match="needs --grid"):
+        cli.parse_command(["sweep", "--preset", "cartpole"])
+
+
+def test_every_documented_python_script_exists():
+    for page, argv in PYTHON:
+        script = next(token for token in argv[1:] if not token.startswith("-"))
+        assert (ROOT / script).is_file(), f"{page}: `{' '.join(argv)}` runs {script}, which does not exist"
+
+
+def test_every_documented_install_names_declared_extras():
+    declared = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"])
+    for page, argv in PIP:
+        for token in argv:
+            for extras in re.findall(r"^\.\[([\w,-]+)\]$", token):
+                unknown = set(extras.split(",")) - declared
+                assert not unknown, f"{page}: `{' '.join(argv)}` names extras {unknown} that pyproject.toml lacks"
+
+
+def test_every_python_block_compiles():
+    for page in PAGES:
+        for number, snippet in enumerate(blocks(page, "python")):
+            compile(snippet, f"{page.name} python block {number}", "exec")
+
+
+def load_hooks():
+    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs" / "hooks.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_site_links_point_at_the_files_the_repository_links_point_at():
+    hooks = load_hooks()
+    rewrite = hooks.rewrite_links
+    assert rewrite("![f](../benchmarks/plots/red_flags.png)", "debugging.md") == "![f](benchmarks/plots/red_flags.png)"
+    assert rewrite("[r](../../benchmarks/RESULTS.md#speed)", "methods/c51.md") == "[r](../benchmarks/RESULTS.md#speed)"
+    assert rewrite("[d](../docs/debugging.md)", "benchmarks/RESULTS.md") == "[d](../debugging.md)"
+    assert rewrite("[m](methods/dqn.md#flags)", "index.md") == "[m](methods/dqn.md#flags)"
+    assert rewrite("[a](https://example.org/x.md)", "index.md") == "[a](https://example.org/x.md)"
+    assert rewrite("[s](../jaxdqn/core.py)", "index.md") == "[s](../jaxdqn/core.py)"  # left for MkDocs to report
+
+
+def test_the_site_holds_every_plot_the_results_page_shows():
+    results = (ROOT / "benchmarks" / "RESULTS.md").read_text()
+    for target in re.findall(r"\]\(((?:plots)/[^)]+)\)", results):
+        assert (ROOT / "benchmarks" / target).is_file(), target
