@@ -6,10 +6,10 @@ too; ``mkdocs build --strict`` itself runs in ``.ci/run``."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import importlib.util
 import re
 import shlex
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -102,7 +102,7 @@ def test_every_documented_python_script_exists():
 
 
 def test_every_documented_install_names_declared_extras():
-    declared = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"])
+    declared = set(importlib.metadata.metadata("jaxdqn").get_all("Provides-Extra"))
     for page, argv in PIP:
         for token in argv:
             for extras in re.findall(r"^\.\[([\w,-]+)\]$", token):
