@@ -11,6 +11,7 @@ theme:
   name: material
   features:
     - navigation.sections
+    - navigation.indexes
     - navigation.top
     - navigation.footer
     - content.code.copy
@@ -19,6 +20,8 @@ theme:
     - scheme: default
       primary: indigo
       accent: indigo
+extra_css:
+  - stylesheets/extra.css
 markdown_extensions:
   - admonition
   - attr_list
@@ -46,6 +49,8 @@ plugins:
             show_signature_annotations: true
             filters: ["!^_"]
             merge_init_into_class: true
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
 validation:
   omitted_files: warn
   absolute_links: warn

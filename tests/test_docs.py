@@ -60,7 +60,18 @@ def documented(program: str) -> list[tuple[str, list[str]]]:
     ]
 
 
-JAXDQN = documented("jaxdqn")
+def transcripts() -> list[tuple[str, list[str]]]:
+    """``(page, argv)`` of every ``$ jaxdqn ...`` line of a transcript, with ``...`` (flags the text
+    elides) dropped."""
+    return [
+        (page.relative_to(ROOT).as_posix(), [token for token in shlex.split(line, comments=True)[1:] if token != "..."])
+        for page in PAGES
+        for line in page.read_text().splitlines()
+        if line.lstrip().startswith("$ jaxdqn ")
+    ]
+
+
+JAXDQN = documented("jaxdqn") + transcripts()
 PYTHON = [(page, argv) for page, argv in documented("python") if argv[1:2] != ["-m"]]
 PIP = documented("python -m pip") + documented("pip")
 
