@@ -136,6 +136,7 @@ def test_pong_smoke_run_of_a_few_thousand_steps(tmp_path):
     check_pong_run(tmp_path, result, updates=500)
 
 
+@pytest.mark.slow
 def test_vector_envs_of_any_size_get_the_preprocessing_of_a_single_env():
     """ALE ids register ale-py's own vector env (channels-first stacks, rewards clipped in
     evaluation too): HostEnvs must never use it, for 10 eval envs of 4 seeds as for one env."""
@@ -158,6 +159,7 @@ def test_vector_envs_of_any_size_get_the_preprocessing_of_a_single_env():
         many.close()
 
 
+@pytest.mark.slow
 def test_atari_evaluation_with_many_envs_runs_the_nature_cnn(tmp_path):
     """The preset's first evaluation (10 eval envs, 4 seeds) used to die inside the CNN."""
     from jaxdqn.core import member_keys

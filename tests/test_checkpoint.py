@@ -132,6 +132,7 @@ def complete_steps(run: Path) -> list[int]:
     return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit()) if folder.is_dir() else []
 
 
+@pytest.mark.slow
 def test_sigkill_during_saves_leaves_a_checkpoint_that_resumes_exactly(tmp_path):
     run, whole = tmp_path / "run", tmp_path / "whole"
     # a large replay makes each save take a while, so that the kills land inside one

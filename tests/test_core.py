@@ -149,7 +149,7 @@ def test_mark_newest_reset_marks_only_the_newest_row_of_every_env():
     np.testing.assert_array_equal(after[:, :9], before[:, :9])
 
 
-@pytest.mark.parametrize("prioritized", [False, True])
+@pytest.mark.parametrize("prioritized", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_vmapped_seed_equals_seed_run_alone_and_seeds_differ(prioritized):
     core = build(prioritized=prioritized)
     batched, actions, _ = run(core, core_lib.seed_keys(7, 3))
@@ -245,7 +245,7 @@ def test_exploration_draws_a_new_block_with_the_schedules_epsilons():
     np.testing.assert_array_equal(epsilon[0], epsilon[1])  # one setting: the same schedule
 
 
-@pytest.mark.parametrize("prioritized", [False, True])
+@pytest.mark.parametrize("prioritized", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_actor_and_learner_on_two_devices_equal_one_device(prioritized):
     assert len(jax.devices()) >= 2, "conftest sets jax_num_cpu_devices=2"
     keys = core_lib.seed_keys(4, 2)

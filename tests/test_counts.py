@@ -8,6 +8,7 @@ import json
 
 import envs_for_tests
 import numpy as np
+import pytest
 from envs_for_tests import counting_config
 
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
@@ -109,6 +110,7 @@ def test_no_bonus_no_counts_and_no_intrinsic_return(tmp_path):
     assert not any("intrinsic_return" in row for row in rows)
 
 
+@pytest.mark.slow
 def test_a_run_with_counts_resumes_bit_for_bit(tmp_path):
     """Stopped at 150 of 300 steps and resumed, a count-based run writes the same rows, stores
     the same bonus-carrying rewards and ends with the same parameters as the whole run."""

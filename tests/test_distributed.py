@@ -69,6 +69,7 @@ def rows_by_seed(run_dir):
     return sorted(rows, key=lambda r: (r["seed"], r["step"], sorted(r)))
 
 
+@pytest.mark.slow
 def test_two_processes_repeat_the_one_process_run_and_resume_together(tmp_path):
     logs = tmp_path / "logs"
     jaxdqn(logs, "train", *FLAGS, "--out", str(tmp_path / "one"))

@@ -413,7 +413,7 @@ def test_a_single_frame_pixel_env_is_flagged_before_compute(tmp_path, capsys):
     assert "red flag single-frame (step 0): observations (36, 36, 1) uint8 are one frame" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("preset", ["cartpole", pytest.param("cartpole-fast", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("preset", [pytest.param(p, marks=pytest.mark.slow) for p in ("cartpole", "cartpole-fast")])
 def test_healthy_presets_raise_no_flag_and_doctor_exits_0(tmp_path, preset, capsys):
     cfg = get_preset(preset)
     if preset == "cartpole":  # the preset, shortened: learning from 2k steps, logs every 1k

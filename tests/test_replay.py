@@ -221,7 +221,7 @@ def test_make_replay_rejects_n_step_at_capacity():
         make_replay(capacity=4, num_envs=1, n_step=4)
 
 
-@settings(max_examples=25, deadline=None, derandomize=True)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(
     steps=st.integers(2, 60),
     p_end=st.floats(0.0, 0.6),

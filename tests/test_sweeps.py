@@ -207,6 +207,7 @@ def test_sweeping_the_clip_norm_clips_even_when_the_base_does_not(tmp_path):
     assert not np.allclose(np.asarray(swept.state.agent.params), np.asarray(unclipped.state.agent.params))
 
 
+@pytest.mark.slow
 def test_a_sweep_mixing_no_clipping_and_a_clip_norm_clips_only_the_members_that_ask():
     base = counting_config(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_episodes=1))
     swept = sweep(base, [{"max_grad_norm": None}, {"max_grad_norm": 1e-3}], progress=False)

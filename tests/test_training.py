@@ -204,6 +204,7 @@ def test_cartpole_per_learns_within_50k_steps():
     assert all(r >= 195 for r in summary["final_eval_return"]), summary["final_eval_return"]
 
 
+@pytest.mark.slow
 def test_minatar_preset_trains_on_bool_grids_with_the_minatar_cnn(tmp_path):
     preset = get_preset("minatar")
     assert (preset.replay.batch_size, preset.replay.capacity, preset.agent.target_update_period) == (32, 100_000, 1000)
