@@ -93,11 +93,18 @@ def q_values_member(spec: MemberSpec, params, obs, network_noise=None):
 
 
 def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):
-    """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key."""
+    """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key.
+
+    A single batch is drawn without the vmap over the ``G`` keys, the same draws: that vmap's
+    axis of length 1 on the storage (the replay kernels' ``expand_dims``) made XLA's CPU compiler
+    copy the whole storage after the row write, several times per update, at one member."""
     h = Hyper.unpack(hyper_vector)
     keys = jax.random.split(sample_key, spec.gradient_steps + 1)
     beta = spec.beta_fn(env_step, h.beta0) if spec.beta_fn else 1.0
     sample = spec.replay.sample
+    if spec.gradient_steps == 1:
+        batch = sample(replay_state, keys[1], spec.batch_size, beta, h.gamma)
+        return jax.tree.map(lambda x: x[None], batch), keys[0]
     batches = jax.vmap(lambda k: sample(replay_state, k, spec.batch_size, beta, h.gamma))(keys[1:])
     return batches, keys[0]
 
