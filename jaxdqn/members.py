@@ -95,18 +95,15 @@ def q_values_member(spec: MemberSpec, params, obs, network_noise=None):
 def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):
     """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key.
 
-    A single batch is drawn without the vmap over the ``G`` keys, the same draws: that vmap's
-    axis of length 1 on the storage (the replay kernels' ``expand_dims``) made XLA's CPU compiler
-    copy the whole storage after the row write, several times per update, at one member."""
+    The ``G`` batches are drawn by ``G`` calls on the unbatched storage, not by a vmap over the
+    keys (the same draws): that vmap gives the storage a new axis (the replay kernels'
+    ``expand_dims``), which made XLA's CPU compiler copy the whole storage after the row write,
+    several times per update, at one member."""
     h = Hyper.unpack(hyper_vector)
     keys = jax.random.split(sample_key, spec.gradient_steps + 1)
     beta = spec.beta_fn(env_step, h.beta0) if spec.beta_fn else 1.0
-    sample = spec.replay.sample
-    if spec.gradient_steps == 1:
-        batch = sample(replay_state, keys[1], spec.batch_size, beta, h.gamma)
-        return jax.tree.map(lambda x: x[None], batch), keys[0]
-    batches = jax.vmap(lambda k: sample(replay_state, k, spec.batch_size, beta, h.gamma))(keys[1:])
-    return batches, keys[0]
+    batches = [spec.replay.sample(replay_state, key, spec.batch_size, beta, h.gamma) for key in keys[1:]]
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *batches), keys[0]
 
 
 def refresh_member(spec: MemberSpec, replay_state, pending: TDErrors, hyper_vector):
