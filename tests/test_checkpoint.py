@@ -91,7 +91,7 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
     assert {k: v.tolist() for k, v in restored.loop.metrics.items()} == {"loss": [0.5, 0.25], "td_nonfinite": [0, 1]}
     assert restored.meta == meta
     assert reader.restore_config(300) == json.loads(json.dumps(dataclasses.asdict(cfg)))
-    np.testing.assert_array_equal(reader.restore_params(), state.agent.params)
+    np.testing.assert_array_equal(reader.restore_params(300), state.agent.params)
     reader.close()
 
 

@@ -16,17 +16,29 @@ member-axis leaves become global arrays whose member axis spans the processes, a
 holds one entry per process; each process restores its own members and entry.
 
 Saves go through orbax's ``CheckpointManager``: written into ``STEP.orbax-checkpoint-tmp`` and
-renamed when complete, so a process killed during a save leaves the previous checkpoint as the
-latest one; only the newest ``keep`` are kept. Saves are asynchronous: the state is copied to
-host memory first, so the training loop may donate its device buffers at once.
+renamed when complete, so a process killed during a save, or a save that fails (a full disk),
+leaves the previous checkpoint as the latest one; only the newest ``keep`` are kept. Saves are
+asynchronous: the state is copied to host memory first, so the training loop may donate its
+device buffers at once, and a save's failure surfaces when the next save or ``close`` waits for
+it. Both faults a long run meets stop it with a ``RunFault`` whose one line says what happened:
+
+- a save that fails names the checkpoint being written, why (the disk is full, or the error),
+  the newest complete checkpoint and the ``--resume`` command;
+- a checkpoint that cannot be read (a damaged or half-deleted file) is reported by step and path;
+  reading the latest (resume, evaluation) then goes on from the newest one that can be read,
+  with a warning, and refuses only when none can.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
+import errno
+import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import jax
 import numpy as np
@@ -37,6 +49,39 @@ from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
 from jaxdqn.types import Hyper, TrainState
 
 CHECKPOINTS = "checkpoints"
+T = TypeVar("T")
+
+
+class RunFault(RuntimeError):
+    """A run stopped by a fault outside its computation (a full disk, a damaged checkpoint); the
+    message says what failed, where, and how to go on."""
+
+
+class OtherVersion(ValueError):
+    """A checkpoint written by another version of jaxdqn (other state fields): not damage, so
+    reading does not fall back to an older checkpoint, which has the same layout."""
+
+
+def disk_is_full(error: BaseException) -> bool:
+    """Whether ``error`` or an error it was raised from says the disk is full: ``ENOSPC`` (or a
+    quota's ``EDQUOT``) as an ``OSError``, or in the message of TensorStore's writers, which
+    orbax raises as ``ValueError``."""
+    seen: BaseException | None = error
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(seen) or "os_error_code='28'" in str(seen):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def cause_line(error: BaseException, limit: int = 300) -> str:
+    """``error`` as one line of at most ``limit`` characters: its type and the first line of its
+    message (orbax's can be long and span lines)."""
+    text = (str(error).strip().splitlines() or [""])[0]
+    text = f"{type(error).__name__}: {text}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class Restored(NamedTuple):
@@ -107,9 +152,72 @@ class RunCheckpoints:
         # the handlers are named up front so that a fresh manager can read items' metadata
         self.manager = ocp.CheckpointManager(directory, options=options, item_handlers=handlers)
         self.directory = directory
+        self.run_dir = Path(run_dir)
+        self.pending: int | None = None  # the step of the save in flight
 
     def steps(self) -> list[int]:
         return list(self.manager.all_steps())
+
+    def complete_steps(self) -> list[int]:
+        """The steps whose checkpoint folder was completed (renamed from its temporary name), as
+        found on disk now, sorted."""
+        if not self.directory.is_dir():
+            return []
+        return sorted(int(path.name) for path in self.directory.iterdir() if path.name.isdigit() and path.is_dir())
+
+    def fault(self, what: str, error: BaseException) -> RunFault:
+        """The ``RunFault`` of a failed write: ``what`` failed (e.g. "checkpoint 3000 could not be
+        written to PATH"), why, the newest complete checkpoint and how to continue."""
+        full = disk_is_full(error)
+        steps = self.complete_steps()
+        if self.pending is not None and self.pending not in steps:
+            what += f", while checkpoint {self.pending} was being written (it is not complete)"
+        if steps:
+            then = "free space on that disk, then continue" if full else "continue"
+            after = f"the newest complete checkpoint is {steps[-1]}; {then} with: jaxdqn train --resume {self.run_dir}"
+        else:
+            after = "no checkpoint is complete, so the run cannot be resumed: start it again"
+        return RunFault(f"{'the disk is full: ' if full else ''}{what} ({cause_line(error)}); {after}")
+
+    def write_failure(self, step: int, error: BaseException) -> RunFault:
+        return self.fault(f"checkpoint {step} could not be written to {self.directory / str(step)}", error)
+
+    def finish(self) -> None:
+        """Wait for the save in flight; its failure raises ``RunFault`` naming its step."""
+        step, self.pending = self.pending, None
+        try:
+            self.manager.wait_until_finished()
+        except Exception as error:
+            if step is None:
+                raise
+            raise self.write_failure(step, error) from error
+
+    def read(self, step: int | None, reader: Callable[[int], T]) -> T:
+        """``reader(step)``; with ``step=None``, ``reader`` of the newest checkpoint it can read.
+        A checkpoint that cannot be read (a damaged file) is reported by step and path: with
+        ``step=None`` in a warning, and the next older one is tried; ``RunFault`` when none can
+        be read, or ``step`` cannot."""
+        candidates = [self.pick(step)] if step is not None else sorted(self.steps(), reverse=True)
+        if not candidates:
+            self.pick(None)  # raises, naming the folder
+        failures = []
+        for candidate in candidates:
+            try:
+                value = reader(candidate)
+            except OtherVersion:
+                raise
+            except Exception as error:
+                where = self.directory / str(candidate)
+                failures.append(f"checkpoint {candidate} at {where} cannot be read ({cause_line(error)})")
+                continue
+            if failures:
+                going_on = f"continuing from checkpoint {candidate}, the newest that can be read"
+                warnings.warn(f"{'; '.join(failures)}: {going_on}", stacklevel=3)
+            return value
+        if step is not None:
+            others = sorted(set(self.steps()) - {step})
+            raise RunFault(f"{failures[0]}; the other saved checkpoints: {others}")
+        raise RunFault(f"no checkpoint of {self.run_dir} can be read: {'; '.join(failures)}")
 
     def pick(self, step: int | None) -> int:
         """``step``, or the latest, checked against the saved steps."""
@@ -129,21 +237,28 @@ class RunCheckpoints:
         meta = {**meta, "envs": None if envs is None else base64.b64encode(envs).decode("ascii")}
         if distributed.is_multi_process():
             meta = {"step": step, "processes": distributed.gather_json(meta)}
-        self.manager.save(
-            step,
-            args=ocp.args.Composite(
-                agent=ocp.args.StandardSave(savable(state.agent)),
-                train_state=ocp.args.StandardSave(savable(without_agent(state))),
-                loop=ocp.args.StandardSave(savable(loop.to_tree())),
-                meta=ocp.args.JsonSave(meta),
-                config=ocp.args.JsonSave(config),
-            ),
-        )
+        self.finish()  # the previous save's failure is named by its own step
+        try:
+            self.manager.save(
+                step,
+                args=ocp.args.Composite(
+                    agent=ocp.args.StandardSave(savable(state.agent)),
+                    train_state=ocp.args.StandardSave(savable(without_agent(state))),
+                    loop=ocp.args.StandardSave(savable(loop.to_tree())),
+                    meta=ocp.args.JsonSave(meta),
+                    config=ocp.args.JsonSave(config),
+                ),
+            )
+        except Exception as error:
+            raise self.write_failure(step, error) from error
+        self.pending = step
 
     def restore(self, template: TrainState, step: int | None = None) -> Restored:
-        """The run at ``step`` (default: latest); ``template`` (e.g. a fresh ``Core.init``) gives
-        the tree structure, devices and key types."""
-        step = self.pick(step)
+        """The run at ``step`` (default: the newest that can be read, see ``read``); ``template``
+        (e.g. a fresh ``Core.init``) gives the tree structure, devices and key types."""
+        return self.read(step, lambda candidate: self.restore_step(template, candidate))
+
+    def restore_step(self, template: TrainState, step: int) -> Restored:
         self.check_layout(step)
         restored = self.manager.restore(
             step,
@@ -161,7 +276,7 @@ class RunCheckpoints:
         return Restored(state, LoopState.from_tree(loop), meta)
 
     def check_layout(self, step: int) -> None:
-        """Raise ``ValueError`` if checkpoint ``step`` holds a training or loop state of other
+        """Raise ``OtherVersion`` if checkpoint ``step`` holds a training or loop state of other
         fields, or another number of ``Hyper`` values per member, than this version of jaxdqn
         has (a checkpoint of another version)."""
         saved = self.manager.item_metadata(step)
@@ -174,13 +289,13 @@ class RunCheckpoints:
             if item == "loop":
                 found = {RENAMED_FIELDS.get(name, name) for name in found} | ADDED_FIELDS
             if found != names:
-                raise ValueError(
+                raise OtherVersion(
                     f"checkpoint {step} in {self.directory} holds a {item} with fields {sorted(found)}, but this "
                     f"version of jaxdqn has {sorted(names)}: written by another version; resume it with that one."
                 )
         saved_hyper = saved["train_state"].tree["hyper"].shape[-1]
         if saved_hyper != len(Hyper._fields):
-            raise ValueError(
+            raise OtherVersion(
                 f"checkpoint {step} in {self.directory} holds {saved_hyper} hyperparameters per member, but this "
                 f"version of jaxdqn has {len(Hyper._fields)} ({', '.join(Hyper._fields)}): written by another "
                 "version; resume it with that one."
@@ -198,10 +313,9 @@ class RunCheckpoints:
 
         return jax.tree.map(one, self.manager.item_metadata(step)[item].tree)
 
-    def restore_params(self, step: int | None = None) -> np.ndarray:
+    def restore_params(self, step: int) -> np.ndarray:
         """The online parameters ``[S, P]`` of all seeds (of all processes of a multi-host
-        run), as numpy (for evaluation, in one process)."""
-        step = self.pick(step)
+        run) at ``step``, as numpy (for evaluation, in one process)."""
         target = self.target(step, "agent", sharded=False)
         restored = self.manager.restore(
             step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())
@@ -213,16 +327,22 @@ class RunCheckpoints:
         groups = len(processes[0].get("settings") or [{}])
         return distributed.setting_major(params.reshape(len(processes), -1, *params.shape[1:]), groups)
 
-    def restore_meta(self, step: int | None = None) -> dict:
-        """The ``meta`` item of this process (env state left base64-encoded)."""
-        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    def restore_meta(self, step: int) -> dict:
+        """The ``meta`` item of this process at ``step`` (env state left base64-encoded)."""
+        restored = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return own_meta(restored.meta)
 
-    def restore_config(self, step: int | None = None) -> dict:
-        restored = self.manager.restore(self.pick(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+    def restore_config(self, step: int) -> dict:
+        """The resolved ``TrainConfig`` saved at ``step``, as a dict."""
+        restored = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
         return dict(restored.config)
 
     def close(self) -> None:
-        """Wait for the pending save, then release the manager."""
-        self.manager.wait_until_finished()
+        """Wait for the save in flight (its failure raises ``RunFault``), then release the manager."""
+        try:
+            self.finish()
+        except BaseException:
+            with contextlib.suppress(Exception):  # the failed save fails the manager's close too
+                self.manager.close()
+            raise
         self.manager.close()

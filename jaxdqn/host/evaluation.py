@@ -97,10 +97,16 @@ def evaluate_run(
         check_video_path(video)
     checkpoints = RunCheckpoints(run_dir, create=False)
     try:
-        step = checkpoints.pick(checkpoint)
-        cfg = train_config_from_dict(checkpoints.restore_config(step))
-        settings = checkpoints.restore_meta(step).get("settings")  # a sweep's, else None
-        params = checkpoints.restore_params(step)
+        # the newest checkpoint that can be read, or the one asked for
+        step, cfg, settings, params = checkpoints.read(
+            checkpoint,
+            lambda step: (
+                step,
+                train_config_from_dict(checkpoints.restore_config(step)),
+                checkpoints.restore_meta(step).get("settings"),  # a sweep's, else None
+                checkpoints.restore_params(step),
+            ),
+        )
     finally:
         checkpoints.close()
     envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]), training=False)

@@ -15,6 +15,7 @@ marked RESET (never a transition, and n-step windows stop before it), and the ru
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -34,7 +35,7 @@ from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed, red_flags
-from jaxdqn.host.checkpoint import RunCheckpoints
+from jaxdqn.host.checkpoint import RunCheckpoints, disk_is_full
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
@@ -155,9 +156,14 @@ def resume(run_dir, *, total_steps: int | None = None, progress: bool = True) ->
     ``total_steps`` or to ``total_steps`` (the schedules keep their original horizon)."""
     checkpoints = RunCheckpoints(run_dir, create=False)
     try:
-        step = checkpoints.pick(None)
-        saved = train_config_from_dict(checkpoints.restore_config(step))
-        settings = checkpoints.restore_meta(step).get("settings")
+        step, saved, settings = checkpoints.read(  # the newest that can be read
+            None,
+            lambda step: (
+                step,
+                train_config_from_dict(checkpoints.restore_config(step)),
+                checkpoints.restore_meta(step).get("settings"),
+            ),
+        )
     finally:
         checkpoints.close()
     total = saved.total_steps if total_steps is None else total_steps
@@ -403,6 +409,35 @@ def write_run_dir(run_dir: Path, out: Path, summary: dict) -> None:
         write_sweep_csv(run_dir / "sweep.csv", summary["settings"])
 
 
+@contextlib.contextmanager
+def write_faults(checkpoints: RunCheckpoints | None, out: Path | None):
+    """A full disk while the run writes its files (``metrics.jsonl``, ``config.json``,
+    TensorBoard, ``summary.json``) becomes the ``RunFault`` that says so, naming the newest
+    complete checkpoint and the ``--resume`` command; a failed save says so itself."""
+    try:
+        yield
+    except OSError as error:
+        if checkpoints is None or not disk_is_full(error):
+            raise
+        raise checkpoints.fault(f"the run's files could not be written in {out}", error) from error
+
+
+def close_all(closables, *, quietly: bool) -> None:
+    """Close each of ``closables`` (``None`` skipped), every one even when one fails; the first
+    failure is raised after, unless ``quietly``: an error is already on its way out, and a failed
+    close is its consequence (a full disk fails the flush of ``metrics.jsonl`` too)."""
+    first = None
+    for closable in closables:
+        if closable is None:
+            continue
+        try:
+            closable.close()
+        except Exception as error:
+            first = first or error
+    if first is not None and not quietly:
+        raise first
+
+
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
     """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
     ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.host.distributed``)
@@ -438,8 +473,9 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         training=False,
         first_seed=first_seed,
     )
-    outputs, last_eval, live_flags = None, {}, []
-    try:
+    outputs, last_eval, live_flags, failed = None, {}, [], True
+    with write_faults(checkpoints, out), contextlib.ExitStack() as closing:
+        closing.callback(lambda: close_all((outputs, checkpoints, envs, eval_envs), quietly=failed))
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
         core = build_core(
             program_config(local, settings),
@@ -488,15 +524,13 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
                 }
                 checkpoints.save(steps, state, update.checkpoint, meta, dataclasses.asdict(cfg))
         elapsed = time.perf_counter() - clock
-    finally:
-        for closable in (outputs, checkpoints, envs, eval_envs):
-            if closable:
-                closable.close()
+        failed = False
     final = distributed.setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
     sps = (steps - first_step) * num_members / elapsed
     summary = run_summary(cfg, steps, sps, started.wall_s + elapsed, state, final, settings, is_sweep)
     summary["acting"] = "host" if core.host_q else "device"  # where the loop computed Q-values
     summary["red_flags"] = settings_flags + live_flags
     if run_dir and out and distributed.is_main():
-        write_run_dir(run_dir, out, summary)
+        with write_faults(checkpoints, out):
+            write_run_dir(run_dir, out, summary)
     return TrainResult(summary=summary, state=state, config=cfg, settings=settings)
