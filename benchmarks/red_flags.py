@@ -39,6 +39,7 @@ RUNS = {
     "healthy": ["--preset", "cartpole-fast"],
     "settings": [*SHORT, *BROKEN_SETTINGS],
     "large-rewards": [*SHORT, "--total-steps", "3000", "--env.reward-scale", "1000"],
+    "narrow-support": [*SHORT, "--network.distributional"],  # C51's default [-10, 10]
     "divergence": [*SHORT, "--total-steps", "15000", "--optim.learning-rate", "0.5", *NO_TARGET],
     "collapse": [*SHORT, "--total-steps", "40000", "--loop.log-every", "1000", "--optim.learning-rate", "0.05"],
     "overestimation": [*SHORT, *OVERESTIMATING, *NO_TARGET],

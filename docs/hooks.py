@@ -5,23 +5,27 @@
   results page is RESULTS.md itself, and a relative link written to work in the repository
   (``../benchmarks/plots/red_flags.png`` from ``docs/debugging.md``) is rewritten to the same file
   in the site.
-- ``<!-- jaxdqn-help: ARGS -->`` on a line of its own becomes the output of ``jaxdqn ARGS --help``,
-  run at build time, so the command-line reference cannot drift from the command line.
+- The command-line reference ``docs/cli.md`` is committed with the output of ``jaxdqn ARGS
+  --help`` under each ``<!-- jaxdqn-help: ARGS -->`` line, so that it reads on GitHub too.
+  ``python docs/hooks.py`` writes those blocks afresh (``--check``: exit 1 if one differs), and
+  ``tests/test_docs.py`` fails when one differs from what the command line prints.
 """
 
 from __future__ import annotations
 
-import functools
+import contextlib
+import io
 import os
 import posixpath
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 MIRRORED = ("benchmarks/RESULTS.md", "benchmarks/plots")  # repository paths that the site also holds
-HELP_MARKER = re.compile(r"^<!-- jaxdqn-help: ?(.*?) -->$", re.M)
+CLI_PAGE = REPOSITORY / "docs" / "cli.md"
+# a marker line and the block of help output under it (absent before the first write)
+HELP_BLOCK = re.compile(r"^<!-- jaxdqn-help: ?([^\n]*?) -->\n(?:\n```text\n.*?^```\n)?", re.M | re.S)
 LINK = re.compile(r"(\]\()([^)\s#]+)(#[^)\s]*)?(\))")
 HELP_COLUMNS = "100"
 
@@ -70,17 +74,55 @@ def rewrite_links(markdown: str, page_site_path: str) -> str:
     return LINK.sub(rewrite, markdown)
 
 
-@functools.cache
 def command_help(args: str) -> str:
-    """``jaxdqn ARGS --help`` as the command line prints it, at a fixed width."""
-    environment = {**os.environ, "COLUMNS": HELP_COLUMNS, "JAX_PLATFORMS": "cpu"}
-    argv = [sys.executable, "-m", "jaxdqn.cli", *args.split(), "--help"]
-    done = subprocess.run(argv, capture_output=True, text=True, env=environment, cwd=REPOSITORY, timeout=300)
-    if done.returncode != 0:
-        raise RuntimeError(f"`jaxdqn {args} --help` failed with exit status {done.returncode}:\n{done.stderr}")
-    return done.stdout.rstrip()
+    """``jaxdqn ARGS --help`` as the command line prints it, ``HELP_COLUMNS`` wide (run in this
+    process, without trailing spaces)."""
+    from jaxdqn import cli
+
+    printed = io.TextIOWrapper(io.BytesIO(), encoding="utf-8")  # a UTF-8 pipe: tyro draws its boxes
+    columns = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = HELP_COLUMNS
+    try:
+        with contextlib.redirect_stdout(printed):
+            status = cli.main([*args.split(), "--help"])
+    finally:
+        if columns is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = columns
+    if status != 0:
+        raise RuntimeError(f"`jaxdqn {args} --help` failed with exit status {status}")
+    printed.seek(0)
+    return "\n".join(line.rstrip() for line in printed.read().rstrip().splitlines())
+
+
+def help_block(args: str) -> str:
+    """A marker line of ``docs/cli.md`` and the help it stands for."""
+    marker = f"<!-- jaxdqn-help: {args} -->" if args else "<!-- jaxdqn-help: -->"
+    return f"{marker}\n\n```text\n{command_help(args)}\n```\n"  # a blank line: the comment is an HTML block
+
+
+def render_cli_page(markdown: str) -> str:
+    """``docs/cli.md``'s text with every help block written afresh."""
+    return HELP_BLOCK.sub(lambda m: help_block(m.group(1)), markdown)
 
 
 def on_page_markdown(markdown: str, page, config, files) -> str:
-    markdown = HELP_MARKER.sub(lambda m: f"```text\n{command_help(m.group(1))}\n```", markdown)
     return rewrite_links(markdown, page.file.src_uri)
+
+
+def main(argv: list[str]) -> int:
+    """``python docs/hooks.py``: write ``docs/cli.md``'s help blocks; ``--check``: only say
+    whether they are what the command line prints (exit 1 if not)."""
+    page = CLI_PAGE.read_text()
+    fresh = render_cli_page(page)
+    if "--check" in argv:
+        print(f"{CLI_PAGE}: {'up to date' if fresh == page else 'out of date: run python docs/hooks.py'}")
+        return 0 if fresh == page else 1
+    CLI_PAGE.write_text(fresh)
+    print(f"wrote {CLI_PAGE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -16,6 +16,10 @@
   when there is none, 1 when there is one or more.
 - ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
   one process of a multi-host run (``jaxdqn.host.distributed``).
+- ``jaxdqn --version``.
+
+The help of the config flags is the fields' docstrings (tyro), each paragraph reflowed to one
+line first (``reflow_field_help``), so that ``--help`` wraps it to the terminal.
 
 Every command splits the CPU into two JAX devices (``use_two_cpu_devices``) and keeps compiled
 XLA programs on disk (``use_compilation_cache``): a run starts by compiling seconds of
@@ -25,18 +29,29 @@ programs, which a repeated configuration then reads back instead.
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
+import functools
+import importlib.metadata
+import inspect
 import json
 import os
+import re
 import sys
+import textwrap
+import types
 from pathlib import Path
+from typing import Annotated
 
 import jax
 import tyro
 
-from jaxdqn.config import TabularConfig, TrainConfig
+from jaxdqn.config import SECTIONS, TabularConfig, TrainConfig
+from jaxdqn.host.faults import NonFiniteError, RunFault
 from jaxdqn.presets import PRESETS, TABULAR_PRESETS, get_preset, get_tabular_preset
 
 USAGE = """usage: jaxdqn COMMAND [--help] [flags]
+       jaxdqn --version
 
 commands:
   train   train DQN on S seeds in one process (jaxdqn train --resume DIR continues a saved run)
@@ -52,17 +67,128 @@ def fail(command: str, error: Exception) -> int:
     return 2
 
 
+def one_line_paragraphs(text: str) -> str:
+    """``text`` (a docstring) dedented, with each paragraph's line breaks and runs of spaces
+    made single spaces; paragraphs stay apart."""
+    paragraphs = re.split(r"\n\s*\n", inspect.cleandoc(text))
+    return "\n\n".join(" ".join(paragraph.split()) for paragraph in paragraphs)
+
+
+def field_docstrings(cls: type) -> dict[str, str]:
+    """The docstrings of the dataclass ``cls``'s fields (the string under each field, as tyro and
+    the API reference read them), each paragraph on one line; ``{}`` without the source."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    body = ast.parse(source).body[0].body  # type: ignore[attr-defined]  # a ClassDef
+    found = {}
+    for node, after in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            found[node.target.id] = one_line_paragraphs(after.value.value)
+    return found
+
+
+def reflow_field_help(cls: type) -> None:
+    """Hand tyro the docstring of each field of ``cls`` reflowed (``field_docstrings``), as the
+    ``dataclasses.field(metadata={"help": ...})`` that tyro reads before a docstring. tyro keeps
+    the line break before every indented continuation line of a field docstring, which ``--help``
+    then shows in mid-sentence; a help set otherwise is left as it is."""
+    docstrings = field_docstrings(cls)
+    for field in dataclasses.fields(cls):
+        if field.name in docstrings and "help" not in field.metadata:
+            field.metadata = types.MappingProxyType({**field.metadata, "help": docstrings[field.name]})
+
+
+@functools.cache
+def reflow_config_help() -> None:
+    """``reflow_field_help`` on every dataclass whose fields are flags, once per process."""
+    for cls in (TrainConfig, *SECTIONS.values(), TabularConfig):
+        reflow_field_help(cls)
+
+
+PROCESS_FLAGS_HELP = {
+    "coordinator": "HOST:PORT of process 0, which every process of a multi-host run joins "
+    "(jaxdqn.host.distributed; give all three multi-host flags or none)",
+    "num_processes": "the processes of the multi-host run, one per host",
+    "process_id": "this process's index in the multi-host run, 0 .. N-1",
+}
+
+
+def process_flags_parser() -> argparse.ArgumentParser:
+    """The multi-host flags (``split_process_flags``), also a parent of the argparse parsers
+    whose ``--help`` lists them."""
+    parser = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    group = parser.add_argument_group("multi-host flags (one process of a run over several hosts)")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT", help=PROCESS_FLAGS_HELP["coordinator"])
+    group.add_argument("--num-processes", type=int, default=None, metavar="N", help=PROCESS_FLAGS_HELP["num_processes"])
+    group.add_argument("--process-id", type=int, default=None, metavar="I", help=PROCESS_FLAGS_HELP["process_id"])
+    return parser
+
+
+def sentence(text: str) -> str:
+    """``text`` capitalised, with a full stop: an argparse help as tyro's helps read."""
+    return f"{text[0].upper()}{text[1:]}."
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ProcessFlags:
+    """The multi-host flags as fields, for ``TrainFlags``."""
+
+    coordinator: Annotated[
+        str | None, tyro.conf.arg(metavar="HOST:PORT", help=sentence(PROCESS_FLAGS_HELP["coordinator"]))
+    ] = None
+    num_processes: Annotated[
+        int | None, tyro.conf.arg(metavar="N", help=sentence(PROCESS_FLAGS_HELP["num_processes"]))
+    ] = None
+    process_id: Annotated[int | None, tyro.conf.arg(metavar="I", help=sentence(PROCESS_FLAGS_HELP["process_id"]))] = (
+        None
+    )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainFlags:
+    """What ``jaxdqn train`` parses: the preset, ``TrainConfig``'s flags and the multi-host flags
+    (these two without a prefix). The preset and the multi-host flags are read before (the
+    preset picks the defaults; ``split_process_flags``): they are fields so that ``--help`` lists
+    them."""
+
+    preset: Annotated[
+        str | None,
+        tyro.conf.arg(
+            metavar="NAME",
+            help=f"Start from this preset's settings, which the other flags override: one of {', '.join(PRESETS)}.",
+        ),
+    ] = None
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")] = dataclasses.field(default_factory=TrainConfig)
+    processes: Annotated[ProcessFlags, tyro.conf.arg(name="")] = dataclasses.field(default_factory=ProcessFlags)
+
+
 def parse_train_config(argv: list[str]) -> TrainConfig:
-    """``TrainConfig`` from train flags; ``--preset`` supplies the defaults."""
+    """``TrainConfig`` from train flags; ``--preset`` supplies the defaults. The multi-host
+    flags are for ``split_process_flags`` to take out first: ``ValueError`` when they are left."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=None)
-    known, rest = pre.parse_known_args(argv)
+    known, _ = pre.parse_known_args(argv)
     default = get_preset(known.preset) if known.preset else TrainConfig()
-    description = (
-        f"Train DQN-family agents on many seeds in one process. --preset NAME picks the defaults "
-        f"(one of: {', '.join(PRESETS)}); the flags below override them."
+    description = "Train DQN-family agents on many seeds in one process (--resume DIR: continue a saved run)."
+    reflow_config_help()
+    flags = tyro.cli(
+        TrainFlags,
+        default=TrainFlags(preset=known.preset, config=default),
+        args=argv,
+        prog="jaxdqn train",
+        description=description,
     )
-    return tyro.cli(TrainConfig, default=default, args=rest, prog="jaxdqn train", description=description)
+    if flags.processes != ProcessFlags():
+        raise ValueError("the multi-host flags are read by jaxdqn.cli.split_process_flags (as main does), first")
+    return flags.config
 
 
 def parse_resume(argv: list[str]) -> argparse.Namespace | None:
@@ -77,6 +203,7 @@ def parse_resume(argv: list[str]) -> argparse.Namespace | None:
         prog="jaxdqn train",
         description="Continue a saved run (or sweep) from its latest checkpoint, with its saved config.",
         exit_on_error=False,
+        parents=[process_flags_parser()],
     )
     resume.add_argument("--resume", required=True, metavar="DIR", help="the run folder (jaxdqn train --out DIR)")
     resume.add_argument(
@@ -136,6 +263,7 @@ def parse_sweep(argv: list[str]):
         "start_e, ...), its field name or its config path (optim.learning_rate).",
         add_help=False,
         exit_on_error=False,
+        parents=[process_flags_parser()],
     )
     pre.add_argument(
         "--grid",
@@ -225,20 +353,40 @@ def eval_command(argv: list[str]) -> int:
     return 0
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TabularFlags:
+    """What ``jaxdqn tabular`` parses: the preset (read before, to pick the defaults), the
+    report switch and ``TabularConfig``'s flags (without a prefix)."""
+
+    preset: Annotated[
+        str | None,
+        tyro.conf.arg(
+            metavar="NAME",
+            help="Start from this preset's settings, which the other flags override: one of "
+            f"{', '.join(TABULAR_PRESETS)}.",
+        ),
+    ] = None
+    report: bool = False
+    """Also report how far each seed's table is from Q* (value iteration of the env's model)."""
+    config: Annotated[TabularConfig, tyro.conf.arg(name="")] = dataclasses.field(default_factory=TabularConfig)
+
+
 def parse_tabular(argv: list[str]) -> tuple[TabularConfig, bool]:
     """``(TabularConfig, report)`` from tabular flags; ``--preset`` supplies the defaults."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=None)
-    pre.add_argument("--report", action="store_true")
-    known, rest = pre.parse_known_args(argv)
-    description = (
-        "Tabular Q-learning, SARSA, Expected SARSA or Double Q-learning on an env with Discrete observations, "
-        f"many seeds in one process. --preset NAME picks the defaults (one of: {', '.join(TABULAR_PRESETS)}); "
-        "--report adds how far each seed's table is from Q* (value iteration of the env's model)."
-    )
+    known, _ = pre.parse_known_args(argv)
+    description = "Tabular Q-learning, SARSA, Expected SARSA or Double Q-learning, many seeds in one process."
     default = get_tabular_preset(known.preset) if known.preset else TabularConfig()
-    cfg = tyro.cli(TabularConfig, default=default, args=rest, prog="jaxdqn tabular", description=description)
-    return cfg, known.report
+    reflow_config_help()
+    flags = tyro.cli(
+        TabularFlags,
+        default=TabularFlags(preset=known.preset, config=default),
+        args=argv,
+        prog="jaxdqn tabular",
+        description=description,
+    )
+    return flags.config, flags.report
 
 
 def tabular_command(argv: list[str]) -> int:
@@ -388,11 +536,7 @@ def use_compilation_cache() -> None:
 def split_process_flags(argv: list[str]) -> tuple[argparse.Namespace | None, list[str]]:
     """``--coordinator HOST:PORT --num-processes N --process-id I`` (one process of a multi-host
     run, ``jaxdqn.host.distributed``), or ``None`` when absent; and the rest of ``argv``."""
-    pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
-    pre.add_argument("--coordinator", default=None)
-    pre.add_argument("--num-processes", type=int, default=None)
-    pre.add_argument("--process-id", type=int, default=None)
-    known, rest = pre.parse_known_args(argv)
+    known, rest = process_flags_parser().parse_known_args(argv)
     given = [known.coordinator is not None, known.num_processes is not None, known.process_id is not None]
     if any(given) and not all(given):
         raise ValueError("a multi-host run needs all of --coordinator HOST:PORT --num-processes N --process-id I")
@@ -410,8 +554,16 @@ def join_processes(argv: list[str]) -> list[str]:
     return rest
 
 
+def version() -> str:
+    """``jaxdqn --version``'s line: the installed distribution's version."""
+    return f"jaxdqn {importlib.metadata.version('jaxdqn')}"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--version"]:
+        print(version())
+        return 0
     use_two_cpu_devices()
     use_compilation_cache()
     if not argv or argv[0] in ("-h", "--help"):
@@ -424,8 +576,8 @@ def main(argv: list[str] | None = None) -> int:
         if command in ("train", "sweep"):
             rest = join_processes(rest)
         return COMMANDS[command](rest)
-    except (ValueError, TypeError, argparse.ArgumentError) as error:
-        return fail(command, error)
+    except (ValueError, TypeError, argparse.ArgumentError, RunFault, NonFiniteError) as error:
+        return fail(command, error)  # a fault (a full disk, a damaged checkpoint) or NaN names itself
     except SystemExit as exit_:  # argparse has printed the help, or a flag error with its message
         return int(exit_.code or 0)
 

@@ -167,7 +167,8 @@ class ReplayConfig:
     alpha: float = 0.6
     """Priority exponent (0: uniform sampling)."""
     beta0: float = 0.4
-    """Importance exponent at step 0, annealed linearly to 1 over ``total_steps``."""
+    """Importance exponent at step 0, annealed linearly to 1 over the schedule horizon
+    (``schedule_steps``, or ``total_steps`` when that is unset), then 1."""
     priority_eps: float = 1e-6
     """Added to |td| so that no valid row gets priority 0."""
     mode: str | None = None
@@ -324,7 +325,7 @@ class LoopConfig:
     """Epsilon of the evaluation policy (0: greedy)."""
     host_acting: bool = True
     """MLP networks act in numpy on the host (no jitted call per env step; ``jaxdqn.host_acting``);
-    False: every network acts with a jitted call on device."""
+    off (``--loop.no-host-acting``), every network acts with a jitted call on device."""
 
     def __post_init__(self):
         require_int("learning_starts", self.learning_starts, 0)

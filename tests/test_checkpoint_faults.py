@@ -24,8 +24,9 @@ from envs_for_tests import counting_config
 
 from jaxdqn import cli
 from jaxdqn.host import checkpoint
-from jaxdqn.host.checkpoint import RunCheckpoints, RunFault, checkpoint_dir, disk_is_full
+from jaxdqn.host.checkpoint import RunCheckpoints, checkpoint_dir
 from jaxdqn.host.evaluation import evaluate_run
+from jaxdqn.host.faults import RunFault, disk_is_full
 from jaxdqn.host.training import resume, train
 
 envs_for_tests.register()
@@ -239,7 +240,7 @@ def test_resume_refuses_only_when_no_checkpoint_is_intact(run_copy, capsys):
         RunFault, match=rf"no checkpoint of {run_copy} can be read: checkpoint 300 at .* cannot be read"
     ):
         resume(run_copy, total_steps=400, progress=False)
-    assert cli.main(["train", "--resume", str(run_copy), "--total-steps", "400"]) == 1
+    assert cli.main(["train", "--resume", str(run_copy), "--total-steps", "400"]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"jaxdqn train: error: no checkpoint of {run_copy} can be read: checkpoint 300 at")
 

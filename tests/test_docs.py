@@ -1,11 +1,15 @@
 """The README's and the docs' commands parse: every ``jaxdqn`` command line in a ``bash`` block is
 parsed and validated by the command line itself (``jaxdqn.cli.parse_command``, nothing trained),
-every ``pip install`` names extras the project declares, every ``python benchmarks/X.py`` exists,
-and every ``python`` block compiles. The site's link rules (``docs/hooks.py``) are checked here
-too; ``mkdocs build --strict`` itself runs in ``.ci/run``."""
+and so is every inline code span of the text that is a whole command line (``jaxdqn ...``) or
+config flags with their values (``--loop.train-freq 4``); every config flag an inline span names
+is one of ``jaxdqn train --help``; every ``pip install`` names extras the project declares, every
+``python benchmarks/X.py`` exists, and every ``python`` block compiles. The site's link rules
+(``docs/hooks.py``) are checked here too, and that ``docs/cli.md`` holds the command line's help
+as it prints now; ``mkdocs build --strict`` itself runs in ``.ci/run``."""
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import importlib.util
 import re
@@ -72,6 +76,46 @@ def transcripts() -> list[tuple[str, list[str]]]:
 
 
 JAXDQN = documented("jaxdqn") + transcripts()
+SPAN = re.compile(r"(?<!`)`([^`]+)`(?!`)")
+CONFIG_FLAG = re.compile(r"--[a-z][a-z0-9-]*\.[a-z0-9.-]+")  # a flag of a TrainConfig section: --loop.train-freq
+
+
+def is_placeholder(token: str) -> bool:
+    """A token that stands for values (``N``, ``DIR``, ``HOST:PORT``, ``{a,b}``, ``...``, ``>``)."""
+    return bool(re.fullmatch(r"[A-Z][A-Z0-9_:]*|.*[{}<>].*|.*\.\.\..*", token))
+
+
+def inline_spans() -> list[tuple[str, list[str]]]:
+    """``(page, tokens)`` of every inline code span of the pages' text (fenced blocks left out)."""
+    found = []
+    for page in PAGES:
+        text = BLOCK.sub("", page.read_text())
+        for span in SPAN.findall(text):
+            try:
+                tokens = shlex.split(span)
+            except ValueError:  # an unbalanced quote: no command line
+                continue
+            if tokens:
+                found.append((page.relative_to(ROOT).as_posix(), tokens))
+    return found
+
+
+def inline_command_lines() -> list[tuple[str, list[str]]]:
+    """``(page, argv)`` of the inline spans that are whole command lines to parse: ``jaxdqn`` with
+    a command and flags, or config flags with values (parsed as ``jaxdqn train ...``), none of
+    them placeholders (``--preset NAME``) and no ``--help``."""
+    found = []
+    for page, tokens in inline_spans():
+        if any(is_placeholder(token) for token in tokens) or "--help" in tokens:
+            continue
+        if tokens[0] == "jaxdqn" and len(tokens) >= 3:
+            found.append((page, tokens))
+        elif CONFIG_FLAG.fullmatch(tokens[0]) and any(not token.startswith("--") for token in tokens):
+            found.append((page, ["jaxdqn", "train", *tokens]))
+    return found
+
+
+INLINE = inline_command_lines()
 PYTHON = [(page, argv) for page, argv in documented("python") if argv[1:2] != ["-m"]]
 PIP = documented("python -m pip") + documented("pip")
 
@@ -89,6 +133,36 @@ def test_every_documented_jaxdqn_command_parses(page, argv):
     except SystemExit as exit_:  # a flag error: argparse or tyro printed it
         pytest.fail(f"{page}: `{' '.join(argv)}` does not parse (exit status {exit_.code})")
     assert command == argv[1] and parsed is not None
+
+
+@pytest.mark.parametrize(("page", "argv"), INLINE, ids=[f"{p}: {' '.join(a)[:70]}" for p, a in INLINE])
+def test_every_inline_command_line_parses(page, argv):
+    try:
+        command, parsed = cli.parse_command(argv[1:])
+    except SystemExit as exit_:
+        pytest.fail(f"{page}: inline `{' '.join(argv)}` does not parse (exit status {exit_.code})")
+    assert command == argv[1] and parsed is not None
+
+
+@functools.cache
+def train_flags() -> set[str]:
+    """Every flag ``jaxdqn train --help`` names."""
+    return set(re.findall(r"--[a-z][a-z0-9.-]*[a-z0-9]", load_hooks().command_help("train")))
+
+
+def test_every_config_flag_the_text_names_is_a_flag():
+    named = [(page, token) for page, tokens in inline_spans() for token in tokens if CONFIG_FLAG.fullmatch(token)]
+    assert len(named) > 50 and "--loop.no-host-acting" in train_flags()
+    unknown = [(page, token) for page, token in named if token not in train_flags()]
+    assert not unknown, f"flags that jaxdqn train --help does not list: {unknown}"
+
+
+def test_the_inline_checks_catch_a_flag_the_command_line_refuses():
+    assert is_placeholder("N") and is_placeholder("HOST:PORT") and is_placeholder("{huber,l2}")
+    assert not is_placeholder("False") and not is_placeholder("1e-3")
+    assert len(INLINE) >= 20 and ("docs/debugging.md", ["jaxdqn", "train", "--agent.tau", "0.005"]) in INLINE
+    with pytest.raises(SystemExit):
+        cli.parse_command(["train", "--loop.host-acting", "False"])  # what docs/performance.md once said
 
 
 def test_parse_command_refuses_what_the_command_line_refuses(capsys):
@@ -149,3 +223,19 @@ def test_the_site_holds_every_plot_the_results_page_shows():
     results = (ROOT / "benchmarks" / "RESULTS.md").read_text()
     for target in re.findall(r"\]\(((?:plots)/[^)]+)\)", results):
         assert (ROOT / "benchmarks" / target).is_file(), target
+
+
+def test_the_command_line_reference_is_the_command_lines_help():
+    """``docs/cli.md`` holds ``jaxdqn ARGS --help`` under each marker (so it reads on GitHub);
+    compared without tyro's box drawing and line breaks, so a tyro that draws or wraps
+    differently passes, while any flag or help text that changed fails."""
+    hooks = load_hooks()
+    page = hooks.CLI_PAGE.read_text()
+    markers = hooks.HELP_BLOCK.findall(page)
+    assert markers == ["", "train", "train --resume DIR", "sweep", "tabular", "eval", "plot", "doctor"]
+    assert all(match.group(0).count("```") == 2 for match in hooks.HELP_BLOCK.finditer(page)), "a marker has no block"
+
+    def words(markdown: str) -> list[str]:
+        return re.sub(r"[│╭╮╰╯─]", " ", markdown).split()
+
+    assert words(hooks.render_cli_page(page)) == words(page), "docs/cli.md is out of date: run python docs/hooks.py"

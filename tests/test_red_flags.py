@@ -161,6 +161,26 @@ def test_large_rewards_fire_when_their_root_mean_square_is_above_100():
     assert names(flagged) == ["large-rewards"] and "root mean square is 150" in flagged[0]["evidence"]
 
 
+def test_narrow_support_fires_when_the_returns_leave_a_distributional_support():
+    """CartPole's episodes of 100 steps at gamma 0.99 have a mean discounted return-to-go of 37:
+    outside C51's default [-10, 10], inside the ``c51`` preset's [-100, 100]; a scalar head has no
+    support to check."""
+    g = mean_return_to_go(100.0, 100, 0.99)
+    episodes = [episode(100 * i, episodic_return=100.0, length=100) for i in range(1, 6)]
+    narrow = monitor(network={"distributional": True})
+    assert narrow.observe([*episodes[:4], metric(450)], ones()) == []  # 4 episodes: too few to judge
+    flagged = narrow.observe([episodes[4], metric(550)], ones())
+    assert names(flagged) == ["narrow-support"] and flagged[0]["step"] == 550
+    assert f"averaged {g:.4g}, outside the support [-10, 10]" in flagged[0]["evidence"]
+    assert narrow.observe([metric(650)], ones()) == []  # once per seed
+    wide = monitor(network={"distributional": True, "v_min": -100.0, "v_max": 100.0})
+    assert wide.observe([*episodes, metric(550)], ones()) == []
+    below = monitor(network={"distributional": True, "v_min": 0.0, "v_max": 100.0})
+    losing = [episode(100 * i, episodic_return=-100.0, length=100) for i in range(1, 6)]
+    assert names(below.observe([*losing, metric(550)], ones(low=-1.0, high=-1.0))) == ["narrow-support"]
+    assert monitor().observe([*episodes, metric(550)], ones()) == []
+
+
 def test_overestimation_needs_a_10x_gap_for_two_logs_inside_the_bound():
     rewards = ones(low=0.0, high=3.0)  # values in [0, 300]: a gap must exceed 30
     episodes = [episode(100 * i, episodic_return=10.0, length=10) for i in range(1, 7)]

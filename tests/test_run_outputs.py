@@ -1,6 +1,7 @@
 """What ``jaxdqn train`` writes, and the ``eval`` and ``plot`` commands on it, end to end through
 ``jaxdqn.cli.main`` on two tiny CartPole runs trained once for the whole module."""
 
+import io
 import json
 import re
 import struct
@@ -14,7 +15,7 @@ from tensorboardX.proto import event_pb2
 from tensorboardX.record_writer import masked_crc32c
 
 from jaxdqn import cli
-from jaxdqn.host.metrics import iqm
+from jaxdqn.host.metrics import ProgressBar, iqm
 
 TRAIN_FLAGS = [
     "train",
@@ -94,6 +95,25 @@ def test_summary_stats_have_iqm_and_a_ci_around_the_mean(runs):
     assert min(final) <= lo and hi <= max(final)  # a bootstrap mean never leaves the data's range
     solo = json.loads((runs.solo / "summary.json").read_text())["final_eval_return_stats"]
     assert solo["ci95"] is None and solo["std"] == 0.0 and solo["iqm"] == solo["mean"]
+
+
+# ---------------------------------------------------------------- the progress bar
+
+
+def test_progress_bar_sps_counts_member_steps_since_its_start_on_a_file():
+    """SPS as summary.json's: env steps of all members since the bar started (a resumed run's
+    first step, here 1,000), per second of the bar's clock; on a stream that is no terminal,
+    where tqdm's own rate stays unset."""
+    stream, now = io.StringIO(), [100.0]
+    bar = ProgressBar(10_000, 4, initial=1_000, stream=stream, clock=lambda: now[0])
+    now[0] = 102.0
+    bar.update(3_000, [])  # 2,000 steps x 4 members in 2 s
+    assert bar.bar.postfix == "SPS=4,000"
+    now[0] = 104.0
+    bar.update(5_000, [{"episodic_return": 20.0}])
+    bar.close()
+    assert bar.bar.postfix.startswith("SPS=4,000") and "SPS=4,000, return=20.0" in stream.getvalue()
+    assert "SPS=0" not in stream.getvalue()
 
 
 # ---------------------------------------------------------------- tensorboard

@@ -34,7 +34,6 @@ from __future__ import annotations
 import base64
 import contextlib
 import dataclasses
-import errno
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -45,6 +44,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxdqn.host import distributed
+from jaxdqn.host.faults import RunFault, cause_line, disk_is_full
 from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
 from jaxdqn.types import Hyper, TrainState
 
@@ -52,36 +52,9 @@ CHECKPOINTS = "checkpoints"
 T = TypeVar("T")
 
 
-class RunFault(RuntimeError):
-    """A run stopped by a fault outside its computation (a full disk, a damaged checkpoint); the
-    message says what failed, where, and how to go on."""
-
-
 class OtherVersion(ValueError):
     """A checkpoint written by another version of jaxdqn (other state fields): not damage, so
     reading does not fall back to an older checkpoint, which has the same layout."""
-
-
-def disk_is_full(error: BaseException) -> bool:
-    """Whether ``error`` or an error it was raised from says the disk is full: ``ENOSPC`` (or a
-    quota's ``EDQUOT``) as an ``OSError``, or in the message of TensorStore's writers, which
-    orbax raises as ``ValueError``."""
-    seen: BaseException | None = error
-    while seen is not None:
-        if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
-            return True
-        if "No space left on device" in str(seen) or "os_error_code='28'" in str(seen):
-            return True
-        seen = seen.__cause__ or seen.__context__
-    return False
-
-
-def cause_line(error: BaseException, limit: int = 300) -> str:
-    """``error`` as one line of at most ``limit`` characters: its type and the first line of its
-    message (orbax's can be long and span lines)."""
-    text = (str(error).strip().splitlines() or [""])[0]
-    text = f"{type(error).__name__}: {text}"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class Restored(NamedTuple):
@@ -212,7 +185,8 @@ class RunCheckpoints:
                 continue
             if failures:
                 going_on = f"continuing from checkpoint {candidate}, the newest that can be read"
-                warnings.warn(f"{'; '.join(failures)}: {going_on}", stacklevel=3)
+                # one place of issue: resuming reads the config, then the state, and warns once
+                warnings.warn(f"{'; '.join(failures)}: {going_on}", stacklevel=1)
             return value
         if step is not None:
             others = sorted(set(self.steps()) - {step})

@@ -32,6 +32,7 @@ from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
+from jaxdqn.host.faults import NonFiniteError
 from jaxdqn.host.rewards import RewardStats, RewardTransform
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
@@ -50,10 +51,6 @@ ADDED_FIELDS = frozenset(
         "episode_stored",
     }
 )
-
-
-class NonFiniteError(FloatingPointError):
-    """NaN or Inf reached the run; the message names the env step and the seed."""
 
 
 @dataclasses.dataclass

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -119,14 +120,26 @@ def summarize(values) -> dict:
 
 
 class ProgressBar:
-    """A tqdm bar over env steps per seed, with SPS over all seeds, ETA and recent returns."""
+    """A tqdm bar over env steps per seed, with SPS over all seeds, ETA and recent returns.
 
-    def __init__(self, total_steps: int, num_seeds: int, initial: int = 0, stream=sys.stderr):
+    SPS is what ``summary.json``'s ``sps`` is: the env steps of all ``num_seeds`` members
+    (seeds, or settings x seeds) since the bar started (a resumed run's from its first step), per
+    second of ``clock``. tqdm's own rate is not used: a bar on a file (stderr redirected) does not
+    update it."""
+
+    def __init__(self, total_steps: int, num_seeds: int, initial: int = 0, stream=sys.stderr, clock=time.perf_counter):
         from tqdm import tqdm
 
-        self.num_seeds, self.last, self.stream = num_seeds, initial, stream
+        self.num_seeds, self.first, self.last, self.stream = num_seeds, initial, initial, stream
         self.recent: list[float] = []
         self.bar = tqdm(total=total_steps, initial=initial, unit="step", file=stream, dynamic_ncols=True)
+        self.clock = clock
+        self.started = clock()
+
+    def sps(self, step: int) -> float:
+        """Member env steps per second from the bar's start to ``step``."""
+        elapsed = self.clock() - self.started
+        return (step - self.first) * self.num_seeds / elapsed if elapsed > 0 else 0.0
 
     def update(self, step: int, rows: list[dict]) -> None:
         for row in rows:
@@ -137,8 +150,7 @@ class ProgressBar:
         returns = [r["episodic_return"] for r in rows if "episodic_return" in r]
         self.recent = (self.recent + returns)[-10 * self.num_seeds :]
         evals = [r["eval_return"] for r in rows if "eval_return" in r]
-        rate = self.bar.format_dict.get("rate") or 0.0
-        postfix = {"SPS": f"{rate * self.num_seeds:,.0f}"}
+        postfix = {"SPS": f"{self.sps(step):,.0f}"}
         if self.recent:
             postfix["return"] = f"{np.mean(self.recent):.1f}"
         if evals:

@@ -1,5 +1,6 @@
-"""Red flags: the DQN debugging checklist (the value-based guide's "Common Bugs and Debugging"
-and "Red Flags Checklist") as checks a run makes on itself, and ``jaxdqn doctor``'s report.
+"""Red flags: the DQN debugging checklist ("Common Bugs and Debugging" and "Red Flags Checklist"
+of the guide "Master DQN, Double DQN, Dueling DQN, Rainbow - value-based methods for discrete
+actions", ``docs/debugging.md``) as checks a run makes on itself, and ``jaxdqn doctor``'s report.
 
 Two kinds of check, each a warning and never an error (a study may want a flagged setting):
 
@@ -9,8 +10,8 @@ Two kinds of check, each a warning and never an error (a study may want a flagge
 - **Live** (``Monitor``), from the rows the loop already writes (training metrics every
   ``log_every`` steps, episode ends, evaluations) and statistics of the stored rewards taken
   when the loop writes them to the replay, so they cost no device call: rewards above 100,
-  divergence, overestimation, Q-values collapsed to a constant or to zero, the loss rising,
-  an early best followed by a collapse.
+  returns outside a distributional head's support, divergence, overestimation, Q-values
+  collapsed to a constant or to zero, the loss rising, an early best followed by a collapse.
 
 Each flag fires at most once per member with the step, the evidence and the fix, as a row
 ``{"step", "seed", "red_flag", "evidence", "fix"}`` (``setting`` too in a sweep). The catalogue
@@ -90,6 +91,14 @@ CHECKLIST: tuple[Flag, ...] = (
         "the TD errors and gradients scale with the rewards, and so does the step a learning rate takes",
         "scale them (--env.reward-scale 0.01) or normalise them (--env.normalize-reward); clip "
         "(--env.reward-clip 1) only where rewards are naturally -1/0/+1",
+    ),
+    Flag(
+        "narrow-support",
+        "returns outside the distributional support [v_min, v_max]",
+        "C51 projects a return beyond the support onto its edge atom, so the values are clipped there and "
+        "the actions whose returns lie beyond it look alike",
+        "set --network.v-min and --network.v-max to cover the discounted returns (up to max |r| / (1 - gamma)), "
+        "or scale the rewards (--env.reward-scale)",
     ),
     Flag(
         "divergence",
@@ -340,6 +349,8 @@ class Monitor:
         if member.q and gamma < 1.0:
             found += check_divergence(member, r_min, r_max, gamma)
         g = member.recent_return_to_go()
+        if g is not None and self.cfg.network.distributional:
+            found += check_support(member, g, self.cfg.network.v_min, self.cfg.network.v_max)
         if g is not None and member.q:
             found += check_overestimation(member, g, r_min, r_max, gamma)
             found += check_flat(member, g)
@@ -376,6 +387,18 @@ def value_bounds(r_min: float, r_max: float, gamma: float) -> tuple[float, float
     """``[min(0, r_min), max(0, r_max)] / (1 - gamma)``: every policy's discounted value lies
     there when every reward lies in ``[r_min, r_max]`` (``gamma < 1``)."""
     return min(0.0, r_min) / (1 - gamma), max(0.0, r_max) / (1 - gamma)
+
+
+def check_support(member: MemberHistory, g: float, v_min: float, v_max: float) -> list[tuple[str, str]]:
+    """``narrow-support``: the mean discounted return-to-go ``g`` of the recent episodes (in the
+    stored rewards' units, as the support is) outside ``[v_min, v_max]``: the returns of part of
+    the states the agent visits then lie beyond the support, whatever the head has learned. A
+    mean inside the support can hide single states beyond it, so the flag errs on the quiet side."""
+    if v_min <= g <= v_max:
+        return []
+    episodes = len(member.returns_to_go)
+    evidence = f"the discounted return-to-go of the last {episodes} episodes averaged {g:.4g}"
+    return [("narrow-support", f"{evidence}, outside the support [{v_min:g}, {v_max:g}]")]
 
 
 def check_divergence(member: MemberHistory, r_min: float, r_max: float, gamma: float) -> list[tuple[str, str]]:

@@ -35,9 +35,10 @@ from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed, red_flags
-from jaxdqn.host.checkpoint import RunCheckpoints, disk_is_full
+from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
+from jaxdqn.host.faults import disk_is_full
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.host.plots import read_rows
