@@ -8,8 +8,11 @@ traced. Periods and schedules are counted in the unit named in each field's comm
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
-from typing import Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from jaxdqn.types import Hyper
 
@@ -276,12 +279,45 @@ def require_schedule(cfg) -> None:
                 require(value > 0, name, value, f"an exponential schedule needs {' and '.join(fields)} > 0")
 
 
+def json_object(text: str) -> dict:
+    """``--env.kwargs``: a JSON object (``'{"size": 6}'``) as a dict; ``ValueError`` naming the
+    flag otherwise."""
+    example = "give a JSON object such as '{\"size\": 6}'"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"env.kwargs={text!r} is not JSON ({error}); {example}.") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"env.kwargs={text!r} is a JSON {type(value).__name__}, not an object; {example}.")
+    return value
+
+
+# the command line reads --env.kwargs as one JSON string (tyro would ask for key-value pairs)
+JSON_OBJECT_FLAG = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1,
+    metavar="JSON",
+    instance_from_str=lambda args: json_object(args[0]),
+    is_instance=lambda value: isinstance(value, dict),
+    str_from_instance=lambda value: [json.dumps(value)],
+)
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class EnvConfig:
-    """What the replay stores of the env's rewards: ``clip(scale * normalize(r), -reward_clip,
-    reward_clip)``, each step optional. The logged returns (``episodic_return``, evaluation) stay
-    the env's own, so runs with and without a transform compare; Q-values are in the stored units."""
+    """How each env is made, and what the replay stores of its rewards.
 
+    Every env, training and evaluation alike, is ``gymnasium.make(env_id, **kwargs)`` wrapped by
+    each of ``wrappers`` in order. The stored reward is ``clip(scale * normalize(r),
+    -reward_clip, reward_clip)``, each step optional. The logged returns (``episodic_return``,
+    evaluation) stay the env's own, so runs with and without a transform compare; Q-values are
+    in the stored units."""
+
+    kwargs: Annotated[dict[str, Any], JSON_OBJECT_FLAG] = dataclasses.field(default_factory=dict)
+    """Keyword arguments of every env's constructor, a JSON object on the command line (``--env.kwargs
+    '{"size": 6}'``); saved in config.json with the run, so resume, eval and sweeps make the same envs."""
+    wrappers: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="MODULE:NAME")] = ()
+    """Wrappers of every env, applied in order (repeat the flag): each ``module:Name`` is a class or a
+    callable that takes the env and returns the wrapped env, imported by its module."""
     reward_scale: float = 1.0
     """Multiply every reward by this (e.g. 0.01 for rewards in the hundreds)."""
     reward_clip: float | None = None
@@ -292,6 +328,22 @@ class EnvConfig:
     ``NormalizeReward`` does (no mean is subtracted, so a reward's sign is kept)."""
 
     def __post_init__(self):
+        if not isinstance(self.kwargs, dict) or not all(isinstance(key, str) for key in self.kwargs):
+            raise TypeError(f"env.kwargs={self.kwargs!r} must be a dict of keyword arguments (str keys).")
+        try:
+            json.dumps(self.kwargs)
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"env.kwargs={self.kwargs!r} must be JSON values, saved with the run ({error}).") from None
+        if isinstance(self.wrappers, str) or not isinstance(self.wrappers, (tuple, list)):
+            raise TypeError(f"env.wrappers={self.wrappers!r} must be a tuple of 'module:Name' strings.")
+        object.__setattr__(self, "wrappers", tuple(self.wrappers))
+        for wrapper in self.wrappers:
+            require(
+                isinstance(wrapper, str) and wrapper.count(":") == 1 and all(wrapper.split(":")),
+                "env.wrappers",
+                wrapper,
+                "each must be 'module:Name', a class or callable of an importable module",
+            )
         require_finite("reward_scale", self.reward_scale, 0.0, math.inf, lo_open=True, hi_open=True)
         if self.reward_clip is not None:
             require_finite("reward_clip", self.reward_clip, 0.0, math.inf, lo_open=True, hi_open=True)
@@ -342,7 +394,8 @@ class TrainConfig:
     """A whole multi-seed training run."""
 
     env_id: str = "CartPole-v1"
-    """Gymnasium environment id (Discrete actions; Box or Discrete observations)."""
+    """Gymnasium environment id (Discrete actions; Box or Discrete observations); ``module:Id``
+    imports ``module`` first, which registers ``Id``, as ``gymnasium.make`` does."""
     num_seeds: int = 8
     """Independent seeds trained side by side in one process (vmapped)."""
     num_envs: int = 1

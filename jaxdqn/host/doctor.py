@@ -15,8 +15,8 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from jaxdqn.config import train_config_from_dict
-from jaxdqn.host.envs import frame_stack_of, host_obs_dtype, make_env
+from jaxdqn.config import TrainConfig, train_config_from_dict
+from jaxdqn.host.envs import frame_stack_of, host_obs_dtype, make_env, registered_id
 from jaxdqn.host.plots import read_rows
 from jaxdqn.host.red_flags import CHECKLIST, FLAGS, run_settings_flags
 
@@ -30,16 +30,17 @@ class Diagnosis(NamedTuple):
     notes: list[str]  # checks that could not be made, and why
 
 
-def observation_of(env_id: str) -> tuple[tuple[int, ...], type, int] | None:
-    """The shape, host dtype and frame stack of ``env_id``'s observations (``None`` where the env
-    cannot be built here)."""
+def observation_of(cfg: TrainConfig) -> tuple[tuple[int, ...], type, int] | None:
+    """The shape, host dtype and frame stack of the observations of ``cfg``'s env (``None``
+    where the env cannot be built here)."""
+    env_id = cfg.env_id
     try:
-        env = make_env(env_id)
+        env = make_env(env_id, env_cfg=cfg.env)
     except (ValueError, gym.error.Error, ImportError):
         return None
     try:
         space = env.observation_space
-        return tuple(space.shape or ()), host_obs_dtype(space), frame_stack_of(env_id)
+        return tuple(space.shape or ()), host_obs_dtype(space), frame_stack_of(registered_id(env_id))
     finally:
         env.close()
 
@@ -57,7 +58,7 @@ def diagnose(run_dir) -> Diagnosis:
     sweep_path = run_dir / "sweep.json"
     settings = json.loads(sweep_path.read_text())["settings"] if sweep_path.exists() else None
     notes = []
-    observed = observation_of(cfg.env_id)
+    observed = observation_of(cfg)
     if observed is None:
         notes.append(f"{cfg.env_id} could not be built here, so the single-frame check was skipped")
         observed = ((), np.float32, 1)

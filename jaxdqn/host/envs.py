@@ -18,6 +18,8 @@ never used.
 from __future__ import annotations
 
 import difflib
+import functools
+import importlib
 import pickle
 import typing
 
@@ -27,13 +29,55 @@ from gymnasium.utils import EzPickle
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from jaxdqn.config import EnvConfig
 from jaxdqn.host import atari, toy_envs, vector_cartpole
 
 
-def check_env_id(env_id: str) -> None:
-    """Raise ``ValueError`` for an unregistered id, listing close registered ids. ``MinAtar/``
-    and Atari (``ALE/``, ``*NoFrameskip*``) ids register their package's envs first, ``jaxdqn/``
-    ids jaxdqn's own (``jaxdqn.host.toy_envs``)."""
+def import_module_of(field: str, value: str, module_name: str):
+    """Import ``module_name``, named by ``field=value``; ``ValueError`` naming the module and why
+    when it cannot be imported (not installed, not on ``PYTHONPATH``, or failing as it runs)."""
+    try:
+        return importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(
+            f"{field}={value!r}: module {module_name!r} cannot be imported ({type(error).__name__}: {error}); "
+            "is it installed, or on PYTHONPATH?"
+        ) from error
+    except Exception as error:
+        raise ValueError(
+            f"{field}={value!r}: importing module {module_name!r} failed ({type(error).__name__}: {error})."
+        ) from error
+
+
+def load_object(field: str, path: str):
+    """The object ``path = "module:Name"`` names (``Name`` may be dotted), importing its module;
+    ``ValueError`` naming the module or the name otherwise."""
+    module_name, _, name = path.partition(":")
+    module = import_module_of(field, path, module_name)
+    try:
+        return functools.reduce(getattr, name.split("."), module)
+    except AttributeError:
+        close = difflib.get_close_matches(name, [n for n in dir(module) if not n.startswith("_")], n=3, cutoff=0.5)
+        hint = f" Close names: {', '.join(close)}." if close else ""
+        raise ValueError(f"{field}={path!r}: module {module_name!r} has no {name!r}.{hint}") from None
+
+
+def registered_id(env_id: str) -> str:
+    """The gymnasium id of ``env_id``: ``module:Id`` imports ``module`` first, which registers
+    ``Id`` (as ``gymnasium.make`` does), and is ``Id``; any other id is itself."""
+    module_name, colon, name = env_id.partition(":")
+    if not colon:
+        return env_id
+    import_module_of("env_id", env_id, module_name)
+    return name
+
+
+def check_env_id(env_id: str) -> str:
+    """The registered gymnasium id of ``env_id`` (``registered_id``); ``ValueError`` for an
+    unregistered id, listing close registered ids. ``MinAtar/`` and Atari (``ALE/``,
+    ``*NoFrameskip*``) ids register their package's envs first, ``jaxdqn/`` ids jaxdqn's own
+    (``jaxdqn.host.toy_envs``)."""
+    given, env_id = env_id, registered_id(env_id)
     if env_id.startswith(toy_envs.NAMESPACE):
         toy_envs.register()
     if env_id.startswith("MinAtar/") and env_id not in gym.registry:
@@ -47,10 +91,11 @@ def check_env_id(env_id: str) -> None:
     if (env_id.startswith("ALE/") or "NoFrameskip" in env_id) and env_id not in gym.registry:
         atari.register_envs(env_id)
     if env_id in gym.registry:
-        return
+        return env_id
     close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.5)
     hint = f" Close matches: {', '.join(close)}." if close else ""
-    raise ValueError(f"env_id={env_id!r} is not a registered gymnasium environment.{hint}")
+    imported = f" (module {given.partition(':')[0]!r} was imported but did not register it)" if given != env_id else ""
+    raise ValueError(f"env_id={given!r} is not a registered gymnasium environment{imported}.{hint}")
 
 
 def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Space) -> None:
@@ -59,7 +104,7 @@ def check_spaces(env_id: str, observation_space: gym.Space, action_space: gym.Sp
         raise ValueError(
             f"env_id={env_id!r} has a continuous action space {action_space}; jaxdqn's value-based methods "
             "need a Discrete action space. Use an actor-critic method (SAC, TD3, PPO) for continuous control, "
-            "or wrap the env with a discretising ActionWrapper."
+            "or discretise its actions with a wrapper of your own: --env.wrappers module:Name (EnvConfig.wrappers)."
         )
     if not isinstance(action_space, gym.spaces.Discrete):
         raise ValueError(f"env_id={env_id!r} has action space {action_space}; jaxdqn needs gymnasium.spaces.Discrete.")
@@ -82,15 +127,47 @@ def missing_dependency(env_id: str, error: Exception) -> ValueError:
     )
 
 
-def make_env(env_id: str, training: bool = True, **kwargs) -> gym.Env:
-    """One env of ``env_id`` (``kwargs`` go to ``gym.make``), preprocessed as in ``HostEnvs``."""
-    check_env_id(env_id)
+def wrapped(env: gym.Env, wrappers: tuple[str, ...]) -> gym.Env:
+    """``env`` wrapped by each ``module:Name`` of ``wrappers`` in order (a class or a callable
+    taking the env); ``ValueError`` naming the wrapper that cannot be loaded, fails or does not
+    return a ``gymnasium.Env``."""
+    for path in wrappers:
+        wrapper = load_object("env.wrappers", path)
+        if not callable(wrapper):
+            raise ValueError(f"env.wrappers={path!r} is a {type(wrapper).__name__}, not a class or callable.")
+        try:
+            env = wrapper(env)
+        except Exception as error:
+            raise ValueError(f"env.wrappers={path!r} failed on the env ({type(error).__name__}: {error}).") from error
+        if not isinstance(env, gym.Env):
+            raise ValueError(f"env.wrappers={path!r} returned a {type(env).__name__}, not a gymnasium.Env.")
+    return env
+
+
+def make_env(
+    env_id: str, training: bool = True, *, env_cfg: EnvConfig | None = None, render_mode: str | None = None
+) -> gym.Env:
+    """One env of ``env_id`` as ``HostEnvs`` makes each: ``gym.make(env_id, **env_cfg.kwargs)``
+    (with ``render_mode`` if given), wrapped by ``env_cfg.wrappers`` in order, then Atari's
+    preprocessing for Atari ids. Kwargs its constructor rejects raise ``ValueError`` naming them."""
+    env_id = check_env_id(env_id)
+    given, wrappers = (env_cfg.kwargs, env_cfg.wrappers) if env_cfg else ({}, ())
+    make_kwargs = {**given, **({"render_mode": render_mode} if render_mode else {})}
     try:
         if atari.is_atari(env_id):
-            return atari.preprocess(gym.make(env_id, **atari.base_kwargs(env_id), **kwargs), training)
-        return gym.make(env_id, **kwargs)
+            env = gym.make(env_id, **atari.base_kwargs(env_id), **make_kwargs)
+            return atari.preprocess(wrapped(env, wrappers), training)
+        env = gym.make(env_id, **make_kwargs)
     except gym.error.DependencyNotInstalled as error:
         raise missing_dependency(env_id, error) from error
+    except TypeError as error:
+        if not given:
+            raise
+        raise ValueError(
+            f"env.kwargs={given!r}: the constructor of {env_id} rejects them ({error}); "
+            "give only the keyword arguments it takes."
+        ) from error
+    return wrapped(env, wrappers)
 
 
 class OneEnv(gym.vector.VectorEnv):
@@ -131,21 +208,25 @@ class OneEnv(gym.vector.VectorEnv):
         self.envs[0].close()
 
 
-def make_vector_env(env_id: str, total: int, training: bool = True) -> gym.vector.VectorEnv:
-    """``total`` envs of ``env_id`` as one NEXT_STEP vector env whose env ``j`` is seeded by
-    ``reset(seed=[...])``'s entry ``j`` alone (the numpy CartPole where it pays, ``OneEnv`` for one
-    env, else ``SyncVectorEnv``; Atari envs preprocessed for ``training`` or evaluation, see
-    ``jaxdqn.host.atari``)."""
+def make_vector_env(
+    env_id: str, total: int, training: bool = True, env_cfg: EnvConfig | None = None
+) -> gym.vector.VectorEnv:
+    """``total`` envs of ``env_id`` (each ``make_env``'s) as one NEXT_STEP vector env whose env
+    ``j`` is seeded by ``reset(seed=[...])``'s entry ``j`` alone (the numpy CartPole where it pays
+    and the envs are plain, ``OneEnv`` for one env, else ``SyncVectorEnv``; Atari envs
+    preprocessed for ``training`` or evaluation, see ``jaxdqn.host.atari``)."""
+    made = functools.partial(make_env, env_id, training, env_cfg=env_cfg)
     try:
-        if vector_cartpole.is_cartpole(env_id) and total >= NUMPY_VECTOR_MIN_ENVS:
+        plain = env_cfg is None or (not env_cfg.kwargs and not env_cfg.wrappers)
+        if plain and vector_cartpole.is_cartpole(env_id) and total >= NUMPY_VECTOR_MIN_ENVS:
             vec = vector_cartpole.make(env_id, total)
         elif total == 1:
-            vec = OneEnv(make_env(env_id, training))
+            vec = OneEnv(made())
         else:
             # copy=False: it hands out its own observation buffer, which HostEnvs copies once
             # (its deepcopy is a large part of a small env's step)
             vec = gym.vector.SyncVectorEnv(
-                [lambda: make_env(env_id, training) for _ in range(total)],
+                [made] * total,
                 autoreset_mode=AutoresetMode.NEXT_STEP,
                 copy=False,
             )
@@ -183,7 +264,8 @@ def host_obs_dtype(space: gym.Space):
 
 class HostEnvs:
     """``groups * num_seeds * num_envs`` NEXT_STEP envs in one vector env, with
-    ``[groups * num_seeds, E, ...]`` arrays.
+    ``[groups * num_seeds, E, ...]`` arrays. Each env is ``make_env(env_id, env_cfg=env_cfg)``'s:
+    ``env_cfg`` (a ``TrainConfig.env``) gives its constructor's kwargs and its wrappers.
 
     Member ``(group k, seed i)`` (row ``k * num_seeds + i``) sees the env stream of seed ``i``
     of a plain run: its env ``j`` is seeded with ``seed + (first_seed + i) * num_envs + j`` in
@@ -202,12 +284,14 @@ class HostEnvs:
         groups: int = 1,
         training: bool = True,
         first_seed: int = 0,
+        env_cfg: EnvConfig | None = None,
     ):
-        check_env_id(env_id)
+        env_id = check_env_id(env_id)
         self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
         self.env_offsets = np.tile(np.arange(first_seed * num_envs, (first_seed + num_seeds) * num_envs), groups)
-        self.vec = make_vector_env(env_id, groups * num_seeds * num_envs, training)
+        total = groups * num_seeds * num_envs
+        self.vec = make_vector_env(env_id, total, training, env_cfg)
         self.frame_stack = frame_stack_of(env_id)
         self.observation_space = self.vec.single_observation_space
         check_spaces(env_id, self.observation_space, self.vec.single_action_space)

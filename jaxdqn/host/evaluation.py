@@ -38,14 +38,14 @@ def check_video_path(video) -> None:
         ) from error
 
 
-def record_video(env_id: str, greedy_actions, params: np.ndarray, path: Path, epsilon: float, seed: int) -> Path:
-    """One episode of the policy ``params [1, P]`` as ``path`` (mp4), epsilon-greedy as in
-    ``evaluate``; returns the path."""
+def record_video(cfg, greedy_actions, params: np.ndarray, path: Path, epsilon: float, seed: int) -> Path:
+    """One episode of the policy ``params [1, P]`` on an evaluation env of ``cfg`` (a
+    ``TrainConfig``) as ``path`` (mp4), epsilon-greedy as in ``evaluate``; returns the path."""
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "video"  # a new folder: RecordVideo warns about existing ones
         env = gym.wrappers.RecordVideo(
-            make_env(env_id, training=False, render_mode="rgb_array"),
+            make_env(cfg.env_id, training=False, env_cfg=cfg.env, render_mode="rgb_array"),
             str(folder),
             episode_trigger=lambda _: True,
             name_prefix="eval",
@@ -109,9 +109,10 @@ def evaluate_run(
         )
     finally:
         checkpoints.close()
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=len(settings or [{}]), training=False)
+    groups = len(settings or [{}])
+    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=groups, training=False, env_cfg=cfg.env)
     try:
-        with make_env(cfg.env_id, training=True) as trained_on:  # what the network was built for
+        with make_env(cfg.env_id, training=True, env_cfg=cfg.env) as trained_on:  # what the network was built for
             check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)
         # greedy actions need the network only: the run's learner, actor and sampler (a fork's,
         # perhaps not registered in this process) are not built
@@ -130,5 +131,5 @@ def evaluate_run(
         means = returns.mean(axis=1).reshape(len(settings), cfg.num_seeds)
         result["settings"] = [{"params": values, **summarize(m)} for values, m in zip(settings, means)]
     if video is not None:
-        result["video"] = str(record_video(cfg.env_id, core.greedy_actions, params[:1], Path(video), epsilon, seed))
+        result["video"] = str(record_video(cfg, core.greedy_actions, params[:1], Path(video), epsilon, seed))
     return result

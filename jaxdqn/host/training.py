@@ -464,15 +464,9 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             f"{cfg.out} (jaxdqn.resume), or choose another out."
         )
     groups = len(settings)
-    envs = HostEnvs(cfg.env_id, num_seeds, cfg.num_envs, seed=cfg.seed, groups=groups, first_seed=first_seed)
+    envs = HostEnvs(cfg.env_id, num_seeds, cfg.num_envs, cfg.seed, groups, first_seed=first_seed, env_cfg=cfg.env)
     eval_envs = HostEnvs(
-        cfg.env_id,
-        num_seeds,
-        cfg.loop.eval_episodes,
-        seed=cfg.seed + 1,
-        groups=groups,
-        training=False,
-        first_seed=first_seed,
+        cfg.env_id, num_seeds, cfg.loop.eval_episodes, cfg.seed + 1, groups, False, first_seed, env_cfg=cfg.env
     )
     outputs, last_eval, live_flags, failed = None, {}, [], True
     with write_faults(checkpoints, out), contextlib.ExitStack() as closing:
