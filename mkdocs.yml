@@ -75,6 +75,8 @@ nav:
       - Tabular Q-learning: methods/tabular.md
   - Presets: presets.md
   - Running experiments: running.md
+  - Comparing methods across seeds: comparing.md
+  - Your own environment: own-env.md
   - Seeds, sweeps and hosts: scaling.md
   - Checkpoints and resume: checkpoints.md
   - Command line: cli.md

@@ -17,9 +17,9 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 from returns import curves_png, train_preset
 
+from jaxdqn.host.metrics import area_under_curve
 from jaxdqn.host.plots import load_curves
 
 PAIRS = {
@@ -27,11 +27,6 @@ PAIRS = {
     "lunarlander": (("lunarlander", "lunarlander-per"), []),
 }
 ROOT = Path("runs/per")
-
-
-def area_under_curve(steps: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``[S]`` per-seed trapezoid area of ``values [S, T]`` over ``steps [T]``, per env step."""
-    return np.trapezoid(values, steps, axis=1) / (steps[-1] - steps[0])
 
 
 def plot(env: str, names: tuple[str, ...]) -> Path:

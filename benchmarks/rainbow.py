@@ -5,7 +5,7 @@
 - ``lunarlander``: the ``rainbow`` preset on LunarLander-v3, 500k steps (goal: mean >= 250, every
   seed >= 200; the ``lunarlander`` DQN preset's figure is in RESULTS.md).
 - ``cartpole``: ``rainbow`` against ``cartpole-fast`` on CartPole-v1, 100k steps evaluated every
-  5k: the area under the eval curve (``per.area_under_curve``).
+  5k: the area under the eval curve (``jaxdqn.host.metrics.area_under_curve``).
 
 Each run is ``jaxdqn train`` in its own process into ``runs/rainbow/NAME``; then a table and one
 learning-curve PNG per part. MinAtar: ``python benchmarks/minatar.py --presets minatar
@@ -22,9 +22,9 @@ import json
 import time
 from pathlib import Path
 
-from per import area_under_curve
 from returns import curves_png, train_preset
 
+from jaxdqn.host.metrics import area_under_curve
 from jaxdqn.host.plots import load_curves
 
 # CleanRL's published c51_jax.py returns (3 seeds, 500k steps)

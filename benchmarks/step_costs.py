@@ -3,9 +3,16 @@
 Prints, for S seeds: acting with its actions in hand, as the loop does where some env acts
 greedily: the Q-values on the host in numpy (MLP networks, ``HostQ``) or from the jitted
 ``q_values`` on device, and the actor's choice (``Core.actor.choose``); ``train_step`` (the
-staged rows of one training period written, a batch sampled, one update) waited for; and the floor of this
-machine: a trivial jitted call whose result is fetched, measured in the same run (the peer the
-ratios are taken against). The observations are real ones from the preset's env.
+staged rows of one training period written, a batch sampled, one update) waited for; and two
+peers measured in the same run:
+
+- the floor of this machine: a trivial jitted call whose result is fetched (``x floor``);
+- the bare update: the preset's own network, loss and optimiser (``jaxdqn.agent``) on a fixed
+  batch of the replay's dtypes, S members vmapped in one jitted call with the state donated, no
+  replay (``bare us`` per member-update). ``x bare`` is ``train_step`` per seed over the bare
+  update per member times ``gradient_steps``: what the step cycle costs beyond the update.
+
+The observations are real ones from the preset's env.
 
     python benchmarks/step_costs.py [--preset cartpole] [--seeds 1 8 16] [--calls 2000]
 """
@@ -22,11 +29,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.core import seed_keys
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.loop import RowStage
 from jaxdqn.host.training import build_core
+from jaxdqn.networks import make_network
 from jaxdqn.presets import get_preset
+from jaxdqn.types import Batch
 
 
 def per_call_us(fn, calls: int) -> float:
@@ -57,6 +67,19 @@ def step_calls(cfg, num_seeds: int):
         holder["state"] = core.add_rows(holder["state"], *staged)
     envs.close()
 
+    def bare_update():
+        holder["agent"], _, metrics = bare(holder["agent"], batch, weights)
+        jax.block_until_ready(metrics)
+
+    agent = make_agent(
+        cfg.agent, make_network(cfg.network, envs.num_actions, envs.obs_shape), make_optimizer(cfg.optim)
+    )
+    initial = jax.vmap(agent.init, in_axes=(0, None))(seed_keys(1, num_seeds), np.zeros(envs.obs_shape, np.float32))
+    holder["agent"] = jax.tree.map(jnp.copy, initial)  # the target starts as the params' own buffer
+    batch = bare_batch(cfg, num_seeds, envs.obs_shape, envs.obs_dtype, envs.num_actions)
+    weights = np.ones((num_seeds, cfg.replay.batch_size), np.float32)
+    bare = jax.jit(jax.vmap(agent.update), donate_argnums=0)
+
     def device_act():
         core.actor.choose(plan, 0, np.asarray(core.q_values(holder["state"].acting_params, obs, step_noise)), np)
 
@@ -65,14 +88,37 @@ def step_calls(cfg, num_seeds: int):
         jax.block_until_ready(metrics)
 
     if core.host_q is None:
-        return None, device_act, train
+        return None, device_act, train, bare_update
     host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype))
     host_q.bind(np.asarray(holder["state"].acting_params))
 
     def host_act():
         core.actor.choose(plan, 0, host_q(obs, step_noise), np)
 
-    return host_act, device_act, train
+    return host_act, device_act, train, bare_update
+
+
+def bare_batch(cfg, num_seeds: int, obs_shape, obs_dtype, num_actions: int) -> Batch:
+    """A fixed batch ``[S, B, ...]`` of the replay's dtypes (frames as the env gives them: the
+    network casts them), random values."""
+    rng = np.random.default_rng(0)
+    size = (num_seeds, cfg.replay.batch_size)
+
+    def obs():
+        values = rng.random((*size, *obs_shape))
+        return (values < 0.1 if obs_dtype == np.bool_ else values * (255 if obs_dtype == np.uint8 else 1)).astype(
+            obs_dtype
+        )
+
+    return Batch(
+        obs_tm1=obs(),
+        a_tm1=rng.integers(0, num_actions, size).astype(np.int32),
+        r_t=rng.random(size).astype(np.float32),
+        discount_t=np.full(size, cfg.replay.gamma, np.float32),
+        obs_t=obs(),
+        index=np.zeros(size, np.int32),
+        weight=np.ones(size, np.float32),
+    )
 
 
 def main() -> None:
@@ -94,16 +140,19 @@ def main() -> None:
     )
     print(f"floor (trivial jitted call, result fetched): {floor:.1f} us")
     header = ("S", 4), ("host act us", 12), ("device act us", 14), ("x floor", 8), ("train_step us", 14)
-    print(" ".join(f"{name:>{width}}" for name, width in header), f"{'per seed us':>12}")
+    header += ("per seed us", 12), ("bare us", 10), ("x bare", 7)
+    print(" ".join(f"{name:>{width}}" for name, width in header))
     cfg = get_preset(args.preset)
     for num_seeds in args.seeds:
-        host_act, device_act, train = step_calls(cfg, num_seeds)
+        host_act, device_act, train, bare_update = step_calls(cfg, num_seeds)
         host_us = f"{per_call_us(host_act, args.calls):.1f}" if host_act else "-"
         device_us = per_call_us(device_act, args.calls)
         train_us = per_call_us(train, max(20, args.calls // 10))
+        bare_us = per_call_us(bare_update, max(20, args.calls // 10)) / num_seeds  # per member-update
+        per_seed = train_us / num_seeds
         print(
             f"{num_seeds:>4} {host_us:>12} {device_us:>14.1f} {device_us / floor:>8.1f} {train_us:>14.1f} "
-            f"{train_us / num_seeds:>12.1f}"
+            f"{per_seed:>12.1f} {bare_us:>10.1f} {per_seed / (bare_us * cfg.loop.gradient_steps):>7.2f}"
         )
 
 

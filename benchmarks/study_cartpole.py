@@ -39,9 +39,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from per import area_under_curve
 
-from jaxdqn.host.metrics import bootstrap_ci, iqm
+from jaxdqn.host.metrics import area_under_curve, bootstrap_ci, iqm
 from jaxdqn.host.plots import load_curves
 from jaxdqn.host.sweeps import setting_label
 

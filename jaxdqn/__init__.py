@@ -14,7 +14,8 @@ The API is the names in ``__all__``, importable from ``jaxdqn`` itself, by layer
   ``tabular`` (Q-learning and its family over tables, value iteration);
 - the batched, jitted core: ``make_core``, ``Core``, ``seed_keys``, ``member_keys``;
 - runs (the host layer, loaded on first use, so importing the pure core does not load
-  gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``, ``train_tabular``.
+  gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``, ``train_tabular``; reading a
+  run folder back: ``load_run`` and its ``Run``.
 
 Everything else is importable from its module (``jaxdqn.ring``, ``jaxdqn.host.loop``, ...) for
 forks and tests, without the promise that it keeps its name.
@@ -43,15 +44,20 @@ from jaxdqn.replay import Replay, ReplaySpec, make_replay
 from jaxdqn.samplers import Sampler, register_sampler
 
 HOST_NAMES = ("train", "sweep", "resume", "TrainResult")
+RUN_NAMES = ("load_run", "Run")
 
 
 def __getattr__(name: str):
-    """``train``, ``sweep``, ``resume``, ``TrainResult`` and ``train_tabular`` load the host
-    layer (gymnasium) on first use, so importing the pure core does not."""
+    """``train``, ``sweep``, ``resume``, ``TrainResult``, ``train_tabular``, ``load_run`` and
+    ``Run`` load the host layer (gymnasium) on first use, so importing the pure core does not."""
     if name in HOST_NAMES:
         from jaxdqn.host import training
 
         return getattr(training, name)
+    if name in RUN_NAMES:
+        from jaxdqn.host import runs
+
+        return getattr(runs, name)
     if name == "train_tabular":
         from jaxdqn.host import tabular as host_tabular
 
@@ -75,6 +81,7 @@ __all__ = [
     "Replay",
     "ReplayConfig",
     "ReplaySpec",
+    "Run",
     "Sampler",
     "TabularConfig",
     "TrainConfig",
@@ -82,6 +89,7 @@ __all__ = [
     "epsilon_greedy",
     "get_preset",
     "get_tabular_preset",
+    "load_run",
     "make_actor",
     "make_agent",
     "make_core",

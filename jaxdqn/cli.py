@@ -12,6 +12,9 @@
   (``jaxdqn.host.tabular``).
 - ``jaxdqn eval DIR [--episodes N] [--epsilon E] [--checkpoint STEP] [--video PATH]``.
 - ``jaxdqn plot DIR [DIR ...] --out FILE.png [--iqm]``.
+- ``jaxdqn compare DIR [DIR ...] [--metric final|auc] [--json] [--plot FILE.png] [--reps N]
+  [--seed N]``: IQM, bootstrap intervals and the probability of improvement over seeds
+  (``jaxdqn.host.compare``).
 - ``jaxdqn doctor DIR [--json]``: the run's red flags (``jaxdqn.host.doctor``); exit status 0
   when there is none, 1 when there is one or more.
 - ``train`` and ``sweep`` also take ``--coordinator HOST:PORT --num-processes N --process-id I``:
@@ -59,6 +62,7 @@ commands:
   tabular tabular Q-learning and its family on envs with Discrete observations, S seeds in one process
   eval    evaluate every seed of a saved run (a checkpoint, or a tabular run's tables)
   plot    learning curves of one or more runs as a PNG
+  compare compare runs (and sweep settings) over seeds: IQM, 95% bootstrap CIs, probability of improvement
   doctor  the red flags of a run (the DQN debugging checklist): exit 0 when there is none, 1 otherwise"""
 
 
@@ -440,6 +444,64 @@ def plot_command(argv: list[str]) -> int:
     return 0
 
 
+def parse_compare(argv: list[str]) -> argparse.Namespace:
+    from jaxdqn.host.compare import DEFAULT_REPS, METRICS
+
+    parser = argparse.ArgumentParser(
+        prog="jaxdqn compare",
+        description="Compare runs over their seeds, each run folder an entry and each setting of a sweep's folder "
+        "too: per entry the seeds, the mean and the IQM of one score per seed with its 95% stratified bootstrap "
+        "interval, and from the second entry on the probability that it improves on the first, P(X > Y) over "
+        "seed pairs (ties 1/2), with its 95% interval (Agarwal et al. 2021; rliable's definitions). Entries must "
+        "share the env and the evaluation steps.",
+    )
+    parser.add_argument(
+        "run_dirs", nargs="+", metavar="RUN_OR_SWEEP", help="run folders (jaxdqn train --out, jaxdqn sweep --out)"
+    )
+    parser.add_argument(
+        "--metric",
+        choices=METRICS,
+        default="final",
+        help="the score per seed: final, its last eval return (summary.json's final_eval_return); auc, the area "
+        "under its eval curve per env step, trapezoids from its first evaluation to its last divided by the steps "
+        "between them, a mean return over the run that is higher for learning sooner (default final)",
+    )
+    parser.add_argument(
+        "--reps",
+        type=int,
+        default=DEFAULT_REPS,
+        metavar="N",
+        help=f"bootstrap resamples per interval (default {DEFAULT_REPS}, as summary.json's intervals)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="seed of the bootstrap draws (default 0): the same seed, the same output",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument(
+        "--plot",
+        default=None,
+        metavar="FILE.png",
+        help="also draw the eval curves and the IQM intervals side by side into this PNG (the plot extra)",
+    )
+    return parser.parse_args(argv)
+
+
+def compare_command(argv: list[str]) -> int:
+    from jaxdqn.host.compare import compare, report
+
+    args = parse_compare(argv)
+    try:
+        result = compare(args.run_dirs, metric=args.metric, reps=args.reps, seed=args.seed, plot=args.plot)
+    except (ValueError, TypeError) as error:
+        return fail("compare", error)
+    print(json.dumps(result, indent=2) if args.json else report(result))
+    return 0
+
+
 def parse_doctor(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="jaxdqn doctor",
@@ -469,6 +531,7 @@ PARSERS = {
     "tabular": parse_tabular,
     "eval": parse_eval,
     "plot": parse_plot,
+    "compare": parse_compare,
     "doctor": parse_doctor,
 }
 
@@ -491,6 +554,7 @@ COMMANDS = {
     "tabular": tabular_command,
     "eval": eval_command,
     "plot": plot_command,
+    "compare": compare_command,
     "doctor": doctor_command,
 }
 

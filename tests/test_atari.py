@@ -182,8 +182,8 @@ def test_a_run_refuses_eval_envs_that_observe_differently(monkeypatch, tmp_path)
 
     real = envs_module.make_vector_env
 
-    def channels_first_eval(env_id, total, training=True):
-        vec = real(env_id, total, training)
+    def channels_first_eval(env_id, total, training=True, env_cfg=None):
+        vec = real(env_id, total, training, env_cfg)
         if not training:
             space = vec.single_observation_space
             vec.single_observation_space = gym.spaces.Box(0, 255, (4, *space.shape[:2]), np.uint8)

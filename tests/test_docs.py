@@ -122,7 +122,7 @@ PIP = documented("python -m pip") + documented("pip")
 
 def test_the_pages_document_commands_of_every_kind():
     named = {argv[1] for _, argv in JAXDQN}
-    assert {"train", "sweep", "tabular", "eval", "plot", "doctor"} <= named
+    assert {"train", "sweep", "tabular", "eval", "plot", "compare", "doctor"} <= named
     assert len(JAXDQN) >= 30 and PYTHON and PIP
 
 
@@ -232,7 +232,7 @@ def test_the_command_line_reference_is_the_command_lines_help():
     hooks = load_hooks()
     page = hooks.CLI_PAGE.read_text()
     markers = hooks.HELP_BLOCK.findall(page)
-    assert markers == ["", "train", "train --resume DIR", "sweep", "tabular", "eval", "plot", "doctor"]
+    assert markers == ["", "train", "train --resume DIR", "sweep", "tabular", "eval", "plot", "compare", "doctor"]
     assert all(match.group(0).count("```") == 2 for match in hooks.HELP_BLOCK.finditer(page)), "a marker has no block"
 
     def words(markdown: str) -> list[str]:

@@ -71,8 +71,8 @@ def test_the_parser_sees_the_imports():
 def test_a_module_imports_only_its_layer_and_the_layers_below(module):
     allowed = LAYERS[: LAYERS.index(layer_of(module)) + 1]
     above = {name for name in imports_of(module) if layer_of(name) not in allowed}
-    if module == "jaxdqn":  # the package's lazy ``train``/``sweep``/``resume``/``train_tabular`` (its __getattr__)
-        above -= {"jaxdqn.host", "jaxdqn.host.training", "jaxdqn.host.tabular"}
+    if module == "jaxdqn":  # the package's lazy train/sweep/resume/train_tabular/load_run (its __getattr__)
+        above -= {"jaxdqn.host", "jaxdqn.host.training", "jaxdqn.host.tabular", "jaxdqn.host.runs"}
     assert above == set()
 
 

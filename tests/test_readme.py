@@ -10,7 +10,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 TRAIN_COMMAND = "python -m pip install -e . && jaxdqn train --preset cartpole-fast --out runs/quick"
 TEST_INSTALL = 'python -m pip install -e ".[test]"'
 # the modules of the optional extras (pyproject.toml): a base install has none of them
-EXTRA_MODULES = ["matplotlib", "tensorboardX", "moviepy", "pygame", "Box2D", "minatar", "ale_py", "cv2"]
+EXTRA_MODULES = ["matplotlib", "pandas", "tensorboardX", "moviepy", "pygame", "Box2D", "minatar", "ale_py", "cv2"]
 
 
 def test_readme_first_screen_commands():

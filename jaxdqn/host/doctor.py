@@ -17,8 +17,8 @@ import numpy as np
 
 from jaxdqn.config import TrainConfig, train_config_from_dict
 from jaxdqn.host.envs import frame_stack_of, host_obs_dtype, make_env, registered_id
-from jaxdqn.host.plots import read_rows
 from jaxdqn.host.red_flags import CHECKLIST, FLAGS, run_settings_flags
+from jaxdqn.host.runs import read_rows
 
 
 class Diagnosis(NamedTuple):

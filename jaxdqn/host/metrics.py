@@ -77,22 +77,57 @@ def tensorboard_writer_class():
 
 
 def iqm(values, axis: int | None = None):
-    """Interquartile mean: the mean after cutting 25% of the values at each end (as rliable)."""
+    """Interquartile mean: the mean of the middle 50% of the values, after cutting
+    ``floor(N / 4)`` of the ``N`` values at each end (``scipy.stats.trim_mean(x, 0.25)``; rliable's
+    ``aggregate_iqm`` on one task). Over ``axis`` (``None``: all values)."""
     return scipy.stats.trim_mean(np.asarray(values, np.float64), 0.25, axis=axis)
 
 
-def bootstrap_ci(values, statistic=np.mean, level: float = 0.95, resamples: int = 2000, seed: int = 0):
+def probability_of_improvement(x, y, axis: int = -1):
+    """``P(X > Y) + P(X = Y) / 2`` for ``X`` drawn from ``x [..., N]`` and ``Y`` from ``y [..., M]``
+    along ``axis``: the share of the ``N * M`` pairs ``(x_i, y_j)`` with ``x_i > y_j``, ties counting
+    1/2, i.e. the Mann-Whitney ``U`` of ``x`` over ``y`` divided by ``N * M`` (rliable's
+    ``probability_of_improvement`` on one task). 1: every ``x`` beats every ``y``; 0.5: no
+    difference in rank. The leading axes broadcast; returns their shape."""
+    x = np.moveaxis(np.asarray(x, np.float64), axis, -1)[..., :, None]
+    y = np.moveaxis(np.asarray(y, np.float64), axis, -1)[..., None, :]
+    return ((x > y) + 0.5 * (x == y)).mean(axis=(-2, -1))
+
+
+def area_under_curve(steps, values):
+    """``[S]`` per-seed area under the curves ``values [S, T]`` at the ascending ``steps [T]``, per
+    env step: the trapezoid rule over the span, ``(1 / (t_T - t_1)) sum_k (t_(k+1) - t_k)
+    (v_k + v_(k+1)) / 2``, the curve's mean height from its first point to its last (a mean return
+    over the run: higher is learning sooner). With evaluations every ``e`` steps this is
+    ``(sum_k v_k - (v_1 + v_T) / 2) / (T - 1)``; with one evaluation, its value."""
+    steps, values = np.asarray(steps, np.float64), np.asarray(values, np.float64)
+    if len(steps) == 1:
+        return values[:, 0]
+    return np.trapezoid(values, steps, axis=1) / (steps[-1] - steps[0])
+
+
+def bootstrap_ci(
+    values, statistic=np.mean, level: float = 0.95, resamples: int = 2000, seed: int = 0, *, others: tuple = ()
+):
     """Percentile bootstrap confidence interval ``(lo, hi)`` of ``statistic(x, axis=0)`` over
     ``values [N, ...]`` (vectorised over the trailing axes); NaN where ``N < 2``.
 
+    ``lo`` and ``hi`` are the ``(1 - level) / 2`` and ``(1 + level) / 2`` percentiles (linear
+    interpolation) of the statistic over ``resamples`` resamples of the ``N`` values, drawn with
+    replacement; ``seed`` seeds the draws (``scipy.stats.bootstrap``). ``others``: more samples
+    ``[N_k, ...]``, each resampled independently of ``values`` and of each other, for a statistic
+    of several samples, ``statistic(x, *others, axis=0)`` (``probability_of_improvement``): rliable's
+    ``StratifiedIndependentBootstrap`` with one task. NaN where any sample has fewer than 2.
+
     ``statistic`` must take ``axis`` (``np.mean``, ``iqm``, ...).
     """
-    x = np.asarray(values, np.float64)
-    if x.shape[0] < 2:
+    samples = [np.asarray(sample, np.float64) for sample in (values, *others)]
+    x = samples[0]
+    if min(sample.shape[0] for sample in samples) < 2:
         nan = np.full(x.shape[1:], np.nan)
         return (float(nan), float(nan)) if nan.ndim == 0 else (nan, nan)
     ci = scipy.stats.bootstrap(
-        (x,),
+        samples,
         statistic,
         n_resamples=resamples,
         confidence_level=level,

@@ -41,7 +41,7 @@ from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.faults import disk_is_full
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
-from jaxdqn.host.plots import read_rows
+from jaxdqn.host.runs import read_rows
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule
 from jaxdqn.replay import make_replay
