@@ -174,22 +174,24 @@ class TrainFlags:
     processes: Annotated[ProcessFlags, tyro.conf.arg(name="")] = dataclasses.field(default_factory=ProcessFlags)
 
 
-def parse_train_config(argv: list[str]) -> TrainConfig:
-    """``TrainConfig`` from train flags; ``--preset`` supplies the defaults. The multi-host
-    flags are for ``split_process_flags`` to take out first: ``ValueError`` when they are left."""
+def parse_with_preset(argv: list[str], flags_class, preset_of, config_class, prog: str, description: str):
+    """``flags_class`` (``TrainFlags``, ``TabularFlags``) parsed from ``argv`` by tyro, its
+    ``config`` defaulting to the settings of ``--preset NAME`` (``preset_of(NAME)``, read first)
+    or to ``config_class()``."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--preset", default=None)
     known, _ = pre.parse_known_args(argv)
-    default = get_preset(known.preset) if known.preset else TrainConfig()
-    description = "Train DQN-family agents on many seeds in one process (--resume DIR: continue a saved run)."
+    default = preset_of(known.preset) if known.preset else config_class()
     reflow_config_help()
-    flags = tyro.cli(
-        TrainFlags,
-        default=TrainFlags(preset=known.preset, config=default),
-        args=argv,
-        prog="jaxdqn train",
-        description=description,
-    )
+    default_flags = flags_class(preset=known.preset, config=default)
+    return tyro.cli(flags_class, default=default_flags, args=argv, prog=prog, description=description)
+
+
+def parse_train_config(argv: list[str]) -> TrainConfig:
+    """``TrainConfig`` from train flags; ``--preset`` supplies the defaults. The multi-host
+    flags are for ``split_process_flags`` to take out first: ``ValueError`` when they are left."""
+    description = "Train DQN-family agents on many seeds in one process (--resume DIR: continue a saved run)."
+    flags = parse_with_preset(argv, TrainFlags, get_preset, TrainConfig, "jaxdqn train", description)
     if flags.processes != ProcessFlags():
         raise ValueError("the multi-host flags are read by jaxdqn.cli.split_process_flags (as main does), first")
     return flags.config
@@ -377,19 +379,8 @@ class TabularFlags:
 
 def parse_tabular(argv: list[str]) -> tuple[TabularConfig, bool]:
     """``(TabularConfig, report)`` from tabular flags; ``--preset`` supplies the defaults."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default=None)
-    known, _ = pre.parse_known_args(argv)
     description = "Tabular Q-learning, SARSA, Expected SARSA or Double Q-learning, many seeds in one process."
-    default = get_tabular_preset(known.preset) if known.preset else TabularConfig()
-    reflow_config_help()
-    flags = tyro.cli(
-        TabularFlags,
-        default=TabularFlags(preset=known.preset, config=default),
-        args=argv,
-        prog="jaxdqn tabular",
-        description=description,
-    )
+    flags = parse_with_preset(argv, TabularFlags, get_tabular_preset, TabularConfig, "jaxdqn tabular", description)
     return flags.config, flags.report
 
 

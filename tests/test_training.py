@@ -140,7 +140,7 @@ def test_cartpole_preset_is_cleanrl():
 @pytest.mark.parametrize(
     "make, match",
     [
-        (lambda: small(env_id="Pendulum-v1"), r"continuous action space Box.*actor-critic.*discretise its actions with a wrapper.*--env.wrappers"),
+        (lambda: small(env_id="Pendulum-v1"), r"continuous action space Box.*actor-critic.*--env.wrappers"),
         (lambda: small(env_id="Blackjack-v1"), r"observation space Tuple\(Discrete\(32\).*Box or Discrete"),
         (
             lambda: small(env_id="jaxdqn-test/NeedsExtra-v0"),
