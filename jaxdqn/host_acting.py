@@ -5,8 +5,8 @@ At batch 1 a jitted call of a small network pays XLA's per-kernel latency for ev
 plus a round trip to fetch its result, while the same numpy matmuls cost a fraction of that with
 no round trip at all. So where every module of a network has a numpy forward (``numpy_forward``)
 the loop acts in numpy on a host copy of the acting parameters, made once per update (they are
-one update old, so copying them never waits for the update in flight); other networks (CNNs)
-act on device.
+one update old, so copying them never waits for the update in flight); other networks (the
+Nature CNN, whose frames make numpy's forward slower than the jitted one) act on device.
 
 ``numpy_forward(module)`` returns ``bind(params) -> forward``, where ``params`` is the module's
 flax parameter subtree with a leading member axis ``S`` (``[S, *shape]``; vectors as ``[S, 1, n]``,
@@ -14,10 +14,11 @@ to broadcast over the batch), and ``forward(x [S, N, ...], noise) -> y``, where 
 module's subtree of the ``"noise"`` collection of noisy layers (leaves ``[S, N, n]``: one draw per
 row), passed only to a module with noisy layers, so ``forward(x)`` serves a module without;
 ``numpy_forward`` gives ``None`` where the module has none. Binding once per update leaves the
-per-step call with the matmuls alone (no lookups). MLP torsos, ``QHead``, ``DuelingHead``,
-``CategoricalHead`` and ``QNetwork`` have one (``dense`` reads their ``Dense`` and ``NoisyDense``
-layers); a new torso or head declares one with ``@register_numpy_forward(MyHead)``, a builder
-``module -> bind | None``. It must equal the flax module up to float32 rounding. The registry
+per-step call with the matmuls alone (no lookups). MLP torsos, the MinAtar CNN (its convolution
+as one matmul over shifted views, ``conv_valid``), ``QHead``, ``DuelingHead``, ``CategoricalHead``
+and ``QNetwork`` have one (``dense`` reads their ``Dense`` and ``NoisyDense`` layers); a new torso
+or head declares one with ``@register_numpy_forward(MyHead)``, a builder ``module -> bind |
+None``. It must equal the flax module up to float32 rounding. The registry
 matches the exact type, not its bases: a subclass that changes ``__call__`` must not act with its
 parent's arithmetic.
 
@@ -41,12 +42,14 @@ from jaxdqn.networks import (
     MLP,
     CategoricalHead,
     DuelingHead,
+    MinAtarCNN,
     QHead,
     QNetwork,
     dueling,
     expected_q,
     noise_shapes,
     param_shapes,
+    shifted_views,
     tree_size,
 )
 
@@ -143,6 +146,36 @@ def _mlp(module: MLP):
             for name, layer in layers:
                 x = activation(layer(x, noise[name]))
             return x
+
+        return forward
+
+    return bind
+
+
+def conv_valid(layer: dict) -> Callable:
+    """``x [S, N, H, W, C] -> [S, N, H-k+1, W-k+1, F]``: a flax ``Conv`` subtree ``{kernel [S, k,
+    k, C, F], bias [S, 1, F]}`` at stride 1, VALID, as ``ShiftedViewConv`` computes it: one
+    matmul per member over the ``k * k`` shifted views of ``x`` (``shifted_views``)."""
+    kernel, bias = layer["kernel"], layer["bias"]
+    size, features = kernel.shape[1], kernel.shape[-1]
+    rows = kernel.reshape(kernel.shape[0], -1, features)  # [S, k * k * C, F]
+
+    def forward(x):
+        patches = shifted_views(x, size, np)  # [S, N, H', W', k * k * C]
+        out = np.matmul(patches.reshape(patches.shape[0], -1, patches.shape[-1]), rows) + bias
+        return out.reshape(*patches.shape[:-1], features)
+
+    return forward
+
+
+@register_numpy_forward(MinAtarCNN)
+def _minatar_cnn(module: MinAtarCNN):
+    def bind(params):
+        conv, layer = conv_valid(params["Conv_0"]), dense(params["Dense_0"])
+
+        def forward(x, noise=None):
+            h = np.maximum(conv(x), ZERO)
+            return np.maximum(layer(h.reshape(*h.shape[:2], -1), part(noise, "Dense_0")), ZERO)
 
         return forward
 
@@ -257,8 +290,8 @@ class HostQ:
             parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
             raise ValueError(
                 f"network with {parts}: host acting needs a numpy forward for each of its modules "
-                f"(jaxdqn.host_acting: MLP torsos with an activation in {sorted(ACTIVATIONS)}, QHead, "
-                "DuelingHead, CategoricalHead; declare one for another module with register_numpy_forward); "
+                f"(jaxdqn.host_acting: MLP torsos with an activation in {sorted(ACTIVATIONS)}, the MinAtar CNN, "
+                "QHead, DuelingHead, CategoricalHead; declare one for another module with register_numpy_forward); "
                 "other networks act on device."
             )
         self.bind_forward = forward

@@ -114,15 +114,45 @@ class MLP(nn.Module):
         return x
 
 
+def shifted_views(x, size: int, xp=jnp):
+    """The ``size x size`` patches of ``x [..., H, W, C]`` as ``[..., H - size + 1, W - size + 1,
+    size * size * C]``: the shifted views ``x[..., i:, j:, :]`` side by side, so patch entry
+    ``(i, j, c)`` sits at ``(i * size + j) * C + c``, the order of a flax ``Conv`` kernel's
+    ``(size, size, C)`` axes flattened. Numpy (``xp=np``, host acting) and jnp share it."""
+    out_h, out_w = x.shape[-3] - size + 1, x.shape[-2] - size + 1
+    return xp.concatenate([x[..., i : i + out_h, j : j + out_w, :] for i in range(size) for j in range(size)], -1)
+
+
+class ShiftedViewConv(nn.Module):
+    """``nn.Conv(features, (size, size), strides=1, padding="VALID")`` as one matmul over the
+    shifted views of its input (im2col, ``shifted_views``): ``[B, H, W, C] -> [B, H - size + 1,
+    W - size + 1, features]``. Its parameters are ``nn.Conv``'s (``kernel [size, size, C,
+    features]``, ``bias [features]``, the same initialisers, so the same draws under the same
+    name) and so is its output, up to float rounding. On CPU, XLA's own convolution of MinAtar's
+    small frames costs more than this matmul once several members are vmapped (measured in
+    ``benchmarks/RESULTS.md``), and about the same for one."""
+
+    features: int
+    size: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel_shape = (self.size, self.size, x.shape[-1], self.features)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), kernel_shape)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return shifted_views(x, self.size) @ kernel.reshape(-1, self.features) + bias
+
+
 class MinAtarCNN(nn.Module):
     """The MinAtar DQN torso (Young & Tian 2019): Conv 16 3x3 stride 1 (VALID) + ReLU, flatten,
-    Dense 128 + ReLU. ``[B, 10, 10, C] -> [B, 128]``."""
+    Dense 128 + ReLU. ``[B, 10, 10, C] -> [B, 128]``. The convolution is ``ShiftedViewConv``
+    (``nn.Conv``'s parameters and arithmetic, lowered as one matmul)."""
 
     noisy_sigma0: float | None = None
 
     @nn.compact
     def __call__(self, x):
-        x = relu(nn.Conv(16, (3, 3), strides=1, padding="VALID")(x))
+        x = relu(ShiftedViewConv(16, 3, name="Conv_0")(x))
         return relu(dense(128, self.noisy_sigma0, "Dense_0")(x.reshape((x.shape[0], -1))))
 
 

@@ -75,11 +75,40 @@ def test_layer_offsets_are_exact_past_float32_integers():
     assert host_q.layout == expected
 
 
-def test_cnn_networks_act_on_device_and_host_q_says_why():
-    network = make_network(NetworkConfig(), 4, obs_shape=(10, 10, 4))
+def test_the_nature_cnn_acts_on_device_and_host_q_says_why():
+    network = make_network(NetworkConfig(), 4, obs_shape=(84, 84, 4))
     assert not supports(network) and supports(make_network(NetworkConfig(), 4))
     with pytest.raises(ValueError, match="host acting needs a numpy forward for each of its modules"):
-        host_q_of(network, np.zeros((10, 10, 4), bool))
+        host_q_of(network, np.zeros((84, 84, 4), np.uint8))
+
+
+@pytest.mark.parametrize(
+    "head", [{}, {"dueling": True}, {"distributional": True}], ids=["q-head", "dueling", "distributional"]
+)
+def test_the_minatar_cnn_on_the_host_equals_the_flax_network(head):
+    network = make_network(NetworkConfig(**head), 6, obs_shape=(10, 10, 4))
+    assert supports(network)
+    obs = np.random.default_rng(2).random((3, 5, 10, 10, 4)) < 0.2  # [S, N, H, W, C] bool grids
+    flat, trees = members(network, obs, 3)
+    host_q = host_q_of(network, obs[0, 0])
+    host_q.bind(flat)
+    expected = np.stack([np.asarray(network.apply(tree, obs[s])) for s, tree in enumerate(trees)])
+    assert host_q(obs).shape == (3, 5, 6)
+    np.testing.assert_allclose(host_q(obs), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_the_shifted_view_convolution_is_flax_conv():
+    conv = nn.Conv(7, (3, 3), padding="VALID")
+    x = np.random.default_rng(3).normal(size=(2, 4, 9, 6, 5)).astype(np.float32)  # [S, N, H, W, C]
+    trees = [conv.init(jax.random.key(s), x[s]) for s in range(2)]
+    layer = {
+        "kernel": np.stack([np.asarray(t["params"]["kernel"]) for t in trees]),
+        "bias": np.stack([np.asarray(t["params"]["bias"])[None] for t in trees]),
+    }
+    expected = np.stack([np.asarray(conv.apply(t, x[s])) for s, t in enumerate(trees)])
+    got = host_acting.conv_valid(layer)(x)
+    assert got.shape == (2, 4, 7, 4, 7)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
 
 
 class HalvedQHead(QHead):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxdqn.config import NetworkConfig
-from jaxdqn.networks import MinAtarCNN, make_network, pick_torso, relu, scale_inputs
+from jaxdqn.networks import MinAtarCNN, ShiftedViewConv, make_network, pick_torso, relu, scale_inputs
 
 
 def test_mlp_sizes_and_activation():
@@ -90,3 +90,22 @@ def test_inputs_are_scaled_on_device_by_dtype():
     np.testing.assert_allclose(scale_inputs(jnp.array([0, 51, 255], jnp.uint8)), [0.0, 0.2, 1.0], rtol=1e-6)
     np.testing.assert_array_equal(scale_inputs(jnp.array([True, False])), [1.0, 0.0])
     np.testing.assert_array_equal(scale_inputs(jnp.array([-3.0, 7.5])), [-3.0, 7.5])
+
+
+@pytest.mark.parametrize(("shape", "features", "size"), [((3, 10, 10, 4), 16, 3), ((2, 9, 7, 5), 6, 2)])
+def test_the_shifted_view_convolution_is_flax_conv_forward_and_backward(shape, features, size):
+    """``ShiftedViewConv`` (the MinAtar CNN's lowering) draws ``nn.Conv``'s parameters under the
+    same name, and computes its output and its gradients up to float rounding."""
+    x = jax.random.normal(jax.random.key(1), shape)
+    conv = nn.Conv(features, (size, size), padding="VALID", name="Conv_0")
+    shifted = ShiftedViewConv(features, size, name="Conv_0")
+    params = conv.init(jax.random.key(0), x)
+    same = shifted.init(jax.random.key(0), x)
+    jax.tree.map(np.testing.assert_array_equal, same, params)
+
+    def loss(module):
+        return lambda p: jnp.sum(jnp.sin(module.apply(p, x)))
+
+    np.testing.assert_allclose(shifted.apply(params, x), conv.apply(params, x), rtol=1e-5, atol=1e-5)
+    grads = jax.grad(loss(shifted))(params), jax.grad(loss(conv))(params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), *grads)

@@ -251,14 +251,17 @@ def test_noisy_network_noise_changes_q_and_none_means_the_mean_weights():
 
 @pytest.mark.parametrize("noisy", [False, True])
 @pytest.mark.parametrize("dueling", [False, True])
-def test_host_acting_gives_the_device_actions_for_distributional_and_noisy_mlps(noisy, dueling):
+@pytest.mark.parametrize("obs_shape", [(6,), (10, 10, 4)], ids=["mlp", "minatar-cnn"])
+def test_host_acting_gives_the_device_actions_for_distributional_and_noisy_networks(noisy, dueling, obs_shape):
     cfg = NetworkConfig(hidden_sizes=(32, 16), dueling=dueling, distributional=True, num_atoms=21, noisy=noisy)
-    net = make_network(cfg, 4, (6,))
+    net = make_network(cfg, 4, obs_shape)
     agent = make_agent(AgentConfig(), net, make_optimizer(OptimizerConfig()))
-    states = jax.vmap(agent.init, in_axes=(0, None))(jax.random.split(jax.random.key(0), 3), np.zeros(6, np.float32))
+    grid = len(obs_shape) == 3  # MinAtar's bool grids
+    example = np.zeros(obs_shape, bool if grid else np.float32)
+    states = jax.vmap(agent.init, in_axes=(0, None))(jax.random.split(jax.random.key(0), 3), example)
     rng = np.random.default_rng(5)
-    obs = rng.normal(size=(3, 50, 6)).astype(np.float32)
-    size = agent.q_values.noise_size((6,), np.float32)
+    obs = rng.random((3, 50, *obs_shape)) < 0.2 if grid else rng.normal(size=(3, 50, *obs_shape)).astype(np.float32)
+    size = agent.q_values.noise_size(obs_shape, example.dtype)
     noise = np.asarray(noise_factors(jax.random.key(6), (3, 50, size))) if noisy else None
     device = np.asarray(jax.vmap(agent.q_values.apply)(states.params, obs, noise))
     host_q = HostQ(net, agent.params_tree, obs[0, 0], noise_tree=agent.q_values.noise_tree)
