@@ -23,7 +23,7 @@ from pathlib import Path
 from returns import curves_png
 
 from jaxdqn.host.metrics import iqm
-from jaxdqn.host.plots import load_curves
+from jaxdqn.host.runs import load_curves
 
 GAMES = ("Breakout-v1", "SpaceInvaders-v1")
 

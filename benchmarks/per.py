@@ -20,7 +20,7 @@ from pathlib import Path
 from returns import curves_png, train_preset
 
 from jaxdqn.host.metrics import area_under_curve
-from jaxdqn.host.plots import load_curves
+from jaxdqn.host.runs import load_curves
 
 PAIRS = {
     "cartpole": (("cartpole-fast", "cartpole-per"), ["--total-steps", "100000", "--loop.eval-every", "5000"]),

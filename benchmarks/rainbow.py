@@ -25,7 +25,7 @@ from pathlib import Path
 from returns import curves_png, train_preset
 
 from jaxdqn.host.metrics import area_under_curve
-from jaxdqn.host.plots import load_curves
+from jaxdqn.host.runs import load_curves
 
 # CleanRL's published c51_jax.py returns (3 seeds, 500k steps)
 CLEANRL_C51 = {"CartPole-v1": (491.07, 9.70), "Acrobot-v1": (-86.74, 2.19), "MountainCar-v0": (-174.30, 36.35)}

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdqn.host.plots import load_curves, new_figure, plot_curve, save_figure, seed_statistic
+from jaxdqn.host.plots import new_figure, plot_curve, save_figure, seed_statistic
 from jaxdqn.host.red_flags import mean_return_to_go
+from jaxdqn.host.runs import load_curves
 
 ROOT = Path("runs/red_flags")
 PLOTS = Path(__file__).parent / "plots"

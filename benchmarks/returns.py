@@ -19,7 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from jaxdqn.host.plots import load_curves, new_figure, plot_curve, save_figure
+from jaxdqn.host.plots import new_figure, plot_curve, save_figure
+from jaxdqn.host.runs import load_curves
 
 CLEANRL = {"CartPole-v1": (498.38, 2.29), "Acrobot-v1": (-88.89, 1.56), "MountainCar-v0": (-188.90, 11.78)}
 ROOT = Path("runs/returns")

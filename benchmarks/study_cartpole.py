@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxdqn.host.metrics import area_under_curve, bootstrap_ci, iqm
-from jaxdqn.host.plots import load_curves
+from jaxdqn.host.runs import load_curves
 from jaxdqn.host.sweeps import setting_label
 
 ROOT = Path("runs/study")
