@@ -12,9 +12,10 @@ peers measured in the same run:
   replay (``bare us`` per member-update). ``x bare`` is ``train_step`` per seed over the bare
   update per member times ``gradient_steps``: what the step cycle costs beyond the update.
 
-The observations are real ones from the preset's env.
+With ``--torch`` (CNN presets), also PyTorch's update of the same network on 2 threads, and
+``x torch``: ``train_step`` per seed over it. The observations are real ones from the preset's env.
 
-    python benchmarks/step_costs.py [--preset cartpole] [--seeds 1 8 16] [--calls 2000]
+    python benchmarks/step_costs.py [--preset cartpole] [--seeds 1 8 16] [--calls 2000] [--torch]
 """
 
 from __future__ import annotations
@@ -121,6 +122,42 @@ def bare_batch(cfg, num_seeds: int, obs_shape, obs_dtype, num_actions: int) -> B
     )
 
 
+def torch_update_us(obs_shape, num_actions: int, batch_size: int, calls: int, threads: int = 2) -> float | None:
+    """Microseconds per update of the same CNN DQN in PyTorch (``threads`` threads): the MinAtar
+    paper's network for small grids, the Nature DQN's for frames; batch ``batch_size``, Huber loss
+    against a target network, centred RMSProp; ``None`` where torch is not installed."""
+    try:
+        import torch
+        from torch import nn
+    except ImportError:
+        return None
+    torch.set_num_threads(threads)
+    height, _, channels = obs_shape
+
+    def network():
+        if height < 36:  # the MinAtar CNN (jaxdqn.networks.MinAtarCNN)
+            torso = [nn.Conv2d(channels, 16, 3), nn.ReLU(), nn.Flatten(), nn.Linear(16 * (height - 2) ** 2, 128)]
+        else:  # the Nature CNN (jaxdqn.networks.NatureCNN)
+            torso = [nn.Conv2d(channels, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU()]
+            torso += [nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(3136, 512)]
+        return nn.Sequential(*torso, nn.ReLU(), nn.Linear(torso[-1].out_features, num_actions))
+
+    online, target = network(), network()
+    optimizer = torch.optim.RMSprop(online.parameters(), lr=2.5e-4, alpha=0.95, eps=0.01, centered=True)
+    obs, next_obs = (torch.rand(batch_size, channels, height, height) for _ in range(2))
+    actions, rewards = torch.randint(0, num_actions, (batch_size, 1)), torch.rand(batch_size)
+
+    def update():
+        with torch.no_grad():
+            bootstrap = rewards + 0.99 * target(next_obs).max(1)[0]
+        loss = nn.functional.smooth_l1_loss(online(obs).gather(1, actions)[:, 0], bootstrap)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    return per_call_us(update, calls)
+
+
 def main() -> None:
     # Run as a script, this folder comes first on sys.path, and its minatar.py (the MinAtar
     # benchmark) would shadow the minatar package that the MinAtar preset's envs import.
@@ -130,6 +167,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 16])
     parser.add_argument("--calls", type=int, default=2000)
     parser.add_argument("--preset", default="cartpole")
+    parser.add_argument("--torch", action="store_true", help="also time PyTorch's update of the same CNN (2 threads)")
     args = parser.parse_args()
 
     trivial = jax.jit(lambda x: x + 1)
@@ -141,8 +179,18 @@ def main() -> None:
     print(f"floor (trivial jitted call, result fetched): {floor:.1f} us")
     header = ("S", 4), ("host act us", 12), ("device act us", 14), ("x floor", 8), ("train_step us", 14)
     header += ("per seed us", 12), ("bare us", 10), ("x bare", 7)
-    print(" ".join(f"{name:>{width}}" for name, width in header))
     cfg = get_preset(args.preset)
+    torch_us = None
+    if args.torch:
+        envs = HostEnvs(cfg.env_id, 1, 1, seed=0)
+        torch_us = torch_update_us(envs.obs_shape, envs.num_actions, cfg.replay.batch_size, max(20, args.calls // 10))
+        envs.close()
+        print(
+            "PyTorch's update of the same network, 2 threads: "
+            + ("not installed" if torch_us is None else f"{torch_us:.1f} us")
+        )
+        header += (("x torch", 8),) if torch_us else ()
+    print(" ".join(f"{name:>{width}}" for name, width in header))
     for num_seeds in args.seeds:
         host_act, device_act, train, bare_update = step_calls(cfg, num_seeds)
         host_us = f"{per_call_us(host_act, args.calls):.1f}" if host_act else "-"
@@ -153,6 +201,7 @@ def main() -> None:
         print(
             f"{num_seeds:>4} {host_us:>12} {device_us:>14.1f} {device_us / floor:>8.1f} {train_us:>14.1f} "
             f"{per_seed:>12.1f} {bare_us:>10.1f} {per_seed / (bare_us * cfg.loop.gradient_steps):>7.2f}"
+            + (f" {per_seed / (torch_us * cfg.loop.gradient_steps):>8.2f}" if torch_us else "")
         )
 
 
