@@ -5,10 +5,11 @@ the one gradient step every learner shares: the weighted loss, the optimiser, th
 Variants are chosen by Python ``if`` when the functions are built (the learner: double or not,
 Huber or L2); dueling lives in the network's head and n-step in the batch (``r_t``/``discount_t``
 arrive folded by the replay), so one update serves every combination. Parameters are flax's own
-tree (``{"params": {...}}``, each leaf ``[*shape]``): the update reads each kernel where it lies
-and writes its gradient in the kernel's layout. A flat ``[P]`` vector, one array per call, made
-XLA copy the large kernels out of it for every network pass and the gradients back into it on
-every update.
+tree (``{"params": {...}}``) held as a ``jaxdqn.packing.Packed``: its small leaves (biases,
+small kernels) in one vector, its large kernels whole, so the update reads each large kernel
+where it lies and writes its gradient in the kernel's layout, while a network of many small
+layers crosses each jitted call as one array or a few. The target copy and the optimiser's
+moments are ``Packed`` of the same layout; ``QFunction`` takes either form.
 
 Learners and acting read the network through a ``QFunction``: ``q(params, obs, key=None)`` is Q
 (for a distributional head, the expectation of its distribution), ``q.logits`` the categorical
@@ -35,6 +36,7 @@ import optax
 from jaxdqn.config import AgentConfig, OptimizerConfig
 from jaxdqn.learners import Learner, make_learner
 from jaxdqn.networks import noise_factors, noise_shapes, tree_size
+from jaxdqn.packing import pack, unpacked
 from jaxdqn.types import AgentState, Batch, Hyper
 
 
@@ -53,7 +55,7 @@ class Agent(NamedTuple):
     - ``q_values(params, obs [N, *obs_shape], key=None) -> [N, A]``: the ``QFunction``
       (``q_values.logits``, ``q_values.noise_size``, ``noise=`` for explicit network noise)
     - ``network``: the flax module, ``network.apply(params, obs) -> [N, A]`` (``params``:
-      ``AgentState.params``, the tree ``{"params": ...}``)
+      ``AgentState.params.unpack()``, the tree ``{"params": ...}``)
     - ``learner``: the ``jaxdqn.learners.Learner`` that ``update`` minimises
     """
 
@@ -83,8 +85,8 @@ def unravel(shapes, flat):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class QFunction:
-    """The network's read-outs on its parameters (the flax tree ``{"params": ...}``), as learners
-    and acting call them.
+    """The network's read-outs on its parameters (the flax tree ``{"params": ...}``, or a
+    ``Packed`` of it), as learners and acting call them.
 
     - ``q(params, obs [N, *obs_shape], key=None) -> Q [N, A]``; with ``key``, the noisy layers
       use one fresh draw of noise (``draw_noise``), else their mean weights
@@ -121,7 +123,7 @@ class QFunction:
         return noise_factors(key, (size,)) if size else None
 
     def apply(self, params, obs, noise=None, method=None):
-        variables = params
+        variables = unpacked(params)
         if noise is not None and self.noise_size(obs.shape[1:], obs.dtype):
             variables = {**variables, "noise": self.noise_tree(noise, obs)}
         return self.network.apply(variables, obs, method=method)
@@ -165,12 +167,12 @@ RESERVED_METRICS = frozenset({"loss", "grad_norm", "td_nonfinite", "step", "seed
 
 
 def init_state(key, example_obs, hyper: Hyper | None = None, *, network: nn.Module, optimizer) -> AgentState:
-    """One member's ``AgentState``: fresh parameters (the flax tree; the target a copy), the
+    """One member's ``AgentState``: fresh parameters (the flax tree, ``Packed``; the target a copy), the
     optimiser's state and, given ``hyper``, its learning rate and clipping norm in the optimiser
     state (an ``optax.inject_hyperparams`` state, ``make_optimizer``) and ``hyper`` packed."""
     example_obs = jnp.asarray(example_obs)[None]
     net_key, key = jax.random.split(key)
-    params = {"params": network.init(net_key, example_obs)["params"]}
+    params = pack({"params": network.init(net_key, example_obs)["params"]})
     opt_state = optimizer.init(params)
     if hyper is not None:
         for name in ("learning_rate", "max_grad_norm"):

@@ -23,7 +23,8 @@ matches the exact type, not its bases: a subclass that changes ``__call__`` must
 parent's arithmetic.
 
 ``HostQ(network, example_obs, noise_tree=None)``: ``bind(params)`` takes the members' parameter
-tree (``{"params": ...}``, leaves ``[S, *shape]``, numpy) as it is, and ``__call__(obs [S, N,
+tree (``{"params": ...}``, leaves ``[S, *shape]``, numpy, or a ``Packed`` of it, whose leaves are
+views of its vectors) as it is, and ``__call__(obs [S, N,
 *obs_shape], noise [S, N, D] | None)`` returns ``Q [S, N, A]`` float32 (``noise_tree``,
 ``QFunction.noise_tree``, reads where each layer's factors sit in a noisy network's flat noise).
 """
@@ -52,6 +53,7 @@ from jaxdqn.networks import (
     shifted_views,
     tree_size,
 )
+from jaxdqn.packing import Packed
 
 
 def _gelu(x):
@@ -292,7 +294,7 @@ def host_array(array: jax.Array, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def host_params(params, out=None):
-    """The members' parameter tree in numpy for ``HostQ.bind``, leaf by leaf as ``host_array``
+    """The members' parameters (a tree or ``Packed``) in numpy for ``HostQ.bind``, leaf by leaf as ``host_array``
     (``out``: the tree this returned last time, whose buffers are reused)."""
     if out is None:
         return jax.tree.map(host_array, params)
@@ -332,10 +334,12 @@ class HostQ:
         self.bound: Callable = self.unbound  # (obs, noise tree) -> Q, bound to the parameters by bind
 
     def bind(self, params) -> None:
-        """Act with ``params`` (the members' tree, leaves ``[S, *shape]`` numpy) from now on. The
+        """Act with ``params`` (the members' tree, leaves ``[S, *shape]`` numpy, or its
+        ``Packed``) from now on. The
         leaves are used as they are (vectors viewed as ``[S, 1, n]``), so binding copies nothing:
         ``params`` must not change while bound (the loop binds parameters that no program
         donates, ``host_params``)."""
+        params = params.unpack() if isinstance(params, Packed) else params
         leaves, treedef = cast(tuple[list, Any], jax.tree.flatten(params))
         if (
             treedef != self.treedef

@@ -60,12 +60,13 @@ class AgentState(NamedTuple):
     """Learner state of one seed.
 
     Parameters are flax's tree ``{"params": {...}}`` (leaves ``[*shape]`` float32), as
-    ``network.init`` makes it: the update reads and writes each leaf in place.
+    ``network.init`` makes it, held as a ``jaxdqn.packing.Packed`` (``.unpack()`` gives the
+    tree): its small leaves cross each jitted call as one vector.
     """
 
-    params: Any  # the flax tree {'params': ...}, online network
-    target_params: Any  # the same tree, target network
-    opt_state: Any  # optax state over the parameter tree
+    params: Any  # Packed flax tree {'params': ...}, online network
+    target_params: Any  # the same, target network
+    opt_state: Any  # optax state over the Packed parameters
     step: jax.Array  # [] int32, gradient updates done
     key: jax.Array  # [] typed PRNG key of the learner (for agents whose update draws noise)
     hyper: Any = None  # [K] float32 packed ``Hyper`` of this member, or None: the agent's config values.

@@ -45,7 +45,7 @@ def test_init_state():
     jax.tree.map(np.testing.assert_array_equal, state.params, state.target_params)
     assert state.step.dtype == jnp.int32 and int(state.step) == 0
     expected = agent.network.init(jax.random.key(1), jnp.zeros((1, 4)))
-    assert jax.tree.structure(state.params) == jax.tree.structure({"params": expected["params"]})
+    assert jax.tree.structure(state.params.unpack()) == jax.tree.structure({"params": expected["params"]})
 
 
 def test_update_returns_td_and_metrics_and_syncs_target_on_period():

@@ -30,6 +30,18 @@ def member_rows(rows, setting):
     return [{k: v for k, v in r.items() if k != "setting"} for r in rows if r["setting"] == setting]
 
 
+def assert_rows_match(rows, expected):
+    """The same rows, float metrics to float32 rounding: a sum over one member's gradient may
+    round otherwise in a program over another number of members."""
+    assert [sorted(r) for r in rows] == [sorted(r) for r in expected]
+    for row, want in zip(rows, expected, strict=True):
+        for key, value in row.items():
+            if isinstance(value, float):
+                np.testing.assert_allclose(value, want[key], rtol=1e-6, err_msg=key)
+            else:
+                assert value == want[key], key
+
+
 def test_a_sweep_member_equals_the_plain_run_of_its_setting(tmp_path):
     base = dataclasses.replace(
         get_preset("cartpole-per"),
@@ -48,7 +60,7 @@ def test_a_sweep_member_equals_the_plain_run_of_its_setting(tmp_path):
             flat(swept.state.agent.params)[2 * k : 2 * k + 2], flat(plain.state.agent.params), rtol=1e-6
         )
         plain_rows = [json.loads(line) for line in (tmp_path / f"plain{k}" / "metrics.jsonl").read_text().splitlines()]
-        assert member_rows(rows, k) == plain_rows
+        assert_rows_match(member_rows(rows, k), plain_rows)
         assert swept.summary["final_eval_return"][2 * k : 2 * k + 2] == plain.summary["final_eval_return"]
     # the two settings really differ
     assert not np.allclose(flat(swept.state.agent.params)[:2], flat(swept.state.agent.params)[2:])

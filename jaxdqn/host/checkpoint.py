@@ -1,7 +1,8 @@
 """Orbax checkpoints of a whole run: ``RUN/checkpoints/STEP/`` with five items.
 
 - ``agent``: the agents of all seeds (params, target, optimiser, update count, key), alone so
-  that evaluation reads only them.
+  that evaluation reads only them; saved unpacked (``jaxdqn.packing.unpacked``: flax's parameter
+  tree, leaf by leaf) and packed again on restore with the template's layout.
 - ``train_state``: the rest of the ``TrainState`` (replay storage, cursor, sum tree and max
   priority; actor and noise block; pending TD errors). RNG keys are saved as
   ``jax.random.key_data`` and both items are restored onto the devices and key types of a
@@ -46,6 +47,7 @@ import orbax.checkpoint as ocp
 from jaxdqn.host import distributed
 from jaxdqn.host.faults import RunFault, cause_line, disk_is_full
 from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
+from jaxdqn.packing import packed_like, unpacked
 from jaxdqn.types import Hyper, TrainState
 
 CHECKPOINTS = "checkpoints"
@@ -216,7 +218,7 @@ class RunCheckpoints:
             self.manager.save(
                 step,
                 args=ocp.args.Composite(
-                    agent=ocp.args.StandardSave(savable(state.agent)),
+                    agent=ocp.args.StandardSave(savable(unpacked(state.agent))),
                     train_state=ocp.args.StandardSave(savable(without_agent(state))),
                     loop=ocp.args.StandardSave(savable(loop.to_tree())),
                     meta=ocp.args.JsonSave(meta),
@@ -237,7 +239,7 @@ class RunCheckpoints:
         restored = self.manager.restore(
             step,
             args=ocp.args.Composite(
-                agent=ocp.args.StandardRestore(savable(template.agent)),
+                agent=ocp.args.StandardRestore(savable(unpacked(template.agent))),
                 train_state=ocp.args.StandardRestore(savable(without_agent(template))),
                 loop=ocp.args.StandardRestore(self.target(step, "loop", sharded=True)),
                 meta=ocp.args.JsonRestore(),
@@ -246,7 +248,7 @@ class RunCheckpoints:
         meta = own_meta(restored.meta)
         meta["envs"] = None if meta["envs"] is None else base64.b64decode(meta["envs"])
         rest, agent, loop = local_part(restored.train_state), local_part(restored.agent), local_part(restored.loop)
-        state = like_template(rest._replace(agent=agent), template)
+        state = like_template(rest._replace(agent=packed_like(template.agent, agent)), template)
         return Restored(state, LoopState.from_tree(loop), meta)
 
     def check_layout(self, step: int) -> None:
