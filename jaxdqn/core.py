@@ -53,9 +53,12 @@ from jaxdqn import members, tabular
 from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent, QFunction
 from jaxdqn.host_acting import HostQ, supports
+from jaxdqn.kernels import threefry
 from jaxdqn.members import MemberSpec
 from jaxdqn.replay import Replay
 from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
+
+threefry.unroll_on_cpu()  # the same random bits, without a loop per draw (jaxdqn.kernels.threefry)
 
 # For programs that run once (``init``): unoptimised code generation compiles several times
 # faster, and a program that runs once gains nothing from optimisation.
