@@ -39,7 +39,6 @@ from jaxdqn.core import MEMBER_AXIS, seed_keys
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.loop import RowStage
 from jaxdqn.host.training import build_core
-from jaxdqn.host_acting import host_params
 from jaxdqn.networks import make_network
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
@@ -97,7 +96,7 @@ def step_calls(cfg, num_seeds: int):
     if core.host_q is None:
         return None, device_act, train, bare_update
     host_q = core.host_q(np.zeros(envs.obs_shape, envs.obs_dtype))
-    host_q.bind(host_params(holder["state"].acting_params))
+    host_q.bind(holder["state"].acting_params)
 
     def host_act():
         core.actor.choose(plan, 0, host_q(obs, step_noise), np)

@@ -276,29 +276,30 @@ def nest(leaves: dict[tuple[str, ...], np.ndarray]) -> dict:
     return tree
 
 
-def host_array(array: jax.Array, out: np.ndarray | None = None) -> np.ndarray:
-    """``array`` in numpy: where it lives in one CPU buffer, a read-only view of it; where it is
-    sharded over devices, each shard copied into ``out`` (a buffer of its shape and dtype, reused
-    from step to step, so that no fresh pages are touched), which is returned (a new array
-    without a fitting ``out``)."""
-    if isinstance(array.sharding, jax.sharding.SingleDeviceSharding):  # cheaper than listing its shards
-        return np.asarray(array)
-    shards = array.addressable_shards
-    if len(shards) == 1:
-        return np.asarray(array)
-    if out is None or out.shape != array.shape or out.dtype != array.dtype:
-        out = np.empty(array.shape, array.dtype)
-    for shard in shards:
-        out[shard.index] = np.asarray(shard.data)
-    return out
-
-
-def host_params(params, out=None):
-    """The members' parameters (a tree or ``Packed``) in numpy for ``HostQ.bind``, leaf by leaf as ``host_array``
-    (``out``: the tree this returned last time, whose buffers are reused)."""
-    if out is None:
-        return jax.tree.map(host_array, params)
-    return jax.tree.map(host_array, params, out)
+def member_blocks(params) -> list[tuple[slice, Any]]:
+    """``params`` (a tree or ``Packed``, leaves ``[S, *shape]``) in numpy as ``[(members, tree)]``:
+    one block per slice of the member axis that a device holds, each leaf a read-only view of
+    that device's buffer, so nothing is copied (members sharded over devices stay in their
+    shards); one block ``slice(0, S)`` for arrays on one device, or numpy leaves as they are.
+    Every leaf must split the member axis alike."""
+    leaves, treedef = jax.tree.flatten(params)
+    size = leaves[0].shape[0]
+    if not all(isinstance(leaf, jax.Array) for leaf in leaves):
+        return [(slice(0, size), params)]
+    if all(isinstance(leaf.sharding, jax.sharding.SingleDeviceSharding) for leaf in leaves):
+        return [(slice(0, size), jax.tree.unflatten(treedef, [np.asarray(leaf) for leaf in leaves]))]
+    per_leaf = []
+    for leaf in leaves:
+        views: dict[tuple[int, int], np.ndarray] = {}
+        for shard in leaf.addressable_shards:  # a block held by several devices is read from the first
+            views.setdefault(shard.index[0].indices(size)[:2], np.asarray(shard.data))
+        per_leaf.append(views)
+    ranges = sorted(per_leaf[0])
+    if any(sorted(views) != ranges for views in per_leaf):
+        raise ValueError(f"the parameters' leaves split the member axis differently: {[sorted(v) for v in per_leaf]}.")
+    return [
+        (slice(*members), jax.tree.unflatten(treedef, [views[members] for views in per_leaf])) for members in ranges
+    ]
 
 
 def supports(network: nn.Module) -> bool:
@@ -331,14 +332,18 @@ class HostQ:
             if noise_tree is not None and num_noise
             else {}
         )
-        self.bound: Callable = self.unbound  # (obs, noise tree) -> Q, bound to the parameters by bind
+        self.blocks: list[tuple[slice, Callable]] = []  # (members, forward of their parameters), by bind
 
     def bind(self, params) -> None:
-        """Act with ``params`` (the members' tree, leaves ``[S, *shape]`` numpy, or its
-        ``Packed``) from now on. The
-        leaves are used as they are (vectors viewed as ``[S, 1, n]``), so binding copies nothing:
-        ``params`` must not change while bound (the loop binds parameters that no program
-        donates, ``host_params``)."""
+        """Act with ``params`` (the members' tree or its ``Packed``, leaves ``[S, *shape]``: jax
+        arrays, sharded over devices or not, or numpy) from now on. Each device's block of
+        members is bound as it lies (``member_blocks``; vectors viewed as ``[S, 1, n]``), so
+        binding copies nothing: ``params`` must not change while bound (the loop binds
+        parameters that no program donates)."""
+        self.blocks = [(members, self.bind_forward(self.views(tree))) for members, tree in member_blocks(params)]
+
+    def views(self, params) -> dict:
+        """The ``"params"`` subtree of one block's parameters, checked against the network's."""
         params = params.unpack() if isinstance(params, Packed) else params
         leaves, treedef = cast(tuple[list, Any], jax.tree.flatten(params))
         if (
@@ -349,20 +354,24 @@ class HostQ:
             got = jax.tree.map(lambda leaf: leaf.shape, params)
             expected = jax.tree.unflatten(self.treedef, self.shapes)
             raise ValueError(f"params of shapes {got} do not match the network's {expected} (each leaf [S, *shape]).")
-        views = [leaf[:, None] if leaf.ndim == 2 else leaf for leaf in leaves]
-        self.bound = self.bind_forward(jax.tree.unflatten(treedef, views)["params"])
-
-    @staticmethod
-    def unbound(obs: np.ndarray, noise=None) -> np.ndarray:
-        raise RuntimeError("HostQ has no parameters yet: call bind(params) first.")
+        return jax.tree.unflatten(treedef, [leaf[:, None] if leaf.ndim == 2 else leaf for leaf in leaves])["params"]
 
     def forward(self, obs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """``obs [S, N, *obs_shape]``, ``noise [S, N, D]`` (a noisy network's noise factors, one
         draw per row, each layer's a view of it; ``None``: the mean weights) ``-> Q [S, N, A]``
-        float32."""
+        float32, each block of members by its own bound forward."""
+        if not self.blocks:
+            raise RuntimeError("HostQ has no parameters yet: call bind(params) first.")
+        if len(self.blocks) == 1:
+            return self.block_forward(self.blocks[0][1], obs, noise)
+        return np.concatenate(
+            [self.block_forward(bound, obs[m], None if noise is None else noise[m]) for m, bound in self.blocks]
+        )
+
+    def block_forward(self, bound: Callable, obs: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
         if noise is None or not self.noise_layout:
-            return self.bound(obs)
+            return bound(obs)
         views = {path: noise[..., offset : offset + shape[0]] for path, (offset, shape) in self.noise_layout.items()}
-        return self.bound(obs, nest(views))
+        return bound(obs, nest(views))
 
     __call__ = forward

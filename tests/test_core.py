@@ -13,7 +13,6 @@ from jaxdqn.actors import epsilon_greedy
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host.loop import RowStage
-from jaxdqn.host_acting import host_params
 from jaxdqn.networks import make_network
 from jaxdqn.policy import anneal_schedule, beta_schedule
 from jaxdqn.replay import RESET, make_replay
@@ -107,7 +106,7 @@ def run(core, keys, steps=60, train_from=20, seeds=None, host=False):
             state, noise, scheduled, _ = core.exploration(state, t)
             plan = core.actor.prepare(np.asarray(noise), np.asarray(scheduled), NUM_ACTIONS, np)
         if host_q:
-            host_q.bind(host_params(state.acting_params))
+            host_q.bind(state.acting_params)
             a = core.actor.choose(plan, k, host_q(obs), np)
         else:
             a = core.actor.choose(plan, k, np.asarray(core.q_values(state.acting_params, obs)), np)

@@ -176,10 +176,9 @@ def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch,
     calls = []
     bind = host_acting.HostQ.bind
 
-    def counting_bind(self, params):  # the loop calls the bound forward
+    def counting_bind(self, params):  # the loop calls the bound forwards
         bind(self, params)
-        bound = self.bound
-        self.bound = lambda *args: calls.append(1) or bound(*args)
+        self.blocks = [(m, lambda *args, f=f: calls.append(1) or f(*args)) for m, f in self.blocks]
 
     monkeypatch.setattr(host_acting.HostQ, "bind", counting_bind)
     cfg = counting_config(explore=ExplorationConfig(start_e=1.0, end_e=end_e, exploration_fraction=0.3))
@@ -194,26 +193,34 @@ def test_host_q_before_bind_says_so():
         host_q_of(network, np.zeros(3, np.float32))(np.zeros((1, 1, 3), np.float32))
 
 
-def test_host_params_read_one_buffer_in_place_and_copy_shards_into_the_reused_buffer():
+def test_member_blocks_are_views_of_each_devices_members_and_host_q_acts_on_them():
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    from jaxdqn.host_acting import host_params
+    from jaxdqn.host_acting import member_blocks
+    from jaxdqn.packing import pack
 
-    values = {
-        "params": {"kernel": np.arange(8 * 5, dtype=np.float32).reshape(8, 5), "bias": np.ones((8, 2), np.float32)}
-    }
-    one = host_params(jax.device_put(values, jax.devices()[1]))
-    jax.tree.map(np.testing.assert_array_equal, one, values)
-    assert not one["params"]["kernel"].flags.writeable  # a view of the device buffer, not a copy
-    mesh_sharding = NamedSharding(Mesh(np.array(jax.devices()[:2]), ("m",)), PartitionSpec("m"))
-    sharded = jax.device_put(values, mesh_sharding)
-    first = host_params(sharded)
-    jax.tree.map(np.testing.assert_array_equal, first, values)
-    again = host_params(jax.tree.map(lambda leaf: leaf * 2, sharded), first)
-    assert again["params"]["kernel"] is first["params"]["kernel"]  # the buffers are reused
-    np.testing.assert_array_equal(again["params"]["kernel"], 2 * values["params"]["kernel"])
-    misfit = {"params": {"kernel": np.zeros((8, 4), np.float32), "bias": np.zeros((8, 2), np.float32)}}
-    np.testing.assert_array_equal(host_params(sharded, misfit)["params"]["kernel"], values["params"]["kernel"])
+    network = make_network(NetworkConfig(hidden_sizes=(8,)), 3)
+    obs = np.random.default_rng(5).normal(size=(4, 2, 5)).astype(np.float32)
+    stacked, _ = members(network, obs, 4)
+    host_q = host_q_of(network, obs[0, 0])
+    host_q.bind(stacked)  # numpy: one block, as it is
+    expected = host_q(obs)
+    [(whole, tree)] = member_blocks(stacked)
+    assert whole == slice(0, 4) and tree is stacked
+    one_device = jax.device_put(stacked, jax.devices()[1])
+    [(whole, tree)] = member_blocks(one_device)
+    assert whole == slice(0, 4) and not jax.tree.leaves(tree)[0].flags.writeable  # a view, not a copy
+    mesh = Mesh(np.array(jax.devices()[:2]), ("m",))
+    packed = jax.device_put(jax.vmap(pack)(jax.tree.map(np.asarray, stacked)), NamedSharding(mesh, PartitionSpec("m")))
+    blocks = member_blocks(packed)
+    assert [members for members, _ in blocks] == [slice(0, 2), slice(2, 4)]
+    for (members_, tree), leaf in zip(blocks, [packed.vectors[0]] * 2, strict=True):
+        shard = next(s for s in leaf.addressable_shards if s.index[0].indices(4)[:2] == (members_.start, members_.stop))
+        assert np.shares_memory(tree.vectors[0], np.asarray(shard.data))
+    host_q.bind(packed)  # each device's members by their own forward
+    np.testing.assert_array_equal(host_q(obs), expected)
+    replicated = jax.device_put(stacked, NamedSharding(mesh, PartitionSpec()))
+    assert [members for members, _ in member_blocks(replicated)] == [slice(0, 4)]  # one block, read once
 
 
 def test_host_q_binds_views_that_act_as_contiguous_copies():

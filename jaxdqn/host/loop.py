@@ -34,7 +34,6 @@ from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.faults import NonFiniteError
 from jaxdqn.host.rewards import RewardStats, RewardTransform
-from jaxdqn.host_acting import host_params
 from jaxdqn.replay import pack_info
 from jaxdqn.types import Rows, TrainState
 
@@ -184,15 +183,13 @@ class Acting:
         self.plan: Any = None
         self.needs_q = np.ones(0, bool)  # [K], set by new_block
         self.network_noise: np.ndarray | None = None  # [K, S, E, D], set by new_block
-        self.host_buffer: np.ndarray | None = None  # the host's copy of sharded parameters
         self.bind(state)
 
     def bind(self, state: TrainState) -> None:
-        """Act with ``state.acting_params`` from now on (host acting reads them in place, or
-        copies their shards once into ``host_buffer``)."""
+        """Act with ``state.acting_params`` from now on (host acting reads each device's block of
+        members in place)."""
         if self.host_q:
-            self.host_buffer = host_params(state.acting_params, self.host_buffer)
-            self.host_q.bind(self.host_buffer)
+            self.host_q.bind(state.acting_params)
 
     def new_block(self, noise: np.ndarray, scheduled: np.ndarray, network_noise: np.ndarray | None = None) -> None:
         """``noise [S, K, E, W]``, ``scheduled [S, K]`` and ``network_noise [S, K, E, D]`` (a
