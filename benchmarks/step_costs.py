@@ -13,7 +13,8 @@ peers measured in the same run:
   member axis). Both it and ``train_step`` run as the loop runs them
   between log rows, without the gradient norm (``log_metrics=False``). ``x bare`` is
   ``train_step`` per seed over the bare update per member times ``gradient_steps``: what the
-  step cycle costs beyond the update.
+  step cycle costs beyond the update. The two take turns in rounds (``alternated_us``), each
+  round's calls back to back, and each figure is the median over the rounds.
 
 With ``--torch`` (CNN presets), also PyTorch's update of the same network on 2 threads, and
 ``x torch``: ``train_step`` per seed over it. The observations are real ones from the preset's env.
@@ -50,6 +51,17 @@ def per_call_us(fn, calls: int) -> float:
     for _ in range(calls):
         fn()
     return (time.perf_counter() - start) / calls * 1e6
+
+
+def alternated_us(fns, calls: int, rounds: int = 5) -> list[float]:
+    """Each of ``fns``' cost per call (us): the median of ``rounds`` rounds of ``calls // rounds``
+    calls, the functions taking turns round by round, so that a drift of the machine's speed
+    (this VM's moves by up to 2x over minutes) moves all of them alike and their ratio holds."""
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(rounds):
+        for fn, spent in zip(fns, times, strict=True):
+            spent.append(per_call_us(fn, max(1, calls // rounds)))
+    return [float(np.median(spent)) for spent in times]
 
 
 def step_calls(cfg, num_seeds: int):
@@ -200,8 +212,8 @@ def main() -> None:
         host_act, device_act, train, bare_update = step_calls(cfg, num_seeds)
         host_us = f"{per_call_us(host_act, args.calls):.1f}" if host_act else "-"
         device_us = per_call_us(device_act, args.calls)
-        train_us = per_call_us(train, max(20, args.calls // 10))
-        bare_us = per_call_us(bare_update, max(20, args.calls // 10)) / num_seeds  # per member-update
+        train_us, bare_us = alternated_us([train, bare_update], max(20, args.calls // 10))
+        bare_us /= num_seeds  # per member-update
         per_seed = train_us / num_seeds
         print(
             f"{num_seeds:>4} {host_us:>12} {device_us:>14.1f} {device_us / floor:>8.1f} {train_us:>14.1f} "
