@@ -13,8 +13,9 @@ peers measured in the same run:
   member axis). Both it and ``train_step`` run as the loop runs them
   between log rows, without the gradient norm (``log_metrics=False``). ``x bare`` is
   ``train_step`` per seed over the bare update per member times ``gradient_steps``: what the
-  step cycle costs beyond the update. The two take turns in rounds (``alternated_us``), each
-  round's calls back to back, and each figure is the median over the rounds.
+  step cycle costs beyond the update. The two take turns in 20 rounds (``alternated_us``), each
+  round's calls back to back: each time is the median over the rounds, and ``x bare`` is the
+  median of the rounds' ratios, with their quartiles (``x bare q1-q3``) to show the spread.
 
 With ``--torch`` (CNN presets), also PyTorch's update of the same network on 2 threads, and
 ``x torch``: ``train_step`` per seed over it. The observations are real ones from the preset's env.
@@ -53,15 +54,16 @@ def per_call_us(fn, calls: int) -> float:
     return (time.perf_counter() - start) / calls * 1e6
 
 
-def alternated_us(fns, calls: int, rounds: int = 5) -> list[float]:
-    """Each of ``fns``' cost per call (us): the median of ``rounds`` rounds of ``calls // rounds``
-    calls, the functions taking turns round by round, so that a drift of the machine's speed
-    (this VM's moves by up to 2x over minutes) moves all of them alike and their ratio holds."""
-    times: list[list[float]] = [[] for _ in fns]
-    for _ in range(rounds):
-        for fn, spent in zip(fns, times, strict=True):
-            spent.append(per_call_us(fn, max(1, calls // rounds)))
-    return [float(np.median(spent)) for spent in times]
+def alternated_us(fns, calls: int, rounds: int = 20) -> np.ndarray:
+    """Each of ``fns``' cost per call (us) in each of ``rounds`` rounds of ``calls // rounds``
+    calls, ``[len(fns), rounds]``. The functions take turns round by round, so that a drift of
+    the machine's speed (this VM's moves by up to 2x within a second) moves all of them alike:
+    a ratio is read round by round and its median taken, never a ratio of far-apart runs."""
+    times = np.empty((len(fns), rounds))
+    for turn in range(rounds):
+        for index, fn in enumerate(fns):
+            times[index, turn] = per_call_us(fn, max(1, calls // rounds))
+    return times
 
 
 def step_calls(cfg, num_seeds: int):
@@ -195,7 +197,7 @@ def main() -> None:
     )
     print(f"floor (trivial jitted call, result fetched): {floor:.1f} us")
     header = ("S", 4), ("host act us", 12), ("device act us", 14), ("x floor", 8), ("train_step us", 14)
-    header += ("per seed us", 12), ("bare us", 10), ("x bare", 7)
+    header += ("per seed us", 12), ("bare us", 10), ("x bare", 7), ("q1-q3", 9)
     cfg = get_preset(args.preset)
     torch_us = None
     if args.torch:
@@ -212,12 +214,14 @@ def main() -> None:
         host_act, device_act, train, bare_update = step_calls(cfg, num_seeds)
         host_us = f"{per_call_us(host_act, args.calls):.1f}" if host_act else "-"
         device_us = per_call_us(device_act, args.calls)
-        train_us, bare_us = alternated_us([train, bare_update], max(20, args.calls // 10))
+        rounds = alternated_us([train, bare_update], max(40, args.calls // 2))
+        train_us, bare_us = np.median(rounds, axis=1)
         bare_us /= num_seeds  # per member-update
         per_seed = train_us / num_seeds
+        x_bare = np.quantile(rounds[0] / (rounds[1] * cfg.loop.gradient_steps), [0.25, 0.5, 0.75])
         print(
             f"{num_seeds:>4} {host_us:>12} {device_us:>14.1f} {device_us / floor:>8.1f} {train_us:>14.1f} "
-            f"{per_seed:>12.1f} {bare_us:>10.1f} {per_seed / (bare_us * cfg.loop.gradient_steps):>7.2f}"
+            f"{per_seed:>12.1f} {bare_us:>10.1f} {x_bare[1]:>7.2f} {x_bare[0]:>6.2f}-{x_bare[2]:.2f}"
             + (f" {per_seed / (torch_us * cfg.loop.gradient_steps):>8.2f}" if torch_us else "")
         )
 
