@@ -1,6 +1,6 @@
 """The experiments of the Leiden DQN study on CartPole-v1 (``shared/references/003_*``, section
 4), 5 seeds per setting, each experiment one ``jaxdqn sweep`` where its values are sweepable
-(``Hyper`` fields) and one ``jaxdqn train`` per setting where they change the program.
+(``jaxdqn.config.SWEEPABLE``) and one ``jaxdqn train`` per setting where they change the program.
 
 Every setting is the base below with one thing changed; the base is the ``cartpole`` preset
 (CleanRL's DQN: 120-84 MLP, Adam, batch 128, buffer 10k, an update every 10 steps, a target

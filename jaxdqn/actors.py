@@ -12,8 +12,11 @@ An ``Actor`` bundles:
 - ``draw(key, shape) -> noise`` float32 (jnp): their distribution, ``jax.random.uniform`` or
   ``jax.random.normal``;
 - ``value_name``: what the scheduled value is called in the logs (``"epsilon"``);
-- ``schedule(env_step [K] int32, hyper: Hyper) -> [K] float32`` (jnp, traced): the value at
-  each vector step, from the member's hyperparameters;
+- ``schedule(env_step [K] int32, hyper) -> [K] float32`` (jnp, traced): the value at each
+  vector step, from the member's values of ``hyperparameters``;
+- ``hyperparameters``: name -> built value of what ``schedule`` reads (the start and end of the
+  annealed value and ``exploration_fraction``); ``TrainState.actor_hyper`` holds each member's,
+  so a sweep may vary them;
 - ``prepare(noise [..., K, E, W], value [..., K], num_actions, xp) -> plan``: whatever a block's
   decisions need that no Q-value changes (a NamedTuple of ``[K, ..., E]`` arrays, step first, so
   that step ``k``'s part is the cheapest of views, ``leaf[k]``), made once per block;
@@ -34,8 +37,9 @@ with epsilon at 0), and any of these actors may act on a noisy network's Q-value
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, NamedTuple
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +48,6 @@ import numpy as np
 from jaxdqn import policy
 from jaxdqn.config import ExplorationConfig
 from jaxdqn.registry import Registry
-from jaxdqn.types import Hyper
 
 
 class Actor(NamedTuple):
@@ -57,6 +60,7 @@ class Actor(NamedTuple):
     needs_q: Callable
     choose: Callable
     draw: Callable = jax.random.uniform
+    hyperparameters: Mapping[str, float] = MappingProxyType({})
 
 
 def act(actor: Actor, q, noise, value, xp=jnp):
@@ -101,19 +105,26 @@ def epsilon_choose(plan: EpsilonPlan, k: int, q, xp=jnp):
 
 def annealed(value_fn: Callable, start: str, end: str) -> Callable:
     """An actor's ``schedule``: ``value_fn(env_step, start, end, exploration_fraction)``
-    (``policy.anneal_schedule``) between the member's ``Hyper`` fields ``start`` and ``end``."""
+    (``policy.anneal_schedule``) between the member's values named ``start`` and ``end``."""
 
-    def schedule(env_step, hyper: Hyper):
-        value = value_fn(env_step, getattr(hyper, start), getattr(hyper, end), hyper.exploration_fraction)
+    def schedule(env_step, hyper: Mapping):
+        value = value_fn(env_step, hyper[start], hyper[end], hyper["exploration_fraction"])
         return value.astype(jnp.float32)
 
     return schedule
 
 
-def epsilon_greedy(epsilon_fn: Callable) -> Actor:
+def schedule_values(**values: float) -> Mapping[str, float]:
+    """An actor's ``hyperparameters``: its schedule's values as floats (read-only)."""
+    return MappingProxyType({name: float(value) for name, value in values.items()})
+
+
+def epsilon_greedy(
+    epsilon_fn: Callable, *, start_e: float = 1.0, end_e: float = 0.05, exploration_fraction: float = 0.5
+) -> Actor:
     """Epsilon-greedy (Mnih et al. 2015): the greedy action w.p. ``1 - epsilon``, else a uniform
     one; ``epsilon_fn(env_step, start_e, end_e, exploration_fraction)`` is the schedule
-    (``policy.anneal_schedule``), read from each member's ``Hyper``."""
+    (``policy.anneal_schedule``), read from each member's values (built at these)."""
     return Actor(
         noise_width=2,
         value_name="epsilon",
@@ -121,6 +132,7 @@ def epsilon_greedy(epsilon_fn: Callable) -> Actor:
         prepare=epsilon_prepare,
         needs_q=epsilon_needs_q,
         choose=epsilon_choose,
+        hyperparameters=schedule_values(start_e=start_e, end_e=end_e, exploration_fraction=exploration_fraction),
     )
 
 
@@ -156,7 +168,13 @@ def value_noise_choose(plan: ScaledNoise, k: int, q, xp=jnp):
     return policy.value_noise(q, plan.scale[k], plan.noise[k], xp)
 
 
-def boltzmann(temperature_fn: Callable) -> Actor:
+def boltzmann(
+    temperature_fn: Callable,
+    *,
+    start_temperature: float = 1.0,
+    end_temperature: float = 0.01,
+    exploration_fraction: float = 0.5,
+) -> Actor:
     """Boltzmann (softmax) exploration: ``pi(a|s) ~ exp(Q(s, a) / T)``, one uniform per choice
     (``policy.boltzmann``), ``T`` from ``temperature_fn(env_step, start_temperature,
     end_temperature, exploration_fraction)``."""
@@ -167,10 +185,22 @@ def boltzmann(temperature_fn: Callable) -> Actor:
         prepare=scaled_noise_prepare,
         needs_q=every_step_needs_q,
         choose=boltzmann_choose,
+        hyperparameters=schedule_values(
+            start_temperature=start_temperature,
+            end_temperature=end_temperature,
+            exploration_fraction=exploration_fraction,
+        ),
     )
 
 
-def value_noise(eta_fn: Callable, num_actions: int) -> Actor:
+def value_noise(
+    eta_fn: Callable,
+    num_actions: int,
+    *,
+    start_eta: float = 1.0,
+    end_eta: float = 0.01,
+    exploration_fraction: float = 0.5,
+) -> Actor:
     """Value-noise exploration: ``argmax_a (Q(s, a) + eta * z_a)``, ``z`` standard normal per
     action (``policy.value_noise``), ``eta`` from ``eta_fn(env_step, start_eta, end_eta,
     exploration_fraction)``."""
@@ -182,22 +212,45 @@ def value_noise(eta_fn: Callable, num_actions: int) -> Actor:
         needs_q=every_step_needs_q,
         choose=value_noise_choose,
         draw=jax.random.normal,
+        hyperparameters=schedule_values(
+            start_eta=start_eta, end_eta=end_eta, exploration_fraction=exploration_fraction
+        ),
     )
 
 
 def epsilon_greedy_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``epsilon_greedy`` with ``cfg.schedule``'s shape over ``horizon`` vector steps."""
-    return epsilon_greedy(policy.anneal_schedule(cfg.schedule, horizon))
+    """``epsilon_greedy`` with ``cfg``'s values and schedule shape over ``horizon`` vector steps
+    (unset epsilons at their defaults, ``ExplorationConfig.resolved``: a no-op where the caller
+    resolved them for its network)."""
+    cfg = cfg.resolved(noisy=False)
+    return epsilon_greedy(
+        policy.anneal_schedule(cfg.schedule, horizon),
+        start_e=cast(float, cfg.start_e),
+        end_e=cast(float, cfg.end_e),
+        exploration_fraction=cfg.exploration_fraction,
+    )
 
 
 def boltzmann_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``boltzmann`` with ``cfg.schedule``'s shape over ``horizon`` vector steps."""
-    return boltzmann(policy.anneal_schedule(cfg.schedule, horizon))
+    """``boltzmann`` with ``cfg``'s values and schedule shape over ``horizon`` vector steps."""
+    return boltzmann(
+        policy.anneal_schedule(cfg.schedule, horizon),
+        start_temperature=cfg.start_temperature,
+        end_temperature=cfg.end_temperature,
+        exploration_fraction=cfg.exploration_fraction,
+    )
 
 
 def value_noise_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``value_noise`` for ``num_actions`` actions, ``cfg.schedule``'s shape over ``horizon``."""
-    return value_noise(policy.anneal_schedule(cfg.schedule, horizon), num_actions)
+    """``value_noise`` for ``num_actions`` actions, ``cfg``'s values and schedule shape over
+    ``horizon``."""
+    return value_noise(
+        policy.anneal_schedule(cfg.schedule, horizon),
+        num_actions,
+        start_eta=cfg.start_eta,
+        end_eta=cfg.end_eta,
+        exploration_fraction=cfg.exploration_fraction,
+    )
 
 
 # name -> builder (cfg: ExplorationConfig, horizon, num_actions) -> Actor

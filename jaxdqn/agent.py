@@ -37,21 +37,21 @@ from jaxdqn.config import AgentConfig, OptimizerConfig
 from jaxdqn.learners import Learner, make_learner
 from jaxdqn.networks import noise_factors, noise_shapes, tree_size
 from jaxdqn.packing import pack, unpacked
-from jaxdqn.types import AgentState, Batch, Hyper
+from jaxdqn.state_paths import leaves
+from jaxdqn.types import AgentState, Batch
 
 
 class Agent(NamedTuple):
     """Pure functions of one seed's agent (batch over seeds with ``jax.vmap``).
 
-    - ``init(key, example_obs [*obs_shape], hyper=None) -> AgentState``
+    - ``init(key, example_obs [*obs_shape]) -> AgentState``, its hyperparameters at the values
+      the agent, optimiser and learner were built with: the learning rate and clipping norm in
+      the optimiser state (``opt_state.hyperparams``), ``tau`` and ``target_update_period`` in
+      ``AgentState.hyper``, the learner's in ``AgentState.learner_hyper``. A sweep writes each
+      member's own into those leaves (``jaxdqn.state_paths``).
     - ``update(state, batch, weights [B], log_metrics=True, member_axis=None) -> (state,
       priority [B], metrics)``:
       ``update`` with this agent's learner (``priority``: the learner's, ``|td|`` for Q-learning)
-
-    ``hyper`` (a ``jaxdqn.types.Hyper`` of one member) overrides the learning rate and clipping
-    norm in the optimiser state, and is kept packed in ``AgentState.hyper`` for ``update``'s
-    ``tau`` and ``target_update_period`` and the learner's own values (``huber_delta``); ``None``
-    keeps the values the agent and optimiser were built with.
     - ``q_values(params, obs [N, *obs_shape], key=None) -> [N, A]``: the ``QFunction``
       (``q_values.logits``, ``q_values.noise_size``, ``noise=`` for explicit network noise)
     - ``network``: the flax module, ``network.apply(params, obs) -> [N, A]`` (``params``:
@@ -143,7 +143,7 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
 
     Built with ``optax.inject_hyperparams``: the learning rate and the clipping norm live in the
     optimiser state (``opt_state.hyperparams``), so members of one process may differ in them
-    (``Agent.init`` with a ``Hyper``).
+    (a sweep writes them, ``jaxdqn.state_paths``).
     """
 
     def build(learning_rate, max_grad_norm):
@@ -166,24 +166,24 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
 RESERVED_METRICS = frozenset({"loss", "grad_norm", "td_nonfinite", "step", "seed", "setting"})
 
 
-def init_state(key, example_obs, hyper: Hyper | None = None, *, network: nn.Module, optimizer) -> AgentState:
-    """One member's ``AgentState``: fresh parameters (the flax tree, ``Packed``; the target a copy), the
-    optimiser's state and, given ``hyper``, its learning rate and clipping norm in the optimiser
-    state (an ``optax.inject_hyperparams`` state, ``make_optimizer``) and ``hyper`` packed."""
+def init_state(
+    key, example_obs, *, network: nn.Module, optimizer, target: dict[str, float], learner: Learner
+) -> AgentState:
+    """One member's ``AgentState``: fresh parameters (the flax tree, ``Packed``; the target a copy),
+    the optimiser's state (its injected learning rate and clipping norm at their built values),
+    the target update's ``target`` values (``tau``, ``target_update_period``) and the learner's
+    ``hyperparameters``, each a ``[]`` float32 leaf that a sweep may set per member."""
     example_obs = jnp.asarray(example_obs)[None]
     net_key, key = jax.random.split(key)
     params = pack({"params": network.init(net_key, example_obs)["params"]})
-    opt_state = optimizer.init(params)
-    if hyper is not None:
-        for name in ("learning_rate", "max_grad_norm"):
-            opt_state.hyperparams[name] = jnp.asarray(getattr(hyper, name), jnp.float32)
     return AgentState(
         params=params,
         target_params=params,
-        opt_state=opt_state,
-        hyper=None if hyper is None else hyper.pack(),
+        opt_state=optimizer.init(params),
         step=jnp.zeros((), jnp.int32),
         key=key,
+        hyper=leaves(target),
+        learner_hyper=leaves(learner.hyperparameters),
     )
 
 
@@ -196,25 +196,22 @@ def update(
     *,
     learner: Learner,
     optimizer: optax.GradientTransformation,
-    tau: float,
-    target_update_period: int,
     q_values: QFunction | None = None,
     target_network: bool = True,
 ):
     """One gradient step of ``learner``'s loss: ``(state, batch, weights [B], log_metrics=True,
     member_axis=None) -> (state, priority [B], metrics)``.
 
-    Minimises ``mean_b weights[b] * per_sample[b]``, then every ``target_update_period``
-    updates sets ``target <- tau * online + (1 - tau) * target`` (``optax.incremental_update``;
-    ``tau = 1`` is the hard copy). ``tau`` and the period come from the member's packed
-    ``Hyper`` where the state has one. Without a ``target_network`` the target is the online
-    network after every update, so each loss bootstraps from the online parameters it starts
-    from (no gradient flows through ``target_params``): the ablation of the target network,
-    with every learner unchanged. Metrics: ``loss`` (the weighted mean), the learner's,
-    and ``grad_norm``, which is a pass over every parameter: it is computed only where
-    ``log_metrics`` (a bool, or a traced one: a ``lax.cond``, so one of an unbatched flag under
-    vmap skips the pass) holds, else 0. The step cycle asks for it on the updates whose metrics
-    the loop logs.
+    Minimises ``mean_b weights[b] * per_sample[b]``, then every ``target_update_period`` updates
+    sets ``target <- tau * online + (1 - tau) * target`` (``optax.incremental_update``; ``tau = 1``
+    is the hard copy). ``tau`` and the period are the member's (``state.hyper``), and the learner
+    reads its own values (``state.learner_hyper``). Without a ``target_network`` the target is the
+    online network after every update, so each loss bootstraps from the online parameters it starts
+    from (no gradient flows through ``target_params``): the ablation of the target network, with
+    every learner unchanged. Metrics: ``loss`` (the weighted mean), the learner's, and
+    ``grad_norm``, which is a pass over every parameter: it is computed only where ``log_metrics``
+    (a bool, or a traced one: a ``lax.cond``, so one of an unbatched flag under vmap skips the pass)
+    holds, else 0. The step cycle asks for it on the updates whose metrics the loop logs.
 
     ``member_axis``: the name of the ``vmap`` axis over members, where there is one. The target
     sync then runs under a ``lax.cond`` on "due for any member" (members update in lockstep, so
@@ -224,15 +221,13 @@ def update(
     (``fold_in(state.key, step)``) where the learner draws noise or ``q_values`` has noisy layers,
     else ``None``.
     """
-    hyper = None if state.hyper is None else Hyper.unpack(state.hyper)
-    if hyper is not None:
-        tau, target_update_period = hyper.tau, hyper.target_update_period.astype(jnp.int32)
+    tau, target_update_period = state.hyper["tau"], state.hyper["target_update_period"].astype(jnp.int32)
     obs = batch.obs_tm1
     draws = learner.draws_noise or (q_values is not None and q_values.noise_size(obs.shape[1:], obs.dtype) > 0)
     loss_key = jax.random.fold_in(state.key, state.step) if draws else None
 
     def objective(params):
-        per_sample, priority, metrics = learner.loss(params, state.target_params, batch, loss_key, hyper)
+        per_sample, priority, metrics = learner.loss(params, state.target_params, batch, loss_key, state.learner_hyper)
         return jnp.mean(weights * per_sample), (priority, metrics)
 
     (loss, (priority, learner_metrics)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
@@ -274,13 +269,17 @@ def make_agent(
 
     learner = learner if learner is not None else make_learner(cfg, q_values)
     return Agent(
-        init=functools.partial(init_state, network=network, optimizer=optimizer),
+        init=functools.partial(
+            init_state,
+            network=network,
+            optimizer=optimizer,
+            target={"tau": cfg.tau, "target_update_period": cfg.target_update_period},
+            learner=learner,
+        ),
         update=functools.partial(
             update,
             learner=learner,
             optimizer=optimizer,
-            tau=cfg.tau,
-            target_update_period=cfg.target_update_period,
             q_values=q_values,
             target_network=cfg.target_network,
         ),

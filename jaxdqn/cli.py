@@ -266,7 +266,8 @@ def parse_sweep(argv: list[str]):
         usage="jaxdqn sweep [train flags] (--grid NAME=V1,V2 ... | --random N --grid NAME=LO:HI[:log] ...)",
         description="Every setting x --num-seeds seeds in one process. Every jaxdqn train flag sets what the "
         "settings share (jaxdqn train --help lists them); NAME is a sweepable hyperparameter (lr, gamma, tau, "
-        "start_e, ...), its field name or its config path (optim.learning_rate).",
+        "start_e, ...), its field name or its config path (optim.learning_rate), or learner.NAME for a value "
+        "the learner declares.",
         add_help=False,
         exit_on_error=False,
         parents=[process_flags_parser()],

@@ -14,8 +14,6 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from jaxdqn.types import Hyper
-
 ACTIVATIONS = ("relu", "tanh", "gelu", "silu", "elu")
 TORSOS = ("auto", "mlp", "minatar", "nature")
 
@@ -183,23 +181,15 @@ class ReplayConfig:
     def __post_init__(self):
         if not isinstance(self.prioritized, bool):
             raise TypeError(f"prioritized={self.prioritized!r} must be a bool.")
-        if self.mode is not None:
+        if self.mode is not None:  # whether it reads priorities is the sampler's (``make_replay`` checks)
             require(bool(self.mode) and isinstance(self.mode, str), "mode", self.mode, "name a sampler")
-            require(
-                not (self.prioritized and self.mode in ("uniform", "latest")),
-                "mode",
-                self.mode,
-                "it does not read priorities, so it cannot be combined with prioritized=True "
-                "(drop --replay.prioritized, or use mode='prioritized')",
-            )
         require_finite("alpha", self.alpha, 0.0, math.inf, hi_open=True)
         require_finite("beta0", self.beta0, 0.0, 1.0)
         require_finite("priority_eps", self.priority_eps, 0.0, math.inf, lo_open=True, hi_open=True)
         require_int("capacity", self.capacity, 2)
         require_int("batch_size", self.batch_size, 1)
         require_int("n_step", self.n_step, 1)
-        require_finite("gamma", self.gamma, 0.0, 1.0)
-        require(self.n_step < self.capacity, "n_step", self.n_step, f"must be smaller than capacity={self.capacity}")
+        require_finite("gamma", self.gamma, 0.0, 1.0)  # n_step < capacity: ``make_replay`` checks it
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -465,7 +455,8 @@ class TrainConfig:
         return self.total_steps if self.schedule_steps is None else self.schedule_steps
 
 
-# Hyper field -> (TrainConfig section, field): the settings a sweep may vary per member
+# sweep name -> (TrainConfig section, field): the config fields a sweep may vary per member (where
+# each lives in a member's state: ``jaxdqn.host.training.STATE_PATHS``)
 SWEEPABLE = {
     "learning_rate": ("optim", "learning_rate"),
     "max_grad_norm": ("optim", "max_grad_norm"),
@@ -486,23 +477,13 @@ SWEEPABLE = {
 }
 
 
-def hyper_of(cfg: TrainConfig) -> Hyper:
-    """The per-member hyperparameters of ``cfg`` (Python floats; no clipping -> inf; unset
-    epsilons at their defaults for the network, ``ExplorationConfig.resolved``)."""
-    sections = {"explore": cfg.explore.resolved(cfg.network.noisy)}
-    values = {
-        name: getattr(sections.get(section) or getattr(cfg, section), field)
-        for name, (section, field) in SWEEPABLE.items()
-    }
-    if values["max_grad_norm"] is None:
-        values["max_grad_norm"] = math.inf
-    return Hyper(**{name: float(value) for name, value in values.items()})
-
-
 def with_hyper(cfg: TrainConfig, values: dict) -> TrainConfig:
-    """``cfg`` with the ``SWEEPABLE`` fields named in ``values`` replaced (validated as usual)."""
+    """``cfg`` with the ``SWEEPABLE`` fields named in ``values`` replaced (validated as usual).
+    Other names (a learner's own ``learner.NAME`` values) hold no config field and are left out."""
     sections: dict[str, dict] = {}
     for name, value in values.items():
+        if name not in SWEEPABLE:
+            continue
         section, field = SWEEPABLE[name]
         sections.setdefault(section, {})[field] = value
     return dataclasses.replace(

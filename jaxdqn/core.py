@@ -1,5 +1,6 @@
-"""The only module that jits: the per-member functions of ``jaxdqn.members`` vmapped over a
-leading member axis ``S``, placed on devices and compiled.
+"""The deep agents' programs (with ``jaxdqn.tabular_core``, the only modules that jit): the
+per-member functions of ``jaxdqn.members`` vmapped over a leading member axis ``S``, placed on
+devices and compiled.
 
 Step cycle (``jaxdqn.host.loop``): the host acts, steps the envs and stages each completed replay
 row in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
@@ -49,14 +50,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import members, tabular
+from jaxdqn import members
 from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent, QFunction
 from jaxdqn.host_acting import HostQ, supports
 from jaxdqn.kernels import threefry
 from jaxdqn.members import MemberSpec
 from jaxdqn.replay import Replay
-from jaxdqn.types import Hyper, Rows, TDErrors, TrainState
+from jaxdqn.types import Rows, TDErrors, TrainState
 
 threefry.unroll_on_cpu()  # the same random bits, without a loop per draw (jaxdqn.kernels.threefry)
 
@@ -90,9 +91,9 @@ def member_keys(seed: int, seed_index) -> jax.Array:
 class Core(NamedTuple):
     """Jitted, seed-batched entry points. Host arrays are ``[S, E, ...]``.
 
-    - ``init(keys [S], example_obs [*obs_shape], hyper_vectors=None) -> TrainState``;
-      ``hyper_vectors [S, K]`` gives every member its own packed ``Hyper`` (default: ``make_core``'s
-      ``hyper`` for all)
+    - ``init(keys [S], example_obs [*obs_shape], member_values=None) -> TrainState``;
+      ``member_values`` (state path -> ``[S]`` values, ``jaxdqn.state_paths``) gives members
+      their own hyperparameters, written over the values the pieces were built with
     - ``exploration(state, env_step) -> (state, noise [S, K, E, W], values [S, K],
       network_noise [S, K, E, D] | None)``: the actor's uniforms, each member's scheduled value
       (epsilon) and the noise of a noisy network for the ``K = noise_block`` vector steps from
@@ -150,7 +151,7 @@ def per_shard(learn: Callable, placement) -> Callable:
     if not isinstance(placement, jax.sharding.NamedSharding):
         return learn
     members_spec, shared = placement.spec, jax.sharding.PartitionSpec()
-    in_specs = (members_spec,) * 6 + (shared, shared, shared)
+    in_specs = (members_spec,) * 7 + (shared, shared, shared)
     return jax.shard_map(learn, mesh=placement.mesh, in_specs=in_specs, out_specs=members_spec, check_vma=False)
 
 
@@ -167,19 +168,29 @@ def sync_all_members(replay: Replay, replay_states):
 
 
 def learn(
-    spec: MemberSpec, params, agent_state, replay_states, sample_keys, pending, rows, num_rows, env_step, log_metrics
+    spec: MemberSpec,
+    params,
+    agent_state,
+    replay_states,
+    sample_keys,
+    pending,
+    replay_hyper,
+    rows,
+    num_rows,
+    env_step,
+    log_metrics,
 ):
     """All members' update as one program, so one dispatch per update: write the staged rows,
     refresh the priorities (prioritised), sample, update. ``agent_state`` comes without its
-    parameters (donated; acting still reads ``params``); ``log_metrics`` (one flag for all
-    members, so its ``lax.cond`` stays one): whether the update computes ``grad_norm``."""
+    parameters (donated; acting still reads ``params``); ``replay_hyper``: each member's
+    ``TrainState.replay_hyper``; ``log_metrics`` (one flag for all members, so its
+    ``lax.cond`` stays one): whether the update computes ``grad_norm``."""
     replay_states = jax.vmap(spec.replay.extend, in_axes=(0, 0, None))(replay_states, rows, num_rows)
-    hyper_vectors = agent_state.hyper
     if spec.replay.prioritized:
         refresh = functools.partial(members.refresh_member, spec)
-        replay_states = jax.vmap(refresh)(sync_all_members(spec.replay, replay_states), pending, hyper_vectors)
+        replay_states = jax.vmap(refresh)(sync_all_members(spec.replay, replay_states), pending, replay_hyper)
     batches, sample_keys = jax.vmap(functools.partial(members.sample_member, spec), in_axes=(0, 0, None, 0))(
-        replay_states, sample_keys, env_step, hyper_vectors
+        replay_states, sample_keys, env_step, replay_hyper
     )
     train = functools.partial(members.train_member, spec, member_axis=MEMBER_AXIS)
     agent_state, metrics, priority = jax.vmap(train, (0, 0, 0, None), axis_name=MEMBER_AXIS)(
@@ -204,6 +215,7 @@ def learn_args(state: TrainState, rows: Rows, num_rows, env_step, log_metrics: b
         state.replay,
         state.sample_key,
         state.pending_td,
+        state.replay_hyper,
         rows,
         np.int32(num_rows),
         np.int32(env_step),
@@ -306,7 +318,6 @@ def make_core(
     actor: Actor,
     num_envs: int,
     batch_size: int,
-    hyper: Hyper,
     gradient_steps: int = 1,
     noise_block: int = 256,
     beta_fn: Callable | None = None,
@@ -319,10 +330,11 @@ def make_core(
 
     ``actor`` (``jaxdqn.actors``, e.g. ``epsilon_greedy(epsilon_fn)``) and ``beta_fn(env_step,
     beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
-    each member's ``Hyper``; ``hyper`` is the default for every member. ``host_acting`` offers
-    ``Core.host_q`` where the network supports it (``jaxdqn.host_acting.supports``).
+    each member's state (``TrainState.actor_hyper``, ``replay_hyper``), as the agent and its
+    learner read theirs. ``host_acting`` offers ``Core.host_q`` where the network supports it
+    (``jaxdqn.host_acting.supports``).
 
-    ``actor_placement`` holds the noise key, the packed ``Hyper`` and, for device acting, the
+    ``actor_placement`` holds the noise key, the actor's values and, for device acting, the
     acting parameters; ``learner_placement`` holds the agent and the replay and runs the update
     (a device, or a sharding of the leading member axis; both default to JAX's default device).
 
@@ -339,21 +351,22 @@ def make_core(
     moves_acting_params = not on_host and actor_placement != learner_placement
     jitted = compile_programs(spec, learner_placement)
 
-    def init_inputs(keys, example_obs, hyper_vectors=None) -> tuple:
-        if hyper_vectors is None:
-            hyper_vectors = np.tile(hyper.pack(), (keys.shape[0], 1))
-        return keys, np.asarray(example_obs), np.asarray(hyper_vectors, np.float32)
+    def init_inputs(keys, example_obs, member_values=None) -> tuple:
+        values = {tuple(path): np.asarray(value, np.float32) for path, value in (member_values or {}).items()}
+        return keys, np.asarray(example_obs), values
 
-    def init(keys, example_obs, hyper_vectors=None) -> TrainState:
+    def init(keys, example_obs, member_values=None) -> TrainState:
         check_network_noise(agent, np.asarray(example_obs), network_noise)
-        state = jitted.init(*init_inputs(keys, example_obs, hyper_vectors))
+        state = jitted.init(*init_inputs(keys, example_obs, member_values))
         if actor_placement == learner_placement:
             return state
-        actor_fields = ("noise_key", "hyper", "acting_params") if moves_acting_params else ("noise_key", "hyper")
+        actor_fields = ("noise_key", "actor_hyper") + (("acting_params",) if moves_acting_params else ())
         return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
 
     def exploration(state: TrainState, env_step):
-        noise_key, noise, values, block_noise = jitted.exploration(state.noise_key, np.int32(env_step), state.hyper)
+        noise_key, noise, values, block_noise = jitted.exploration(
+            state.noise_key, np.int32(env_step), state.actor_hyper
+        )
         return state._replace(noise_key=noise_key), noise, values, block_noise
 
     def add_rows(state: TrainState, rows: Rows, num_rows):
@@ -395,44 +408,4 @@ def make_core(
         actor=actor,
         noise_block=noise_block,
         compile_ahead=compile_ahead,
-    )
-
-
-class TabularCore(NamedTuple):
-    """Jitted, seed-batched entry points of a tabular run (``jaxdqn.tabular``): ``step(state [S],
-    inputs [S, 11]) -> (state, actions [S])`` (the state donated; ``inputs`` packs each seed's
-    ``Transition``, its uniforms ``u [4]`` and the policy's value, ``pack_tabular_inputs``) and
-    ``acting_values(state) -> [S, N, A]``."""
-
-    step: Callable
-    acting_values: Callable
-
-
-def pack_tabular_inputs(transition, u, value) -> np.ndarray:
-    """``[S, 11]`` float32: a ``tabular.Transition`` of ``[S]`` arrays (states, actions and
-    flags are exact in float32), ``u [S, 4]`` and ``value [S]``, so a step passes one array
-    instead of eight (each costs dispatch time)."""
-    columns = [np.asarray(field, np.float32)[:, None] for field in transition]
-    return np.concatenate([*columns, np.asarray(u, np.float32), np.asarray(value, np.float32)[:, None]], axis=1)
-
-
-def unpack_tabular_inputs(inputs):
-    """``(Transition, u [4], value)`` of one seed's packed ``inputs [11]``."""
-    s, a, r, terminated, s_next, learn = (inputs[i] for i in range(6))
-    as_int = jnp.int32
-    transition = tabular.Transition(
-        s.astype(as_int), a.astype(as_int), r, terminated > 0, s_next.astype(as_int), learn > 0
-    )
-    return transition, inputs[6:10], inputs[10]
-
-
-def make_tabular_core(step: Callable) -> TabularCore:
-    """``step`` of one seed (``tabular.make_step``) on packed inputs and ``tabular.acting_values``,
-    vmapped over seeds and jitted."""
-
-    def packed_step(state, inputs):
-        return step(state, *unpack_tabular_inputs(inputs))
-
-    return TabularCore(
-        step=jax.jit(jax.vmap(packed_step), donate_argnums=0), acting_values=jax.jit(jax.vmap(tabular.acting_values))
     )

@@ -1,15 +1,19 @@
 """Learners: the learning rule of a value-based method as one pure loss function.
 
 A ``Learner`` bundles ``loss(params, target_params, batch: Batch, key, hyper) ->
-(per_sample [B], priority [B], metrics {name: []})``. The agent's one update
+(per_sample [B], priority [B], metrics {name: []})`` and the hyperparameters it reads
+(``hyperparameters``, name -> built value). The agent's one update
 (``jaxdqn.agent.update``) minimises ``mean_b weights[b] * per_sample[b]`` with the optimiser,
 syncs the target network and logs ``metrics`` next to its own ``loss`` and ``grad_norm``; the
 replay turns ``priority`` into sampling priorities ``(|priority| + eps)**alpha``. So a new method
 (a distributional loss, another target) is a new loss here; the update, the replay and the loop
 stay as they are.
 
-- ``hyper``: the member's ``jaxdqn.types.Hyper`` (a sweep's values, traced), or ``None``: the
-  values the learner was built with.
+- ``hyper``: the member's values of ``Learner.hyperparameters`` (``{name: []}`` float32,
+  traced). The agent keeps them in ``AgentState.learner_hyper``, so members of one sweep may
+  differ in them (``jaxdqn sweep learner.NAME=...``) while one program serves all: a learner
+  with a hyperparameter of its own declares it here and reads it from ``hyper``, and no other
+  module changes.
 - ``key``: a fresh key for every update when ``Learner.draws_noise`` (a learner that samples,
   e.g. noisy networks), else ``None``: a deterministic loss makes the update draw nothing.
 
@@ -27,7 +31,8 @@ q_values) -> Learner``, where ``q_values`` is the agent's ``jaxdqn.agent.QFuncti
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import NamedTuple
 
 import jax
@@ -37,15 +42,17 @@ from jaxdqn import targets
 from jaxdqn.config import AgentConfig
 from jaxdqn.networks import expected_q
 from jaxdqn.registry import Registry
-from jaxdqn.types import Batch, Hyper
+from jaxdqn.types import Batch
 
 
 class Learner(NamedTuple):
     """``loss(params, target_params, batch, key, hyper) -> (per_sample [B], priority [B],
-    metrics)``; see the module docstring. ``draws_noise``: whether ``loss`` reads its key."""
+    metrics)``; see the module docstring. ``draws_noise``: whether ``loss`` reads its key.
+    ``hyperparameters``: the values ``hyper`` holds, at the values the learner was built with."""
 
     loss: Callable
     draws_noise: bool = False
+    hyperparameters: Mapping[str, float] = MappingProxyType({})
 
 
 def elementwise_loss(kind: str, td, huber_delta):
@@ -64,12 +71,11 @@ def q_learning_loss(
     target_params,
     batch: Batch,
     key,
-    hyper: Hyper | None,
+    hyper: Mapping,
     *,
     q_values: Callable,
     double: bool,
     loss: str,
-    huber_delta: float,
 ):
     """The one-step (or, folded into ``batch``, n-step) Q-learning loss.
 
@@ -78,9 +84,9 @@ def q_learning_loss(
     (``targets.double_q_learning``: the online network picks, the target network values).
     Returns ``(loss(td) [B], |td| [B], {q_mean, q_max, q_state_std, td_abs_mean})``. ``q_values(params,
     obs [N, ...], key) -> [N, A]`` is the agent's network; ``key`` (noisy layers only) gives the
-    online, selector and target passes independent noise.
+    online, selector and target passes independent noise; ``hyper["huber_delta"]`` is the Huber
+    loss's threshold.
     """
-    delta = huber_delta if hyper is None else hyper.huber_delta
     online_key, selector_key, target_key = pass_keys(key, 3)
     q_t_value = q_values(target_params, batch.obs_t, target_key)
     if double:
@@ -100,7 +106,7 @@ def q_learning_loss(
         td = jax.vmap(targets.q_learning)(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
     td_abs = jnp.abs(td)
     metrics = {**value_metrics(q_tm1), "td_abs_mean": jnp.mean(td_abs)}
-    return elementwise_loss(loss, td, delta), td_abs, metrics
+    return elementwise_loss(loss, td, hyper["huber_delta"]), td_abs, metrics
 
 
 def value_metrics(q_tm1: jax.Array) -> dict[str, jax.Array]:
@@ -110,7 +116,7 @@ def value_metrics(q_tm1: jax.Array) -> dict[str, jax.Array]:
     return {"q_mean": jnp.mean(q_tm1), "q_max": jnp.max(q_tm1), "q_state_std": jnp.std(jnp.max(q_tm1, axis=-1))}
 
 
-def categorical_loss(params, target_params, batch: Batch, key, hyper: Hyper | None, *, q_values, double: bool):
+def categorical_loss(params, target_params, batch: Batch, key, hyper: Mapping, *, q_values, double: bool):
     """C51's loss (Bellemare et al. 2017): the cross-entropy of the projected target distribution
     (``targets.categorical_q_learning``; with ``double``, ``targets.categorical_double_q_learning``
     with the online network's Q as selector, as in Rainbow).
@@ -145,10 +151,8 @@ def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
     ``q_learning_loss`` with ``cfg.loss`` and ``cfg.huber_delta``."""
     if getattr(q_values, "support", None) is not None:
         return Learner(loss=functools.partial(categorical_loss, q_values=q_values, double=cfg.double))
-    loss = functools.partial(
-        q_learning_loss, q_values=q_values, double=cfg.double, loss=cfg.loss, huber_delta=cfg.huber_delta
-    )
-    return Learner(loss=loss)
+    loss = functools.partial(q_learning_loss, q_values=q_values, double=cfg.double, loss=cfg.loss)
+    return Learner(loss=loss, hyperparameters=MappingProxyType({"huber_delta": cfg.huber_delta}))
 
 
 # name -> builder (cfg: AgentConfig, q_values) -> Learner

@@ -21,7 +21,8 @@ from jaxdqn.actors import Actor
 from jaxdqn.agent import Agent
 from jaxdqn.networks import noise_factors
 from jaxdqn.replay import Replay
-from jaxdqn.types import Hyper, TDErrors, TrainState
+from jaxdqn.state_paths import leaves, write
+from jaxdqn.types import TDErrors, TrainState
 
 
 class MemberSpec(NamedTuple):
@@ -43,10 +44,12 @@ class MemberSpec(NamedTuple):
     network_noise: int = 0
 
 
-def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
-    """A fresh ``TrainState`` from ``key`` and the member's packed ``Hyper`` ``[K]``."""
+def init_member(spec: MemberSpec, key, example_obs, member_values) -> TrainState:
+    """A fresh ``TrainState`` from ``key``: every piece's hyperparameters at their built values,
+    then this member's own written over them (``member_values``: state path -> ``[]`` value,
+    ``jaxdqn.state_paths.write``, float32)."""
     agent_key, noise_key, sample_key = jax.random.split(key, 3)
-    agent_state = spec.agent.init(agent_key, example_obs, Hyper.unpack(hyper_vector))
+    agent_state = spec.agent.init(agent_key, example_obs)
     # NaN priorities leave their rows alone, so the first refresh is a no-op
     shape = (spec.gradient_steps, spec.batch_size)
     pending_td = (
@@ -54,25 +57,27 @@ def init_member(spec: MemberSpec, key, example_obs, hyper_vector) -> TrainState:
         if spec.replay.prioritized
         else None
     )
-    return TrainState(
+    state = TrainState(
         agent=agent_state,
         replay=spec.replay.init(example_obs),
         noise_key=noise_key,
         sample_key=sample_key,
         pending_td=pending_td,
-        hyper=hyper_vector,
+        actor_hyper=leaves(spec.actor.hyperparameters),
+        replay_hyper=leaves(spec.replay.hyperparameters),
         acting_params=agent_state.params,
     )
+    return write(state, {path: jnp.asarray(value, jnp.float32) for path, value in member_values.items()})
 
 
-def exploration_member(spec: MemberSpec, noise_key, env_step, hyper_vector):
+def exploration_member(spec: MemberSpec, noise_key, env_step, actor_hyper):
     """The actor's block from ``env_step`` on: ``(next noise_key, noise [K, E, W] float32 (the
     actor's ``draw``: uniforms or normals), values [K] float32, network_noise [K, E, D] or None)``
     (``jaxdqn.actors``; the noise factors of noisy layers, ``networks.noise_factors``, one draw
     per env and step)."""
     key, block_key = jax.random.split(noise_key)
     noise = spec.actor.draw(block_key, (spec.noise_block, spec.num_envs, spec.actor.noise_width))
-    values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), Hyper.unpack(hyper_vector))
+    values = spec.actor.schedule(env_step + jnp.arange(spec.noise_block), actor_hyper)
     network_noise = None
     if spec.network_noise:
         shape = (spec.noise_block, spec.num_envs, spec.network_noise)
@@ -92,25 +97,26 @@ def q_values_member(spec: MemberSpec, params, obs, network_noise=None):
     return spec.agent.q_values.apply(params, obs, network_noise)
 
 
-def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, hyper_vector):
-    """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key.
+def sample_member(spec: MemberSpec, replay_state, sample_key, env_step, replay_hyper):
+    """``gradient_steps`` batches ``[G, B, ...]`` and the next sampling key, with the member's
+    discount and importance exponent (``replay_hyper``).
 
     The ``G`` batches are drawn by ``G`` calls on the unbatched storage, not by a vmap over the
     keys (the same draws): that vmap gives the storage a new axis (the replay kernels'
     ``expand_dims``), which made XLA's CPU compiler copy the whole storage after the row write,
     several times per update, at one member."""
-    h = Hyper.unpack(hyper_vector)
     keys = jax.random.split(sample_key, spec.gradient_steps + 1)
-    beta = spec.beta_fn(env_step, h.beta0) if spec.beta_fn else 1.0
-    batches = [spec.replay.sample(replay_state, key, spec.batch_size, beta, h.gamma) for key in keys[1:]]
+    beta = spec.beta_fn(env_step, replay_hyper["beta0"]) if spec.beta_fn else 1.0
+    gamma = replay_hyper["gamma"]
+    batches = [spec.replay.sample(replay_state, key, spec.batch_size, beta, gamma) for key in keys[1:]]
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *batches), keys[0]
 
 
-def refresh_member(spec: MemberSpec, replay_state, pending: TDErrors, hyper_vector):
-    """The previous update's priorities written into the replay's sum tree."""
-    alpha = Hyper.unpack(hyper_vector).alpha
+def refresh_member(spec: MemberSpec, replay_state, pending: TDErrors, replay_hyper):
+    """The previous update's priorities written into the replay's sum tree, with the member's
+    ``alpha``."""
     update_priorities = cast(Callable, spec.replay.update_priorities)  # set: the replay is prioritised
-    return update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), alpha)
+    return update_priorities(replay_state, pending.index.ravel(), pending.td.ravel(), replay_hyper["alpha"])
 
 
 def train_member(spec: MemberSpec, params, agent_state, batches, log_metrics=True, member_axis=None):

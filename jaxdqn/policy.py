@@ -96,8 +96,8 @@ def anneal_schedule(kind: str, total_steps: int):
 
     ``linear``: ``start + (end - start) * min(t / T, 1)``; ``exponential``: ``start * (end /
     start) ** min(t / T, 1)``, the same line in log space. Both are ``optax.linear_schedule`` on
-    the progress ``t / T``, so the values may be traced (one member's hyperparameters, see
-    ``jaxdqn.types.Hyper``).
+    the progress ``t / T``, so the values may be traced (one member's hyperparameters,
+    ``TrainState.actor_hyper``).
     """
     if kind not in ("linear", "exponential"):
         raise ValueError(f"schedule={kind!r} is invalid: choose 'linear' or 'exponential'.")

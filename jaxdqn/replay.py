@@ -17,7 +17,8 @@ The whole state is a ``ReplayState`` pytree that ``jit``, ``vmap``, donation and
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import NamedTuple
 
 from jaxdqn import priorities, ring
@@ -48,6 +49,10 @@ class Replay(NamedTuple):
       else ``None``)
     - ``valid_mask(state) -> [C, E] bool`` rows that can start a transition
     - ``prioritized``: whether sampling follows the priorities; ``spec``: the ``ReplaySpec``
+    - ``hyperparameters``: name -> built value of what a member may set on its own (a sweep):
+      the discount ``gamma`` of the n-step returns and, prioritised, ``alpha`` and ``beta0`` (the
+      importance exponent's start); ``TrainState.replay_hyper`` holds each member's, and the
+      step cycle passes them to ``sample`` and ``update_priorities``
     """
 
     init: Callable
@@ -61,6 +66,7 @@ class Replay(NamedTuple):
     valid_mask: Callable
     prioritized: bool
     spec: ReplaySpec
+    hyperparameters: Mapping[str, float]
 
 
 def sample(spec: ReplaySpec, state, key, batch_size: int, beta=1.0, gamma=None):
@@ -78,23 +84,25 @@ def make_replay(
     prioritized: bool = False,
     mode: str | None = None,
     alpha: float = 0.6,
+    beta0: float = 0.4,
     priority_eps: float = 1e-6,
     sync_every: int = 1,
     frame_stack: int = 1,
     kernels: bool = True,
 ) -> Replay:
     """Ring buffer of ``capacity`` rows for each of ``num_envs`` envs, n-step at sample time,
-    sampled in ``mode`` (a sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``"uniform"``,
-    ``"prioritized"``, ``"latest"``; default ``"prioritized"`` with ``prioritized``, else
-    ``"uniform"``); a prioritised sampler reads priorities ``(|td| + priority_eps)**alpha``.
+        sampled in ``mode`` (a sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``"uniform"``,
+        ``"prioritized"``, ``"latest"``; default ``"prioritized"`` with ``prioritized``, else
+        ``"uniform"``); a prioritised sampler reads priorities ``(|td| + priority_eps)**alpha`` and
+    weighs its rows by an importance exponent annealed from ``beta0`` (``policy.beta_schedule``).
 
-    ``sync_every``: the rows per env usually added between two ``sync`` calls (the training
-    period in vector steps); longer gaps are handled exactly, by a slower path.
-    ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
-    their last axis; each row then stores its newest frame only (``jaxdqn.ring``).
-    ``kernels``: on CPU, run the assembly of sampled transitions and the priority update as one
-    kernel call each (``jaxdqn.kernels.replay``); ``False`` runs the jnp programs every other
-    platform runs.
+        ``sync_every``: the rows per env usually added between two ``sync`` calls (the training
+        period in vector steps); longer gaps are handled exactly, by a slower path.
+        ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
+        their last axis; each row then stores its newest frame only (``jaxdqn.ring``).
+        ``kernels``: on CPU, run the assembly of sampled transitions and the priority update as one
+        kernel call each (``jaxdqn.kernels.replay``); ``False`` runs the jnp programs every other
+        platform runs.
     """
     if n_step >= capacity:
         raise ValueError(f"n_step={n_step} must be smaller than capacity={capacity}.")
@@ -103,7 +111,10 @@ def make_replay(
     name = mode if mode is not None else ("prioritized" if prioritized else "uniform")
     SAMPLERS.lookup(name)  # an unknown name is refused here, naming the registered ones
     if mode is not None and prioritized and not SAMPLERS[name].prioritized:
-        raise ValueError(f"prioritized=True with mode={name!r}, which does not read priorities.")
+        raise ValueError(
+            f"mode={name!r} is invalid: it does not read priorities, so it cannot be combined with prioritized=True "
+            "(drop --replay.prioritized, or use mode='prioritized')."
+        )
     spec = ReplaySpec(
         capacity=capacity,
         num_envs=num_envs,
@@ -130,4 +141,7 @@ def make_replay(
         valid_mask=bind(ring.valid_mask, spec),
         prioritized=spec.prioritized,
         spec=spec,
+        hyperparameters=MappingProxyType(
+            {"gamma": gamma, **({"alpha": alpha, "beta0": beta0} if spec.prioritized else {})}
+        ),
     )

@@ -10,50 +10,9 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxdqn import sum_tree
 from jaxdqn.kernels.layout import CURSOR_COUNT, CURSOR_MAX_PRIORITY, CURSOR_SYNCED, INFO_ACTION, INFO_FLAGS, INFO_REWARD
-
-
-class Hyper(NamedTuple):
-    """The numeric hyperparameters that may differ between the members of one process (a sweep's
-    settings): each ``[]`` float32 for one member.
-
-    They are read inside the jitted functions, so one compiled program serves every setting;
-    whatever changes an array shape (network sizes, batch size, n-step, capacity) or the program
-    (double, dueling, loss kind, prioritised or not) stays a constant of the built functions.
-    ``TrainState.hyper`` holds them packed into one ``[K]`` vector (``pack`` / ``unpack``), so the
-    per-step call takes one leaf for all of them.
-    """
-
-    learning_rate: Any
-    max_grad_norm: Any  # inf: no clipping
-    gamma: Any
-    start_e: Any
-    end_e: Any
-    start_temperature: Any
-    end_temperature: Any
-    start_eta: Any
-    end_eta: Any
-    exploration_fraction: Any
-    count_beta: Any  # the count-based bonus scale (read on the host)
-    tau: Any
-    target_update_period: Any  # a whole number of gradient updates
-    huber_delta: Any
-    alpha: Any
-    beta0: Any
-
-    def pack(self) -> jax.Array | np.ndarray:
-        """``[K]`` float32 vector in field order: numpy where every field is a number (so
-        building a run's hyperparameters compiles nothing), else a traced ``jax.Array``."""
-        if not any(isinstance(v, jax.Array) for v in self):
-            return np.asarray(self, np.float32)
-        return jnp.stack([jnp.asarray(v, jnp.float32) for v in self])
-
-    @classmethod
-    def unpack(cls, vector) -> Hyper:
-        return cls(*(vector[i] for i in range(len(cls._fields))))
 
 
 class AgentState(NamedTuple):
@@ -69,8 +28,8 @@ class AgentState(NamedTuple):
     opt_state: Any  # optax state over the Packed parameters
     step: jax.Array  # [] int32, gradient updates done
     key: jax.Array  # [] typed PRNG key of the learner (for agents whose update draws noise)
-    hyper: Any = None  # [K] float32 packed ``Hyper`` of this member, or None: the agent's config values.
-    # The learner's own copy of ``TrainState.hyper``, so an update never moves it between devices.
+    hyper: dict  # {"tau", "target_update_period"}: [] float32 each, this member's target update
+    learner_hyper: dict  # the learner's own values ({"huber_delta"} for Q-learning), [] float32 each
 
 
 class Batch(NamedTuple):
@@ -191,6 +150,6 @@ class TrainState(NamedTuple):
     sample_key: jax.Array  # [] typed PRNG key of replay sampling
     pending_td: Any  # TDErrors or None: prioritised replay: the latest update's TD errors, written into
     # the priorities by the next train_step (so acting never waits for the update), else None
-    hyper: jax.Array  # [K] float32, this member's ``Hyper`` packed (read by the exploration schedule;
-    # ``agent.hyper`` is the learner's copy)
+    actor_hyper: dict  # the actor's schedule values (``Actor.hyperparameters``), [] float32 each
+    replay_hyper: dict  # the replay's (``Replay.hyperparameters``: gamma; alpha, beta0 if prioritised)
     acting_params: Any  # ``agent.params`` from before the latest update

@@ -9,7 +9,6 @@ import pytest
 from jaxdqn import policy
 from jaxdqn.actors import act, epsilon_greedy, make_actor
 from jaxdqn.config import ExplorationConfig
-from jaxdqn.types import Hyper
 
 ACTOR = epsilon_greedy(policy.anneal_schedule("linear", 100))
 
@@ -58,7 +57,7 @@ def test_epsilon_greedy_at_the_extremes():
 
 
 def test_the_schedule_reads_the_member_hyperparameters():
-    hyper = Hyper(*([0.0] * len(Hyper._fields)))._replace(start_e=1.0, end_e=0.1, exploration_fraction=0.5)
+    hyper = {"start_e": 1.0, "end_e": 0.1, "exploration_fraction": 0.5}
     values = ACTOR.schedule(jnp.arange(0, 100, 25), hyper)  # decay over 50 steps
     np.testing.assert_allclose(np.asarray(values), [1.0, 0.55, 0.1, 0.1], rtol=1e-6)
     assert values.dtype == jnp.float32
@@ -76,5 +75,6 @@ def test_an_unknown_policy_is_refused_naming_the_registered_ones():
 def test_make_actor_builds_epsilon_greedy_from_the_config():
     actor = make_actor(ExplorationConfig(schedule="exponential", end_e=0.01), 100, 2)
     assert actor.value_name == "epsilon" and actor.noise_width == 2
-    hyper = Hyper(*([0.0] * len(Hyper._fields)))._replace(start_e=1.0, end_e=0.01, exploration_fraction=0.5)
+    hyper = dict(actor.hyperparameters)
+    assert hyper == {"start_e": 1.0, "end_e": 0.01, "exploration_fraction": 0.5}  # unset start_e: 1.0
     np.testing.assert_allclose(np.asarray(actor.schedule(jnp.array([0, 25, 50]), hyper)), [1.0, 0.1, 0.01], rtol=1e-5)

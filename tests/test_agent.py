@@ -9,8 +9,9 @@ from chain import GAMMA, NUM_STATES, one_hot, q_star, random_walk_rows
 from flat import flat
 from jax.flatten_util import ravel_pytree
 
+from jaxdqn import state_paths
 from jaxdqn.agent import make_agent, make_optimizer, unravel
-from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig, TrainConfig, hyper_of, with_hyper
+from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.learners import Learner, make_learner
 from jaxdqn.networks import make_network
 from jaxdqn.replay import make_replay
@@ -72,8 +73,8 @@ def test_target_sync_under_the_member_axis_keeps_each_members_period():
     member still syncs on its own period (a sweep's 2 and 3), and with one period for all the
     compiled update holds a real conditional, not a select over every parameter."""
     agent = build()
-    hypers = [hyper_of(with_hyper(TrainConfig(), {"target_update_period": p})) for p in (2, 3)]
-    members = jax.tree.map(lambda *x: jnp.stack(x), *[agent.init(jax.random.key(0), jnp.zeros(4), h) for h in hypers])
+    members = jax.tree.map(lambda x: jnp.stack([x, x]), agent.init(jax.random.key(0), jnp.zeros(4)))
+    members = state_paths.write(members, {("hyper", "target_update_period"): jnp.array([2.0, 3.0])})
     update = functools.partial(agent.update, log_metrics=False, member_axis="m")
     vmapped = jax.jit(jax.vmap(update, axis_name="m"))
     for i in range(1, 7):
@@ -207,8 +208,8 @@ def test_unravel_inverts_ravel_pytree_for_numpy_and_jax_parameters():
 def test_a_learner_that_draws_noise_gets_a_fresh_key_each_update_and_others_none():
     network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
     probe = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
-    base = make_learner(AgentConfig(), probe.q_values).loss
-    keys = []
+    base_learner = make_learner(AgentConfig(), probe.q_values)
+    base, keys = base_learner.loss, []
 
     def spy(params, target_params, batch, key, hyper):
         keys.append(key)
@@ -217,7 +218,7 @@ def test_a_learner_that_draws_noise_gets_a_fresh_key_each_update_and_others_none
 
     for draws_noise in (True, False):
         keys.clear()
-        learner = Learner(loss=spy, draws_noise=draws_noise)
+        learner = Learner(loss=spy, draws_noise=draws_noise, hyperparameters=base_learner.hyperparameters)
         agent = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()), learner=learner)
         state = agent.init(jax.random.key(0), jnp.zeros(4))
         noise = []

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import envs_for_tests
 import jax
@@ -266,21 +266,58 @@ def test_a_checkpoint_of_flat_parameters_is_refused_naming_the_version_that_wrot
         reader.close()
 
 
-def test_a_checkpoint_of_other_hyperparameters_is_refused_naming_them(tmp_path, monkeypatch):
-    from jaxdqn.host import checkpoint
+class AgentState020(NamedTuple):  # jaxdqn 0.2.0's: every hyperparameter in one packed vector
+    params: Any
+    target_params: Any
+    opt_state: Any
+    step: Any
+    key: Any
+    hyper: Any
 
-    result = train(counting_config(out=str(tmp_path)), progress=False)
 
-    class FewerHyper(NamedTuple):  # as if this version had one hyperparameter only
-        learning_rate: float
+class TrainState020(NamedTuple):
+    agent: Any
+    replay: Any
+    noise_key: Any
+    sample_key: Any
+    pending_td: Any
+    hyper: Any
+    acting_params: Any
 
-    monkeypatch.setattr(checkpoint, "Hyper", FewerHyper)
+
+def test_a_checkpoint_of_packed_hyperparameters_is_refused_naming_its_version_and_still_evaluates(tmp_path):
+    cfg = counting_config()
+    state = train(cfg, progress=False).state
+    members, vector = state.agent.step.shape[0], jax.numpy.zeros((cfg.num_seeds, 16), jax.numpy.float32)
+    agent = state.agent
+    old_agent = AgentState020(agent.params, agent.target_params, agent.opt_state, agent.step, agent.key, vector)
+    old = TrainState020(
+        old_agent, state.replay, state.noise_key, state.sample_key, state.pending_td, vector, state.acting_params
+    )
+    loop = LoopState(
+        iteration=150,
+        num_evals=0,
+        obs=np.zeros((members, 2, 1), np.float32),
+        episode_return=np.zeros((members, 2)),
+        episode_length=np.zeros((members, 2), np.int64),
+        resetting=np.zeros((members, 2), bool),
+        noise=np.zeros((members, 256, 2, 2), np.float32),
+        scheduled=np.zeros((members, 256), np.float32),
+        metrics={},
+    )
+    checkpoints = RunCheckpoints(tmp_path)
+    checkpoints.save(300, old, loop, {"step": 300}, dataclasses.asdict(cfg))
+    checkpoints.close()
     reader = RunCheckpoints(tmp_path, create=False)
     try:
         with pytest.raises(
-            ValueError, match=r"holds \d+ hyperparameters per member, but this version of jaxdqn has 1 \(learning_rate"
+            ValueError,
+            match=r"checkpoint 300 .* holds every member's hyperparameters packed in one vector: written by jaxdqn "
+            r"0.2.0; this version \(0.3.0 on\) keeps them with the pieces that read them .* Resume it with "
+            r"jaxdqn 0.2.0",
         ):
-            reader.restore(result.state)
+            reader.restore(state)
+        np.testing.assert_array_equal(flat(reader.restore_params(300)), flat(state.agent.params))  # eval reads it
     finally:
         reader.close()
 

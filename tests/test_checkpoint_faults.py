@@ -258,6 +258,7 @@ def test_evaluation_goes_on_from_the_newest_intact_checkpoint_or_names_the_one_a
 
 
 def test_a_checkpoint_of_another_version_is_refused_not_skipped(run_copy, monkeypatch):
-    monkeypatch.setattr(checkpoint, "Hyper", type("FewerHyper", (tuple,), {"_fields": ("learning_rate",)}))
+    later = (*checkpoint.TrainState._fields, "a_later_field")  # as if this version had one more state field
+    monkeypatch.setattr(checkpoint, "TrainState", type("LaterTrainState", (tuple,), {"_fields": later}))
     with pytest.raises(checkpoint.OtherVersion, match=r"checkpoint 300 .* written by another version"):
         resume(run_copy, total_steps=400, progress=False)

@@ -118,4 +118,4 @@ def test_the_flags_read_before_tyro_still_parse():
 def test_version(capsys):
     assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out == f"jaxdqn {importlib.metadata.version('jaxdqn')}\n"
-    assert cli.version() == "jaxdqn 0.2.0"  # pyproject.toml's version, as installed
+    assert cli.version() == "jaxdqn 0.3.0"  # pyproject.toml's version, as installed

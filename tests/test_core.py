@@ -16,27 +16,8 @@ from jaxdqn.host.loop import RowStage
 from jaxdqn.networks import make_network
 from jaxdqn.policy import anneal_schedule, beta_schedule
 from jaxdqn.replay import RESET, make_replay
-from jaxdqn.types import Hyper
 
 NUM_ENVS, OBS_DIM, NUM_ACTIONS, BATCH = 2, 3, 3, 8
-HYPER = Hyper(
-    learning_rate=1e-2,
-    max_grad_norm=float("inf"),
-    gamma=0.9,
-    start_e=1.0,
-    end_e=0.1,
-    start_temperature=1.0,
-    end_temperature=0.01,
-    start_eta=1.0,
-    end_eta=0.01,
-    exploration_fraction=0.5,
-    count_beta=0.0,
-    tau=1.0,
-    target_update_period=4,
-    huber_delta=1.0,
-    alpha=0.6,
-    beta0=0.4,
-)
 
 
 def make_test_agent(double=True):
@@ -64,8 +45,7 @@ def build(gradient_steps=1, noise_block=16, double=True, n_step=2, prioritized=F
         replay=replay,
         num_envs=NUM_ENVS,
         batch_size=BATCH,
-        actor=epsilon_greedy(anneal_schedule("linear", 60)),
-        hyper=HYPER,
+        actor=epsilon_greedy(anneal_schedule("linear", 60), end_e=0.1),
         gradient_steps=gradient_steps,
         noise_block=noise_block,
         beta_fn=beta_schedule(60) if prioritized else None,
@@ -327,10 +307,10 @@ def test_sharded_members_run_the_replay_kernels_on_their_own_devices():
     states = jax.device_put(jax.vmap(replay.sync)(states), sharding)
     keys = jax.device_put(jax.random.split(jax.random.key(0), 4), sharding)
 
-    def draw(states, keys, *unused):  # the signature of core's learn: 6 member arguments, 3 shared
+    def draw(states, keys, *unused):  # the signature of core's learn: 7 member arguments, 3 shared
         return jax.vmap(lambda s, k: replay.sample(s, k, 8).obs_tm1)(states, keys)
 
-    operands = (states, keys, None, None, None, None, np.int32(0), np.int32(0), np.bool_(False))
+    operands = (states, keys, None, None, None, None, None, np.int32(0), np.int32(0), np.bool_(False))
     gathered = jax.jit(draw).lower(*operands).compile().as_text()
     assert "all-gather" in gathered  # XLA cannot partition a custom call
     per_device = jax.jit(core_lib.per_shard(draw, sharding))

@@ -21,14 +21,12 @@ from jaxdqn.config import (
     ExplorationConfig,
     NetworkConfig,
     OptimizerConfig,
-    ReplayConfig,
     TrainConfig,
-    hyper_of,
 )
 from jaxdqn.host.sweeps import grid
+from jaxdqn.host.training import build_core, member_field
 from jaxdqn.networks import make_network
 from jaxdqn.replay import make_replay
-from jaxdqn.types import Hyper
 
 Q = np.array([1.0, 0.2, 0.9, -0.5], np.float32)
 DRAWS = 200_000
@@ -127,7 +125,8 @@ def test_each_actor_draws_its_own_kind_of_noise_and_names_its_value():
 )
 def test_each_schedule_anneals_its_own_hyperparameters(name, start, end, fields):
     actor = make_actor(ExplorationConfig(policy=name, schedule="exponential"), 100, 2)
-    hyper = Hyper(*([0.5] * len(Hyper._fields)))._replace(**dict(zip(fields, (start, end))), exploration_fraction=0.5)
+    assert set(actor.hyperparameters) == {*fields, "exploration_fraction"}  # what it reads, nothing else
+    hyper = {**dict(zip(fields, (start, end))), "exploration_fraction": 0.5}
     values = np.asarray(actor.schedule(jnp.array([0, 25, 50, 99]), hyper))
     np.testing.assert_allclose(values, [start, np.sqrt(start * end), end, end], rtol=1e-5)
 
@@ -136,7 +135,9 @@ def test_every_schedule_value_can_vary_across_a_sweep():
     settings = grid(["start_temperature=1,0.5", "explore.end_eta=0.1", "count_beta=0,0.2"])
     assert len(settings) == 4 and settings[1] == {"start_temperature": 1.0, "end_eta": 0.1, "count_beta": 0.2}
     cfg = TrainConfig(explore=ExplorationConfig(policy="boltzmann", start_temperature=0.7, count_beta=0.3))
-    assert (hyper_of(cfg).start_temperature, hyper_of(cfg).count_beta) == (0.7, 0.3)
+    assert build_core(cfg, 2, obs_shape=(4,)).actor.hyperparameters["start_temperature"] == 0.7
+    beta = member_field(cfg, [{}], "explore", "count_beta")
+    np.testing.assert_array_equal(beta, np.full(cfg.num_seeds, 0.3, np.float32))
 
 
 @pytest.mark.parametrize(
@@ -152,7 +153,7 @@ def test_every_schedule_value_can_vary_across_a_sweep():
         (lambda: ExplorationConfig(count_bits=65), r"count_bits=65 is invalid: must be at most 64"),
         (lambda: ExplorationConfig(count_bits=0), r"count_bits=0 is invalid: must be an integer >= 1"),
         (
-            lambda: ReplayConfig(mode="latest", prioritized=True),
+            lambda: make_replay(capacity=8, num_envs=1, mode="latest", prioritized=True),
             r"mode='latest' is invalid: it does not read priorities, so it cannot be combined with prioritized=True",
         ),
         (lambda: AgentConfig(target_network=1), r"target_network=1 must be a bool"),
@@ -186,7 +187,7 @@ def test_without_a_target_network_the_bootstrap_is_the_online_network_before_the
     loss, update = jax.jit(agent.learner.loss), jax.jit(agent.update)
     for _ in range(3):
         before = state.params
-        expected = loss(before, before, batch, None, None)[0]
+        expected = loss(before, before, batch, None, state.learner_hyper)[0]
         state, _, metrics = update(state, batch, jnp.ones(32))
         np.testing.assert_array_equal(flat(state.target_params, False), flat(state.params, False))
         np.testing.assert_allclose(float(metrics["loss"]), float(jnp.mean(expected)), rtol=1e-6)

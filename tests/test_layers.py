@@ -138,10 +138,14 @@ def calls_jit(path: Path) -> list[int]:
     return lines
 
 
-def test_only_core_calls_jax_jit():
-    offenders = {m: calls_jit(p) for m, p in MODULES.items() if m != "jaxdqn.core" and calls_jit(p)}
+# the modules that build programs: the deep agents' and the tabular ones
+JIT_MODULES = ("jaxdqn.core", "jaxdqn.tabular_core")
+
+
+def test_only_the_program_modules_call_jax_jit():
+    offenders = {m: calls_jit(p) for m, p in MODULES.items() if m not in JIT_MODULES and calls_jit(p)}
     assert offenders == {}
-    assert calls_jit(MODULES["jaxdqn.core"]), "the check must see core's own jit calls"
+    assert all(calls_jit(MODULES[m]) for m in JIT_MODULES), "the check must see their own jit calls"
 
 
 def test_agent_and_learners_do_not_import_replay():

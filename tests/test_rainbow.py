@@ -21,7 +21,6 @@ from jaxdqn.config import (
     OptimizerConfig,
     ReplayConfig,
     TrainConfig,
-    hyper_of,
 )
 from jaxdqn.host.training import train
 from jaxdqn.host_acting import HostQ
@@ -306,12 +305,17 @@ def test_bad_distributional_and_noisy_settings_are_refused_by_name(fields, match
         NetworkConfig(**fields)
 
 
+def resolved(cfg: TrainConfig):
+    """The exploration values a run of ``cfg`` acts with (``build_core`` passes these to its actor)."""
+    return cfg.explore.resolved(cfg.network.noisy)
+
+
 def test_noisy_nets_default_epsilon_to_zero_unless_set():
-    assert (hyper_of(TrainConfig()).start_e, hyper_of(TrainConfig()).end_e) == (1.0, 0.05)
+    assert (resolved(TrainConfig()).start_e, resolved(TrainConfig()).end_e) == (1.0, 0.05)
     noisy = TrainConfig(network=NetworkConfig(noisy=True))
-    assert (hyper_of(noisy).start_e, hyper_of(noisy).end_e) == (0.0, 0.0)
+    assert (resolved(noisy).start_e, resolved(noisy).end_e) == (0.0, 0.0)
     chosen = TrainConfig(network=NetworkConfig(noisy=True), explore=ExplorationConfig(start_e=0.5))
-    assert (hyper_of(chosen).start_e, hyper_of(chosen).end_e) == (0.5, 0.0)
+    assert (resolved(chosen).start_e, resolved(chosen).end_e) == (0.5, 0.0)
     with pytest.raises(ValueError, match=r"start_e=0.0 is invalid: an exponential schedule needs start_e and end_e"):
         TrainConfig(network=NetworkConfig(noisy=True), explore=ExplorationConfig(schedule="exponential"))
 
@@ -321,7 +325,7 @@ def test_flags_turn_a_dqn_preset_into_c51_with_noisy_nets():
     flags += ["--network.v-min", "-50", "--network.v-max", "50", "--network.noisy", "--network.noisy-sigma0", "0.4"]
     cfg = parse_train_config(flags)
     assert (cfg.network.num_atoms, cfg.network.v_min, cfg.network.v_max, cfg.network.noisy_sigma0) == (21, -50, 50, 0.4)
-    assert hyper_of(cfg).start_e == 0.0  # the cartpole preset leaves epsilon to the network
+    assert resolved(cfg).start_e == 0.0  # the cartpole preset leaves epsilon to the network
 
 
 def test_rainbow_presets_hold_the_published_settings():
@@ -336,7 +340,7 @@ def test_rainbow_presets_hold_the_published_settings():
         assert cfg.network.distributional and cfg.network.noisy and cfg.network.dueling and cfg.agent.double
         assert (cfg.network.num_atoms, cfg.network.noisy_sigma0, cfg.replay.n_step) == (51, 0.5, 3)
         assert (cfg.replay.prioritized, cfg.replay.alpha, cfg.replay.beta0) == (True, 0.5, 0.4)
-        assert hyper_of(cfg).start_e == hyper_of(cfg).end_e == 0.0
+        assert resolved(cfg).start_e == resolved(cfg).end_e == 0.0
     minatar = get_preset("rainbow-minatar")
     assert (minatar.optim.learning_rate, minatar.optim.adam_eps, minatar.replay.batch_size) == (1e-4, 3.125e-4, 32)
     assert minatar.agent.target_update_period * minatar.loop.train_freq == 1000 and minatar.loop.learning_starts == 1000

@@ -265,7 +265,8 @@ def sample_256(replay, state, key):
 def test_an_unknown_sampler_is_refused_naming_the_registered_ones():
     with pytest.raises(ValueError, match=r"mode='newest' is unknown: choose one of \['latest', 'prioritized', 'uni"):
         make_replay(capacity=8, num_envs=1, mode="newest")
-    with pytest.raises(ValueError, match="prioritized=True with mode='uniform', which does not read priorities"):
+    refused = r"mode='uniform' is invalid: it does not read priorities, so it cannot be combined with prioritized=True"
+    with pytest.raises(ValueError, match=refused):
         make_replay(capacity=8, num_envs=1, mode="uniform", prioritized=True)
 
 

@@ -13,9 +13,9 @@ from envs_for_tests import counting_config as small
 
 from jaxdqn import cli, sum_tree
 from jaxdqn import core as core_lib
-from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, hyper_of
+from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.loop import NonFiniteError
-from jaxdqn.host.training import train
+from jaxdqn.host.training import build_core, train
 from jaxdqn.presets import get_preset
 from jaxdqn.replay import RESET
 
@@ -133,8 +133,8 @@ def test_cartpole_preset_is_cleanrl():
     assert (cfg.replay.capacity, cfg.replay.batch_size, cfg.replay.gamma, cfg.replay.n_step) == (10_000, 128, 0.99, 1)
     assert (cfg.loop.train_freq, cfg.loop.learning_starts) == (10, 10_000)
     assert cfg.agent.target_update_period * cfg.loop.train_freq == 500 and cfg.agent.tau == 1.0
-    hyper = hyper_of(cfg)
-    assert (hyper.start_e, hyper.end_e, float(hyper.exploration_fraction)) == (1.0, 0.05, 0.5)
+    hyper = build_core(cfg, 2, obs_shape=(4,)).actor.hyperparameters
+    assert (hyper["start_e"], hyper["end_e"], hyper["exploration_fraction"]) == (1.0, 0.05, 0.5)
 
 
 @pytest.mark.parametrize(
@@ -153,6 +153,14 @@ def test_cartpole_preset_is_cleanrl():
         (lambda: ReplayConfig(alpha=-0.5), r"alpha=-0.5 is invalid.*\[0.0, inf\)"),
         (lambda: ReplayConfig(beta0=1.5), r"beta0=1.5 is invalid.*\[0.0, 1.0\]"),
         (lambda: ReplayConfig(priority_eps=0.0), r"priority_eps=0.0 is invalid.*\(0.0, inf\)"),
+        (
+            lambda: small(replay=ReplayConfig(capacity=4, n_step=4, batch_size=2)),
+            r"n_step=4 must be smaller than capacity=4",
+        ),
+        (
+            lambda: small(replay=ReplayConfig(capacity=64, batch_size=8, mode="latest", prioritized=True)),
+            r"mode='latest' is invalid: it does not read priorities, so it cannot be combined with prioritized=True",
+        ),
         (lambda: small(replay=ReplayConfig(capacity=10, batch_size=64)), r"batch_size=64.*capacity \* num_envs = 20"),
         (lambda: small(loop=LoopConfig(learning_starts=8)), r"learning_starts=8.*>= batch_size=16"),
         (lambda: ExplorationConfig(start_e=-0.1), r"start_e=-0.1 is invalid"),
@@ -350,7 +358,6 @@ def test_logged_rows_carry_the_gradient_norm(tmp_path):
 
 
 def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_schedule_horizon(capsys):
-    from jaxdqn.host.training import build_core
 
     cli.main(["train", "--help"])
     help_text = " ".join(capsys.readouterr().out.replace("│", " ").split())
@@ -359,7 +366,7 @@ def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_sch
     core = build_core(cfg, num_actions=2, obs_shape=(1,))
     state = core.init(core_lib.member_keys(0, np.arange(cfg.num_seeds)), np.zeros(1, np.float32))
     _, _, epsilon, _ = core.exploration(state, 2_000)  # vector step 2,000 of the 2 envs: env step 4,000
-    assert float(epsilon[0, 0]) > hyper_of(cfg).end_e + 0.05  # over total_steps the decay would have ended
+    assert float(epsilon[0, 0]) > core.actor.hyperparameters["end_e"] + 0.05  # over total_steps: decayed
 
 
 def test_a_run_samples_with_the_sampler_its_config_names(monkeypatch):

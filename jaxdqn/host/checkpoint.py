@@ -48,7 +48,7 @@ from jaxdqn.host import distributed
 from jaxdqn.host.faults import RunFault, cause_line, disk_is_full
 from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
 from jaxdqn.packing import packed_like, unpacked
-from jaxdqn.types import Hyper, TrainState
+from jaxdqn.types import TrainState
 
 CHECKPOINTS = "checkpoints"
 T = TypeVar("T")
@@ -251,11 +251,26 @@ class RunCheckpoints:
         state = like_template(rest._replace(agent=packed_like(template.agent, agent)), template)
         return Restored(state, LoopState.from_tree(loop), meta)
 
-    def check_layout(self, step: int) -> None:
+    def check_layout(self, step: int, params_only: bool = False) -> None:
         """Raise ``OtherVersion`` if checkpoint ``step`` holds a training or loop state of other
-        fields, or another number of ``Hyper`` values per member, than this version of jaxdqn
-        has (a checkpoint of another version)."""
+        fields than this version of jaxdqn has (a checkpoint of another version), naming the
+        version that wrote it where its layout tells; with ``params_only``, only if its
+        parameters are laid out otherwise (what evaluation reads)."""
         saved = self.manager.item_metadata(step)
+        where = f"checkpoint {step} in {self.directory}"
+        if not isinstance(saved["agent"].tree["params"], dict):
+            raise OtherVersion(
+                f"{where} holds its parameters as one flat vector per member: written by jaxdqn 0.1.0; this version "
+                "(0.2.0 on) keeps flax's parameter tree. Resume or evaluate it with jaxdqn 0.1.0."
+            )
+        if params_only:
+            return
+        if "hyper" in saved["train_state"].tree:
+            raise OtherVersion(
+                f"{where} holds every member's hyperparameters packed in one vector: written by jaxdqn 0.2.0; this "
+                "version (0.3.0 on) keeps them with the pieces that read them (the optimiser, agent, learner, replay "
+                "and actor states). Resume it with jaxdqn 0.2.0; jaxdqn eval reads its parameters as they are."
+            )
         expected = {
             "train_state": set(TrainState._fields),  # the agent's field is saved empty
             "loop": {field.name for field in dataclasses.fields(LoopState)},
@@ -266,22 +281,9 @@ class RunCheckpoints:
                 found = {RENAMED_FIELDS.get(name, name) for name in found} | ADDED_FIELDS
             if found != names:
                 raise OtherVersion(
-                    f"checkpoint {step} in {self.directory} holds a {item} with fields {sorted(found)}, but this "
-                    f"version of jaxdqn has {sorted(names)}: written by another version; resume it with that one."
+                    f"{where} holds a {item} with fields {sorted(found)}, but this version of jaxdqn has "
+                    f"{sorted(names)}: written by another version; resume it with that one."
                 )
-        if not isinstance(saved["agent"].tree["params"], dict):
-            raise OtherVersion(
-                f"checkpoint {step} in {self.directory} holds its parameters as one flat vector per member: written "
-                "by jaxdqn 0.1.0; this version (0.2.0 on) keeps flax's parameter tree. Resume or evaluate it with "
-                "jaxdqn 0.1.0."
-            )
-        saved_hyper = saved["train_state"].tree["hyper"].shape[-1]
-        if saved_hyper != len(Hyper._fields):
-            raise OtherVersion(
-                f"checkpoint {step} in {self.directory} holds {saved_hyper} hyperparameters per member, but this "
-                f"version of jaxdqn has {len(Hyper._fields)} ({', '.join(Hyper._fields)}): written by another "
-                "version; resume it with that one."
-            )
 
     def target(self, step: int, item: str, sharded: bool):
         """A restore target for ``item`` from its saved metadata: numpy arrays, or with
@@ -299,7 +301,7 @@ class RunCheckpoints:
         """The online parameters of all seeds (of all processes of a multi-host run) at
         ``step``: the tree ``{"params": ...}`` of numpy leaves ``[S, *shape]`` (for evaluation,
         in one process)."""
-        self.check_layout(step)
+        self.check_layout(step, params_only=True)
         target = self.target(step, "agent", sharded=False)
         restored = self.manager.restore(
             step, args=ocp.args.Composite(agent=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())

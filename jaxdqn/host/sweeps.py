@@ -1,11 +1,12 @@
 """Sweep settings for ``jaxdqn sweep``: a grid (``lr=1e-4,2.5e-4 gamma=0.98,0.99``) or random
 draws from ranges (``--random N`` with ``lr=1e-4:1e-2:log gamma=0.95:0.999``).
 
-A setting is a dict from ``jaxdqn.config.SWEEPABLE`` names (``Hyper`` fields) to values. Names may
-be given as those fields (``learning_rate``), as their config paths (``optim.learning_rate``) or
-as the alias ``lr``. Anything else that a config holds changes array shapes or the compiled
-program (network sizes, batch size, n-step, capacity, double, ...), so it is refused with a
-message saying so: such settings need one process each.
+A setting is a dict from sweep names to values: ``jaxdqn.config.SWEEPABLE`` names, given as those
+fields (``learning_rate``), as their config paths (``optim.learning_rate``) or as the alias ``lr``,
+and ``learner.NAME`` for a value the run's learner declares of its own (``Learner.hyperparameters``;
+``learner.huber_delta`` is ``huber_delta``). Anything else that a config holds changes array shapes
+or the compiled program (network sizes, batch size, n-step, capacity, double, ...), so it is refused
+with a message saying so: such settings need one process each.
 """
 
 from __future__ import annotations
@@ -33,13 +34,15 @@ def shared_fields() -> set[str]:
 
 
 def resolve(name: str) -> str:
-    """The ``Hyper`` field a sweep name stands for, or a ``ValueError`` explaining why not."""
+    """The sweep name ``name`` stands for, or a ``ValueError`` explaining why not."""
     name = name.replace("-", "_")
     if name in SWEEPABLE:
         return name
     if name in ALIASES:
         return ALIASES[name]
-    allowed = ", ".join(["lr", *SWEEPABLE])
+    if name.startswith("learner.") and len(name) > len("learner."):
+        return name[len("learner.") :] if name[len("learner.") :] == "huber_delta" else name
+    allowed = ", ".join(["lr", *SWEEPABLE, "learner.NAME"])
     if name in shared_fields():
         raise ValueError(
             f"{name} cannot vary within one sweep: it changes array shapes or the compiled program, so it is "

@@ -19,6 +19,7 @@ import contextlib
 import csv
 import dataclasses
 import json
+import math
 import sys
 import time
 import warnings
@@ -33,7 +34,7 @@ from jaxdqn import core as core_lib
 from jaxdqn import host_acting
 from jaxdqn.actors import make_actor
 from jaxdqn.agent import make_agent, make_optimizer
-from jaxdqn.config import TrainConfig, hyper_of, train_config_from_dict, with_hyper
+from jaxdqn.config import SWEEPABLE, TrainConfig, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed, red_flags
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.counts import StateCounts
@@ -45,14 +46,14 @@ from jaxdqn.host.runs import read_rows
 from jaxdqn.networks import make_network
 from jaxdqn.policy import beta_schedule
 from jaxdqn.replay import make_replay
-from jaxdqn.types import Hyper, TrainState
+from jaxdqn.types import TrainState
 
 
 class TrainResult(NamedTuple):
     summary: dict
     state: TrainState  # leading axis: members, setting-major (member k * num_seeds + i)
     config: TrainConfig
-    settings: list  # the sweep's settings (dicts of Hyper field -> value); [{}] for a plain run
+    settings: list  # the sweep's settings (dicts of sweep name -> value); [{}] for a plain run
 
 
 # Sharding the members over the two CPU devices runs their update on both cores: it pays from
@@ -109,6 +110,7 @@ def build_core(
         prioritized=rc.prioritized,
         mode=rc.mode,
         alpha=rc.alpha,
+        beta0=rc.beta0,
         priority_eps=rc.priority_eps,
         sync_every=-(-cfg.loop.train_freq // cfg.num_envs),
         frame_stack=frame_stack,
@@ -119,8 +121,7 @@ def build_core(
         replay=replay,
         num_envs=cfg.num_envs,
         batch_size=rc.batch_size,
-        actor=make_actor(cfg.explore, vector_steps, num_actions),
-        hyper=hyper_of(cfg),
+        actor=make_actor(cfg.explore.resolved(cfg.network.noisy), vector_steps, num_actions),
         beta_fn=beta_schedule(vector_steps) if replay.prioritized else None,
         gradient_steps=cfg.loop.gradient_steps,
         host_acting=cfg.loop.host_acting,
@@ -187,23 +188,85 @@ def replay_bytes(state: TrainState) -> int:
     return int(sum(leaf.nbytes for leaf in jax.tree.leaves(state.replay)))
 
 
-def member_hyper(cfg: TrainConfig, settings: list[dict]) -> np.ndarray:
-    """``[K * S, len(Hyper)]`` packed hyperparameters, setting-major; each setting is validated
-    as a ``TrainConfig``, and all must name the same fields (they share one program,
+# Where each sweepable config field (``jaxdqn.config.SWEEPABLE``) lives in a member's state
+# (``jaxdqn.state_paths``): the one map from the config to the pieces' leaves. ``None``: read on
+# the host (the count bonus's scale). A sweep name ``learner.NAME`` is the learner's own value
+# ``NAME`` (``Learner.hyperparameters``), which no config field holds.
+STATE_PATHS: dict[str, tuple[str, ...] | None] = {
+    "learning_rate": ("agent", "opt_state", "hyperparams", "learning_rate"),
+    "max_grad_norm": ("agent", "opt_state", "hyperparams", "max_grad_norm"),
+    "tau": ("agent", "hyper", "tau"),
+    "target_update_period": ("agent", "hyper", "target_update_period"),
+    "huber_delta": ("agent", "learner_hyper", "huber_delta"),
+    "gamma": ("replay_hyper", "gamma"),
+    "alpha": ("replay_hyper", "alpha"),
+    "beta0": ("replay_hyper", "beta0"),
+    "count_beta": None,
+    **{name: ("actor_hyper", name) for name in SWEEPABLE if SWEEPABLE[name][0] == "explore" and name != "count_beta"},
+}
+LEARNER_PREFIX = "learner."
+
+
+def member_configs(cfg: TrainConfig, settings: list[dict]) -> list[TrainConfig]:
+    """``cfg`` with each setting's config fields, one per setting, each validated as a
+    ``TrainConfig``; all settings must name the same hyperparameters (they share one program,
     ``program_config``)."""
     if len({frozenset(values) for values in settings}) > 1:
         raise ValueError(f"settings={settings!r}: every setting must name the same hyperparameters.")
-    vectors = [np.asarray(hyper_of(with_hyper(cfg, values)).pack()) for values in settings]
-    return np.repeat(np.stack(vectors), cfg.num_seeds, axis=0)
+    for name in settings[0]:
+        if name not in STATE_PATHS and not (name.startswith(LEARNER_PREFIX) and len(name) > len(LEARNER_PREFIX)):
+            raise ValueError(
+                f"settings name {name!r}, which is not a sweepable hyperparameter: choose from "
+                f"{', '.join(STATE_PATHS)}, or learner.NAME for a value the learner declares."
+            )
+    return [with_hyper(cfg, values) for values in settings]
+
+
+def member_values(cfg: TrainConfig, settings: list[dict]) -> dict[tuple[str, ...], np.ndarray]:
+    """State path -> ``[K * S]`` float32 values (setting-major) of every hyperparameter the
+    settings name, for ``Core.init``: a config field's value as its member's config has it (no
+    clipping -> an infinite norm), a ``learner.NAME`` value as given (a finite number)."""
+    configs = member_configs(cfg, settings)
+    values = {}
+    for name in settings[0]:
+        if name.startswith(LEARNER_PREFIX):
+            path: tuple[str, ...] | None = ("agent", "learner_hyper", name[len(LEARNER_PREFIX) :])
+            per_setting = [finite_setting(name, setting[name]) for setting in settings]
+        else:
+            path, (section, field) = STATE_PATHS[name], SWEEPABLE[name]
+            per_setting = [getattr(getattr(member, section), field) for member in configs]
+            per_setting = [math.inf if value is None else float(value) for value in per_setting]
+        if path is not None:
+            values[path] = np.repeat(np.asarray(per_setting, np.float32), cfg.num_seeds)
+    return values
+
+
+def finite_setting(name: str, value) -> float:
+    """``value`` as a float, or a ``ValueError`` naming it unless it is a finite number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise ValueError(f"{name}={value!r} must be a finite number.")
+    return number
+
+
+def member_field(cfg: TrainConfig, settings: list[dict], section: str, field: str) -> np.ndarray:
+    """``[K * S]`` float32: each member's ``section.field`` (setting-major), for what the host
+    reads per member (the count bonus's scale, the red-flag checks' discount)."""
+    per_setting = [getattr(getattr(member, section), field) for member in member_configs(cfg, settings)]
+    return np.repeat(np.asarray(per_setting, np.float32), cfg.num_seeds)
 
 
 def program_config(cfg: TrainConfig, settings: list[dict]) -> TrainConfig:
     """The config whose program serves every member: the first setting's (they differ in
-    ``Hyper`` values only), clipping gradients if any setting clips. Members without clipping
+    their hyperparameters' values only), clipping gradients if any setting clips. Members without clipping
     then clip at an infinite norm, which ``optax.clip_by_global_norm`` leaves unchanged, so each
     member still trains as its plain run."""
-    program = with_hyper(cfg, settings[0])
-    norms = [with_hyper(cfg, values).optim.max_grad_norm for values in settings]
+    configs = member_configs(cfg, settings)
+    program = configs[0]
+    norms = [member.optim.max_grad_norm for member in configs]
     clipping = [norm for norm in norms if norm is not None]
     if program.optim.max_grad_norm is None and clipping:
         program = dataclasses.replace(program, optim=dataclasses.replace(program.optim, max_grad_norm=clipping[0]))
@@ -315,11 +378,9 @@ class Started(NamedTuple):
     metrics_bytes: int
 
 
-def state_counts(cfg: TrainConfig, envs: HostEnvs, hyper_vectors: np.ndarray, seed_index) -> StateCounts | None:
+def state_counts(cfg: TrainConfig, envs: HostEnvs, beta: np.ndarray, seed_index) -> StateCounts | None:
     """The visit counts of count-based exploration where some member's ``count_beta`` is
-    positive (``hyper_vectors [M, K]``, members of seed indices ``seed_index [M]``), else
-    ``None``."""
-    beta = hyper_vectors[:, Hyper._fields.index("count_beta")]
+    positive (``beta [M]``, members of seed indices ``seed_index [M]``), else ``None``."""
     if not (beta > 0).any():
         return None
     if distributed.is_multi_process():
@@ -341,11 +402,11 @@ def run_settings_flags(cfg: TrainConfig, settings: list[dict] | None, envs: Host
     return rows
 
 
-def member_monitor(cfg: TrainConfig, hyper_vectors: np.ndarray, num_seeds: int, first_seed: int, is_sweep: bool):
+def member_monitor(cfg: TrainConfig, gamma: np.ndarray, num_seeds: int, first_seed: int, is_sweep: bool):
     """The live red-flag checks of this process's members, labelled as ``label_members`` labels
-    their rows, each with its own discount (``hyper_vectors [M, K]``)."""
-    labels = [(m // num_seeds if is_sweep else None, first_seed + m % num_seeds) for m in range(len(hyper_vectors))]
-    return red_flags.Monitor(cfg, labels, hyper_vectors[:, Hyper._fields.index("gamma")])
+    their rows, each with its own discount (``gamma [M]``)."""
+    labels = [(m // num_seeds if is_sweep else None, first_seed + m % num_seeds) for m in range(len(gamma))]
+    return red_flags.Monitor(cfg, labels, gamma)
 
 
 def written_rows(path: Path, size: int) -> list[dict]:
@@ -450,8 +511,8 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         raise ValueError("settings=[] is invalid: a sweep needs at least one setting.")
     first_seed, num_seeds = distributed.seed_block(cfg.num_seeds)
     local = dataclasses.replace(cfg, num_seeds=num_seeds)  # this process's seeds
-    hyper_vectors = member_hyper(local, settings)  # validates every setting before any compute
-    num_members = len(hyper_vectors)
+    values = member_values(local, settings)  # validates every setting before any compute
+    num_members = len(settings) * num_seeds
     if cfg.tensorboard:
         tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
     run_dir = Path(cfg.out) if cfg.out else None
@@ -483,12 +544,12 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         settings_flags = run_settings_flags(cfg, settings if is_sweep else None, envs, progress)
         seed_index = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)
         keys = core_lib.member_keys(cfg.seed, seed_index)
-        init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), hyper_vectors)
-        visit_counts = state_counts(cfg, envs, hyper_vectors, seed_index)
+        init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), values)
+        visit_counts = state_counts(cfg, envs, member_field(local, settings, "explore", "count_beta"), seed_index)
         started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
         state = started.state
         steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
-        monitor = member_monitor(cfg, hyper_vectors, num_seeds, first_seed, is_sweep)
+        monitor = member_monitor(cfg, member_field(local, settings, "replay", "gamma"), num_seeds, first_seed, is_sweep)
         if resuming and out and (out / "metrics.jsonl").exists():  # the checks go on where they were
             live_flags = monitor.replay(written_rows(out / "metrics.jsonl", started.metrics_bytes))
         outputs = Outputs(
