@@ -94,19 +94,20 @@ def machine() -> dict:
     }
 
 
-def commit() -> str:
-    """This tree's commit, with ``+changes`` where the working tree differs from it."""
+def commit() -> dict:
+    """This tree's commit, with ``+changes`` where the working tree differs from it, and the
+    installed jaxdqn's version (read before training: both name the code that trains)."""
     here = Path(__file__).resolve().parent
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(
         ["git", "status", "--porcelain", "--", "../jaxdqn"], cwd=here, capture_output=True, text=True
     )
-    return head + ("+changes" if dirty.stdout.strip() else "")
+    return {"commit": head + ("+changes" if dirty.stdout.strip() else ""), "jaxdqn": metadata.version("jaxdqn")}
 
 
-def cell_result(game: str, name: str, out: Path, code: str) -> dict:
+def cell_result(game: str, name: str, out: Path, code: dict) -> dict:
     """The compact result of cell or control ``name`` from its finished run folder; ``code``: the
-    commit that trained it."""
+    commit and version that trained it (``commit()``)."""
     from jaxdqn.host.runs import load_curves
 
     summary = json.loads((out / "summary.json").read_text())
@@ -122,8 +123,7 @@ def cell_result(game: str, name: str, out: Path, code: str) -> dict:
         "eval_curve": {"step": [int(s) for s in steps], "eval_return": np.round(values, 4).tolist()},
         "wall_s": round(summary["wall_s"], 1),
         "sps": round(summary["sps"], 1),
-        "commit": code,
-        "jaxdqn": metadata.version("jaxdqn"),
+        **code,
         "minatar": metadata.version("MinAtar"),
         "machine": machine(),
         "finished": datetime.date.today().isoformat(),
