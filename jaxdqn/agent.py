@@ -25,7 +25,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from jaxdqn.config import AgentConfig, OptimizerConfig
-from jaxdqn.learners import Learner, make_learner
+from jaxdqn.learners import DrawnNoise, Learner, make_learner
 from jaxdqn.networks import noise_factors, noise_shapes, tree_size
 from jaxdqn.packing import pack, unpacked
 from jaxdqn.state_paths import leaves
@@ -118,7 +118,10 @@ class QFunction:
         return unravel(self.noise_shapes(tuple(obs.shape[1:]), jnp.dtype(obs.dtype)), noise)
 
     def draw_noise(self, key, obs):
-        """``[D]`` noise factors for one pass over ``obs [N, ...]`` (``None``: no noisy layers)."""
+        """``[D]`` noise factors for one pass over ``obs [N, ...]`` (``None``: no noisy layers);
+        a ``DrawnNoise`` key's row, drawn ahead."""
+        if isinstance(key, DrawnNoise):
+            return key.rows
         size = self.noise_size(obs.shape[1:], obs.dtype)
         return noise_factors(key, (size,)) if size else None
 
@@ -166,16 +169,26 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
 RESERVED_METRICS = frozenset({"loss", "grad_norm", "td_nonfinite", "step", "seed", "setting"})
 
 
+def noise_ahead(key, step, passes: int, size: int):
+    """``[P, D]``: the noise of update ``step``'s ``P`` network passes, the draws its key
+    ``fold_in(key, step)`` would make through ``pass_keys`` and ``QFunction.draw_noise``."""
+    keys = jax.random.split(jax.random.fold_in(key, step), passes)
+    return jnp.stack([noise_factors(pass_key, (size,)) for pass_key in keys])
+
+
 def init_state(
-    key, example_obs, *, network: nn.Module, optimizer, target: dict[str, float], learner: Learner
+    key, example_obs, *, q_values: QFunction, optimizer, target: dict[str, float], learner: Learner
 ) -> AgentState:
     """One member's ``AgentState``: fresh parameters (the flax tree, ``Packed``; the target a copy),
     the optimiser's state (its injected learning rate and clipping norm at their built values),
-    the target update's ``target`` values (``tau``, ``target_update_period``) and the learner's
-    ``hyperparameters``, each a ``[]`` float32 leaf that a sweep may set per member."""
+    the target update's ``target`` values (``tau``, ``target_update_period``), the learner's
+    ``hyperparameters``, each a ``[]`` float32 leaf that a sweep may set per member, and for a
+    noisy network (with a learner that draws nothing itself) the first update's noise."""
     example_obs = jnp.asarray(example_obs)[None]
     net_key, key = jax.random.split(key)
-    params = pack({"params": network.init(net_key, example_obs)["params"]})
+    params = pack({"params": q_values.network.init(net_key, example_obs)["params"]})
+    size = q_values.noise_size(example_obs.shape[1:], example_obs.dtype)
+    noise = noise_ahead(key, 0, learner.noise_passes, size) if size and not learner.draws_noise else None
     return AgentState(
         params=params,
         target_params=params,
@@ -184,6 +197,7 @@ def init_state(
         key=key,
         hyper=leaves(target),
         learner_hyper=leaves(learner.hyperparameters),
+        noise=noise,
     )
 
 
@@ -219,12 +233,16 @@ def update(
     every parameter on the updates between syncs; without the axis name, vmap turns the cond into
     a select that makes the pass on every update. The loss gets a key fresh for each update
     (``fold_in(state.key, step)``) where the learner draws noise or ``q_values`` has noisy layers,
-    else ``None``.
+    else ``None``; for a noisy network whose learner draws nothing itself, the draws that key
+    would give, made one update ahead (``state.noise``, ``learners.DrawnNoise``).
     """
     tau, target_update_period = state.hyper["tau"], state.hyper["target_update_period"].astype(jnp.int32)
     obs = batch.obs_tm1
-    draws = learner.draws_noise or (q_values is not None and q_values.noise_size(obs.shape[1:], obs.dtype) > 0)
-    loss_key = jax.random.fold_in(state.key, state.step) if draws else None
+    if state.noise is not None:  # a noisy network's, drawn one update ahead
+        loss_key: Any = DrawnNoise(state.noise)
+    else:
+        draws = learner.draws_noise or (q_values is not None and q_values.noise_size(obs.shape[1:], obs.dtype) > 0)
+        loss_key = jax.random.fold_in(state.key, state.step) if draws else None
 
     def objective(params):
         per_sample, priority, metrics = learner.loss(params, state.target_params, batch, loss_key, state.learner_hyper)
@@ -250,7 +268,8 @@ def update(
         raise ValueError(f"the learner's metrics {sorted(clashes)} use names reserved for {sorted(RESERVED_METRICS)}.")
     grad_norm = jax.lax.cond(log_metrics, optax.tree.norm, lambda _: jnp.zeros((), jnp.float32), grads)
     metrics = {"loss": loss, **learner_metrics, "grad_norm": grad_norm}
-    new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step)
+    noise = None if state.noise is None else noise_ahead(state.key, step, *state.noise.shape)
+    new_state = state._replace(params=params, target_params=target_params, opt_state=opt_state, step=step, noise=noise)
     return new_state, priority, metrics
 
 
@@ -271,7 +290,7 @@ def make_agent(
     return Agent(
         init=functools.partial(
             init_state,
-            network=network,
+            q_values=q_values,
             optimizer=optimizer,
             target={"tau": cfg.tau, "target_update_period": cfg.target_update_period},
             learner=learner,

@@ -48,11 +48,24 @@ from jaxdqn.types import Batch
 class Learner(NamedTuple):
     """``loss(params, target_params, batch, key, hyper) -> (per_sample [B], priority [B],
     metrics)``; see the module docstring. ``draws_noise``: whether ``loss`` reads its key.
-    ``hyperparameters``: the values ``hyper`` holds, at the values the learner was built with."""
+    ``hyperparameters``: the values ``hyper`` holds, at the values the learner was built with.
+    ``noise_passes``: the network passes ``P`` that ``loss`` gives noise of their own
+    (``pass_keys(key, P)``), which the agent draws one update ahead (``DrawnNoise``)."""
 
     loss: Callable
     draws_noise: bool = False
     hyperparameters: Mapping[str, float] = MappingProxyType({})
+    noise_passes: int = 3
+
+
+class DrawnNoise(NamedTuple):
+    """A noisy network's noise for one update, drawn before it: ``rows [P, D]``, one ``[D]``
+    draw of ``networks.noise_factors`` per pass, the draws the update's key would make
+    (``pass_keys`` hands out one row each, ``QFunction`` applies it). Drawn inside the update,
+    XLA:CPU fuses the draw into a noisy layer's ``x * f_in`` and recomputes every factor once per
+    batch row; as an input of the update, each factor is computed once."""
+
+    rows: jax.Array
 
 
 def elementwise_loss(kind: str, td, huber_delta):
@@ -62,8 +75,17 @@ def elementwise_loss(kind: str, td, huber_delta):
 
 def pass_keys(key, count: int) -> tuple:
     """``count`` independent keys for the network passes of one loss, or ``None`` for each when
-    ``key`` is ``None`` (a deterministic network: every pass uses the mean weights)."""
-    return (None,) * count if key is None else tuple(jax.random.split(key, count))
+    ``key`` is ``None`` (a deterministic network: every pass uses the mean weights); of a
+    ``DrawnNoise``, its first ``count`` rows, one ``DrawnNoise`` each."""
+    if key is None:
+        return (None,) * count
+    if isinstance(key, DrawnNoise):
+        if key.rows.shape[0] < count:
+            raise ValueError(
+                f"the loss asks for {count} noise passes, but the learner declares noise_passes={key.rows.shape[0]}."
+            )
+        return tuple(DrawnNoise(key.rows[i]) for i in range(count))
+    return tuple(jax.random.split(key, count))
 
 
 def q_learning_loss(

@@ -30,6 +30,7 @@ class AgentState(NamedTuple):
     key: jax.Array  # [] typed PRNG key of the learner (for agents whose update draws noise)
     hyper: dict  # {"tau", "target_update_period"}: [] float32 each, this member's target update
     learner_hyper: dict  # the learner's own values ({"huber_delta"} for Q-learning), [] float32 each
+    noise: Any = None  # [P, D] float32: a noisy network's noise for the next update (``learners.DrawnNoise``)
 
 
 class Batch(NamedTuple):

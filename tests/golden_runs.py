@@ -1,4 +1,4 @@
-"""Short runs of four presets, the guard of a refactor: what a run computes must not move when the
+"""Short runs of five presets, the guard of a refactor: what a run computes must not move when the
 library's code is reorganised.
 
 Bitwise equality of float results holds only on one machine: XLA and numba compile for the CPU's
@@ -90,6 +90,20 @@ RUNS: dict[str, list[str]] = {
         "--loop.eval-episodes",
         "1",
     ],
+    "rainbow-minatar": [  # noisy layers, C51, dueling, double, 3-step returns and prioritised replay
+        "--num-seeds",
+        "2",
+        "--total-steps",
+        "3000",
+        "--replay.capacity",
+        "5000",
+        "--loop.log-every",
+        "500",
+        "--loop.eval-every",
+        "1500",
+        "--loop.eval-episodes",
+        "1",
+    ],
 }
 VERSIONED = ("jax", "jaxlib", "numpy", "numba", "flax", "optax", "gymnasium", "minatar")
 # /proc/cpuinfo flags of the vector instruction families, the ones XLA, oneDNN and numba pick kernels by
@@ -153,7 +167,7 @@ def first_difference(got: list[dict], want: list[dict]) -> str | None:
 
 
 def make_runs(out: Path) -> None:
-    """The four runs into ``out/<preset>/`` with ``jaxdqn.cli.main`` (two CPU devices, as
+    """The runs into ``out/<preset>/`` with ``jaxdqn.cli.main`` (two CPU devices, as
     ``jaxdqn train`` uses them), with whichever jaxdqn ``sys.path`` finds."""
     from jaxdqn.cli import main as cli
 

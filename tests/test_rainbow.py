@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from envs_for_tests import counting_config
+from flat import flat
 
 from jaxdqn import targets
 from jaxdqn.agent import make_agent, make_optimizer
@@ -24,7 +25,7 @@ from jaxdqn.config import (
 )
 from jaxdqn.host.training import train
 from jaxdqn.host_acting import HostQ
-from jaxdqn.learners import categorical_loss, make_learner
+from jaxdqn.learners import DrawnNoise, categorical_loss, make_learner
 from jaxdqn.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
@@ -230,9 +231,36 @@ def test_the_update_draws_fresh_independent_noise_for_each_pass():
     )
     first, _, _ = recording.update(state, batch, jnp.ones(8))
     recording.update(first, batch, jnp.ones(8))
-    keys = [np.asarray(jax.random.key_data(key)).tobytes() for _, key in seen]
+    assert all(isinstance(key, DrawnNoise) for _, key in seen)  # drawn one update ahead
+    rows = [np.asarray(key.rows).tobytes() for _, key in seen]
     assert [kind for kind, _ in seen] == ["logits", "logits", "q"] * 2  # online, target, selector
-    assert len(set(keys)) == 6  # three independent draws per update, fresh at every update
+    assert len(set(rows)) == 6  # three independent draws per update, fresh at every update
+
+
+def test_noise_drawn_ahead_is_the_noise_the_updates_key_draws():
+    """A learner that draws randomness of its own gets the update's key instead, and draws the
+    network's noise from it inside the update: the same draws, so the same training."""
+    net, agent = rainbow_agent()
+    by_key = make_agent(
+        AgentConfig(double=True), net, make_optimizer(OptimizerConfig()), agent.learner._replace(draws_noise=True)
+    )
+    example = np.zeros(4, np.float32)
+    ahead, inside = agent.init(jax.random.key(0), example), by_key.init(jax.random.key(0), example)
+    assert ahead.noise.shape == (3, agent.q_values.noise_size((4,), np.float32)) and inside.noise is None
+    batch = Batch(
+        obs_tm1=jax.random.normal(jax.random.key(1), (8, 4)),
+        a_tm1=jnp.zeros(8, jnp.int32),
+        r_t=jnp.ones(8),
+        discount_t=jnp.full(8, 0.9),
+        obs_t=jax.random.normal(jax.random.key(2), (8, 4)),
+        index=jnp.zeros(8, jnp.int32),
+        weight=jnp.ones(8),
+    )
+    for _ in range(3):
+        ahead, _, ahead_metrics = agent.update(ahead, batch, jnp.ones(8))
+        inside, _, inside_metrics = by_key.update(inside, batch, jnp.ones(8))
+        assert float(ahead_metrics["loss"]) == pytest.approx(float(inside_metrics["loss"]), rel=1e-5)
+    np.testing.assert_allclose(flat(ahead.params), flat(inside.params), rtol=1e-5, atol=1e-6)
 
 
 def test_noisy_network_noise_changes_q_and_none_means_the_mean_weights():
