@@ -47,7 +47,7 @@ class MemberSpec(NamedTuple):
 def init_member(spec: MemberSpec, key, example_obs, member_values) -> TrainState:
     """A fresh ``TrainState`` from ``key``: every piece's hyperparameters at their built values,
     then this member's own written over them (``member_values``: state path -> ``[]`` value,
-    ``jaxdqn.state_paths.write``, float32)."""
+    ``jaxdqn.state_paths.write``)."""
     agent_key, noise_key, sample_key = jax.random.split(key, 3)
     agent_state = spec.agent.init(agent_key, example_obs)
     # NaN priorities leave their rows alone, so the first refresh is a no-op
@@ -67,7 +67,7 @@ def init_member(spec: MemberSpec, key, example_obs, member_values) -> TrainState
         replay_hyper=leaves(spec.replay.hyperparameters),
         acting_params=agent_state.params,
     )
-    return write(state, {path: jnp.asarray(value, jnp.float32) for path, value in member_values.items()})
+    return write(state, member_values)  # ``Core.init`` made them float32
 
 
 def exploration_member(spec: MemberSpec, noise_key, env_step, actor_hyper):
