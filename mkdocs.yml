@@ -1,7 +1,7 @@
 site_name: jaxdqn
 site_description: Value-based deep RL in JAX, many seeds vmapped in one process.
 docs_dir: docs
-# The site mirrors the repository: docs/ at its root, benchmarks/RESULTS.md and its plots under
+# The site mirrors the repository: docs/ at its root, benchmarks/*.md and its plots under
 # benchmarks/ (docs/hooks.py adds them), so a link that works in the repository works here.
 exclude_docs: |
   hooks.py
@@ -84,7 +84,10 @@ nav:
   - Performance: performance.md
   - How to add a method: adding-a-method.md
   - The library's pieces: library.md
-  - Benchmarks: benchmarks/RESULTS.md
+  - Benchmarks:
+      - benchmarks/RESULTS.md
+      - C51 and Rainbow: benchmarks/rainbow.md
+      - The CartPole study: benchmarks/study_cartpole.md
   - API reference:
       - api/index.md
       - Runs: api/runs.md

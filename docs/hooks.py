@@ -1,7 +1,8 @@
 """MkDocs hooks that keep the site one source with the repository.
 
 - The site mirrors the repository's folders: ``docs/X`` is the site's ``X``, and
-  ``benchmarks/RESULTS.md`` with ``benchmarks/plots/`` are the site's ``benchmarks/``. So the
+  ``benchmarks/*.md`` (RESULTS.md and the pages it links) with ``benchmarks/plots/`` are the site's
+  ``benchmarks/``. So the
   results page is RESULTS.md itself, and a relative link written to work in the repository
   (``../benchmarks/plots/red_flags.png`` from ``docs/debugging.md``) is rewritten to the same file
   in the site.
@@ -22,7 +23,9 @@ import sys
 from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-MIRRORED = ("benchmarks/RESULTS.md", "benchmarks/plots")  # repository paths that the site also holds
+# repository paths that the site also holds: the benchmark pages (RESULTS.md and the pages it links) and plots
+BENCHMARK_PAGES = sorted(page.relative_to(REPOSITORY).as_posix() for page in (REPOSITORY / "benchmarks").glob("*.md"))
+MIRRORED = (*BENCHMARK_PAGES, "benchmarks/plots")
 CLI_PAGE = REPOSITORY / "docs" / "cli.md"
 # a marker line and the block of help output under it (absent before the first write)
 HELP_BLOCK = re.compile(r"^<!-- jaxdqn-help: ?([^\n]*?) -->\n(?:\n```text\n.*?^```\n)?", re.M | re.S)

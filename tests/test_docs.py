@@ -21,7 +21,7 @@ import pytest
 from jaxdqn import cli
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", ROOT / "benchmarks" / "RESULTS.md", *sorted((ROOT / "docs").rglob("*.md"))]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "benchmarks").glob("*.md")), *sorted((ROOT / "docs").rglob("*.md"))]
 BLOCK = re.compile(r"^( *)```(\w+)\n(.*?)^\1```", re.S | re.M)
 SEPARATORS = {"&&", "||", ";", "|"}
 
@@ -217,6 +217,21 @@ def test_site_links_point_at_the_files_the_repository_links_point_at():
     assert rewrite("[m](methods/dqn.md#flags)", "index.md") == "[m](methods/dqn.md#flags)"
     assert rewrite("[a](https://example.org/x.md)", "index.md") == "[a](https://example.org/x.md)"
     assert rewrite("[s](../jaxdqn/core.py)", "index.md") == "[s](../jaxdqn/core.py)"  # left for MkDocs to report
+
+
+def test_the_site_holds_every_page_and_plot_its_pages_link():
+    """What ``mkdocs build --strict`` refuses, found here: a page of the site (``docs/``, the
+    mirrored benchmark pages) linking a repository file the site does not hold."""
+    hooks = load_hooks()
+    site_pages = [page for page in PAGES if hooks.site_path(page.relative_to(ROOT).as_posix()) is not None]
+    assert ROOT / "benchmarks" / "RESULTS.md" in site_pages
+    for page in site_pages:
+        for _, target, _, _ in hooks.LINK.findall(page.read_text()):
+            if "://" in target or target.startswith(("/", "mailto:")) or not target.endswith((".md", ".png")):
+                continue
+            repository = (page.parent / target).resolve().relative_to(ROOT).as_posix()
+            assert (ROOT / repository).is_file(), f"{page.relative_to(ROOT)} links {target}: no such file"
+            assert hooks.site_path(repository) is not None, f"{page.relative_to(ROOT)} links {target}: not in the site"
 
 
 def test_the_site_holds_every_plot_the_results_page_shows():
