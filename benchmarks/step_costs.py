@@ -37,11 +37,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent.networks import make_network
 from jaxdqn.core import MEMBER_AXIS, seed_keys
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.loop import RowStage
 from jaxdqn.host.training import build_core
-from jaxdqn.networks import make_network
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
 
@@ -154,9 +154,9 @@ def torch_update_us(obs_shape, num_actions: int, batch_size: int, calls: int, th
     height, _, channels = obs_shape
 
     def network():
-        if height < 36:  # the MinAtar CNN (jaxdqn.networks.MinAtarCNN)
+        if height < 36:  # the MinAtar CNN (jaxdqn.agent.networks.MinAtarCNN)
             torso = [nn.Conv2d(channels, 16, 3), nn.ReLU(), nn.Flatten(), nn.Linear(16 * (height - 2) ** 2, 128)]
-        else:  # the Nature CNN (jaxdqn.networks.NatureCNN)
+        else:  # the Nature CNN (jaxdqn.agent.networks.NatureCNN)
             torso = [nn.Conv2d(channels, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU()]
             torso += [nn.Conv2d(64, 64, 3, 1), nn.ReLU(), nn.Flatten(), nn.Linear(3136, 512)]
         return nn.Sequential(*torso, nn.ReLU(), nn.Linear(torso[-1].out_features, num_actions))

@@ -11,19 +11,30 @@ The API is the names in ``__all__``, importable from ``jaxdqn`` itself, by layer
   ``epsilon_greedy``, ``make_actor``, ``register_actor``), the replay
   (``make_replay``, ``ReplaySpec``; samplers: ``Sampler``, ``register_sampler``), and the modules
   ``targets`` (TD kernels and losses), ``policy`` (action rules and schedules), ``sum_tree`` and
-  ``tabular`` (Q-learning and its family over tables, value iteration);
+  ``tabular`` (Q-learning and its family over tables, value iteration); the subpackages
+  ``agent`` (networks, learners, the update, the numpy forward) and ``replay`` (ring, sum tree,
+  priorities, samplers), each a folder of one-job modules;
 - the batched, jitted core: ``make_core``, ``Core``, ``seed_keys``, ``member_keys``;
 - runs (the host layer, loaded on first use, so importing the pure core does not load
   gymnasium): ``train``, ``sweep``, ``resume``, ``TrainResult``, ``train_tabular``; reading a
   run folder back: ``load_run`` and its ``Run``.
 
-Everything else is importable from its module (``jaxdqn.ring``, ``jaxdqn.host.loop``, ...) for
+Everything else is importable from its module (``jaxdqn.replay.ring``, ``jaxdqn.host.loop``, ...) for
 forks and tests, without the promise that it keeps its name.
 """
 
-from jaxdqn import policy, sum_tree, tabular, targets
+from jaxdqn import agent, policy, replay, tabular, targets
 from jaxdqn.actors import Actor, epsilon_greedy, make_actor, register_actor
-from jaxdqn.agent import Agent, make_agent, make_optimizer
+from jaxdqn.agent import (
+    Agent,
+    Learner,
+    make_agent,
+    make_learner,
+    make_network,
+    make_optimizer,
+    register_learner,
+    register_numpy_forward,
+)
 from jaxdqn.config import (
     AgentConfig,
     EnvConfig,
@@ -36,12 +47,8 @@ from jaxdqn.config import (
     TrainConfig,
 )
 from jaxdqn.core import Core, make_core, member_keys, seed_keys
-from jaxdqn.host_acting import register_numpy_forward
-from jaxdqn.learners import Learner, make_learner, register_learner
-from jaxdqn.networks import make_network
 from jaxdqn.presets import PRESETS, TABULAR_PRESETS, get_preset, get_tabular_preset
-from jaxdqn.replay import Replay, ReplaySpec, make_replay
-from jaxdqn.samplers import Sampler, register_sampler
+from jaxdqn.replay import Replay, ReplaySpec, Sampler, make_replay, register_sampler, sum_tree
 
 HOST_NAMES = ("train", "sweep", "resume", "TrainResult")
 RUN_NAMES = ("load_run", "Run")
@@ -86,6 +93,7 @@ __all__ = [
     "TabularConfig",
     "TrainConfig",
     "TrainResult",
+    "agent",
     "epsilon_greedy",
     "get_preset",
     "get_tabular_preset",
@@ -103,6 +111,7 @@ __all__ = [
     "register_learner",
     "register_numpy_forward",
     "register_sampler",
+    "replay",
     "resume",
     "seed_keys",
     "sum_tree",

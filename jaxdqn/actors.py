@@ -4,7 +4,7 @@ An actor's randomness comes in blocks: ``jaxdqn.core`` draws ``noise [K, E, W]``
 [0, 1), or standard normals) and the scheduled values ``[K]`` (epsilon, a temperature) of the
 next ``K`` vector steps in one call, because a per-step program that contains device RNG costs
 several times more than one that reads an array. The host then acts from them step by step, on
-Q-values it computed in numpy (``jaxdqn.host_acting``) or fetched from the device.
+Q-values it computed in numpy (``jaxdqn.agent.host_forward``) or fetched from the device.
 
 An ``Actor`` bundles:
 

@@ -123,7 +123,7 @@ class AgentConfig:
     """The learning rule. Counted in gradient updates (the agent never sees env steps)."""
 
     learner: str = "q_learning"
-    """The learner, by its name in ``jaxdqn.learners.LEARNERS`` (``q_learning``: DQN, and Double
+    """The learner, by its name in ``jaxdqn.agent.learners.LEARNERS`` (``q_learning``: DQN, and Double
     DQN with ``double``; a fork registers its own with ``register_learner``)."""
     double: bool = False
     """Double DQN (van Hasselt et al. 2016): the online net selects, the target net evaluates."""
@@ -173,7 +173,7 @@ class ReplayConfig:
     priority_eps: float = 1e-6
     """Added to |td| so that no valid row gets priority 0."""
     mode: str | None = None
-    """How batches are drawn, by the sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``uniform``,
+    """How batches are drawn, by the sampler's name in ``jaxdqn.replay.samplers.SAMPLERS``: ``uniform``,
     ``prioritized``, ``latest`` (no experience replay: each update trains on the newest
     ``batch_size`` transitions), or one a fork registers with ``register_sampler``; ``None``:
     ``prioritized`` with ``prioritized``, else ``uniform``."""
@@ -366,7 +366,7 @@ class LoopConfig:
     eval_epsilon: float = 0.0
     """Epsilon of the evaluation policy (0: greedy)."""
     host_acting: bool = True
-    """MLP networks act in numpy on the host (no jitted call per env step; ``jaxdqn.host_acting``);
+    """MLP networks act in numpy on the host (no jitted call per env step; ``jaxdqn.agent.host_forward``);
     off (``--loop.no-host-acting``), every network acts with a jitted call on device."""
 
     def __post_init__(self):

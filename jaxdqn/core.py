@@ -1,4 +1,4 @@
-"""The deep agents' programs (with ``jaxdqn.tabular_core``, the only modules that jit): the
+"""The deep agents' programs (with ``jaxdqn.tabular.programs``, the only modules that jit): the
 per-member functions of ``jaxdqn.members`` vmapped over a leading member axis ``S``, placed on
 devices and compiled.
 
@@ -6,7 +6,7 @@ Step cycle (``jaxdqn.host.loop``): the host acts, steps the envs and stages each
 row in numpy; every ``train_freq`` steps ``train_step`` writes the staged rows, samples and updates
 in one program, dispatched asynchronously while the host goes on stepping. So the only device work
 per env step is acting itself, and networks with a numpy forward act in numpy
-(``jaxdqn.host_acting``): no jitted call at all per env step (a jitted act with its replay writes
+(``jaxdqn.agent.host_forward``): no jitted call at all per env step (a jitted act with its replay writes
 costs more than the env step itself). Other networks compute their Q-values with ``q_values`` on
 the actor device. Either way the actor (``jaxdqn.actors``, ``Core.actor``) turns them and its
 noise block into actions on the host, so only the observations cross per step, and acting uses
@@ -52,12 +52,13 @@ import numpy as np
 
 from jaxdqn import members
 from jaxdqn.actors import Actor
-from jaxdqn.agent import Agent, QFunction
-from jaxdqn.host_acting import HostQ, supports
+from jaxdqn.agent.agent import Agent, QFunction
+from jaxdqn.agent.host_forward import HostQ, supports
 from jaxdqn.kernels import threefry
-from jaxdqn.members import MemberSpec
-from jaxdqn.replay import Replay
-from jaxdqn.types import Rows, TDErrors, TrainState
+from jaxdqn.members import MemberSpec, TrainState
+from jaxdqn.replay.buffer import Replay
+from jaxdqn.replay.state import Rows
+from jaxdqn.types import TDErrors
 
 threefry.unroll_on_cpu()  # the same random bits, without a loop per draw (jaxdqn.kernels.threefry)
 
@@ -65,7 +66,7 @@ threefry.unroll_on_cpu()  # the same random bits, without a loop per draw (jaxdq
 # faster, and a program that runs once gains nothing from optimisation.
 ONE_SHOT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 # The name of the vmap axis over members in ``learn``: the update reduces over it to skip the
-# target sync between syncs (``jaxdqn.agent.update``'s ``member_axis``).
+# target sync between syncs (``jaxdqn.agent.agent.update``'s ``member_axis``).
 MEMBER_AXIS = "members"
 
 
@@ -332,7 +333,7 @@ def make_core(
     beta0)`` (the importance exponent of prioritised replay; default 1) read their values from
     each member's state (``TrainState.actor_hyper``, ``replay_hyper``), as the agent and its
     learner read theirs. ``host_acting`` offers ``Core.host_q`` where the network supports it
-    (``jaxdqn.host_acting.supports``).
+    (``jaxdqn.agent.host_forward.supports``).
 
     ``actor_placement`` holds the noise key, the actor's values and, for device acting, the
     acting parameters; ``learner_placement`` holds the agent and the replay and runs the update

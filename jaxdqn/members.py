@@ -11,18 +11,39 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Callable
-from typing import NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
 
 from jaxdqn import policy
 from jaxdqn.actors import Actor
-from jaxdqn.agent import Agent
-from jaxdqn.networks import noise_factors
-from jaxdqn.replay import Replay
+from jaxdqn.agent.agent import Agent
+from jaxdqn.agent.networks import noise_factors
+from jaxdqn.replay.buffer import Replay
+from jaxdqn.replay.state import ReplayState
 from jaxdqn.state_paths import leaves, write
-from jaxdqn.types import TDErrors, TrainState
+from jaxdqn.types import AgentState, TDErrors
+
+
+class TrainState(NamedTuple):
+    """Everything one seed's training needs on device.
+
+    Acting lives on the host side of the step cycle (``jaxdqn.host.loop``): the actor's noise and
+    scheduled values (epsilon) come in blocks from ``noise_key``, and its replay rows are staged there and written
+    in bulk. ``acting_params`` lags ``agent.params`` by one update so that acting never waits for
+    the update.
+    """
+
+    agent: AgentState
+    replay: ReplayState
+    noise_key: jax.Array  # [] typed PRNG key of the exploration noise blocks
+    sample_key: jax.Array  # [] typed PRNG key of replay sampling
+    pending_td: Any  # TDErrors or None: prioritised replay: the latest update's TD errors, written into
+    # the priorities by the next train_step (so acting never waits for the update), else None
+    actor_hyper: dict  # the actor's schedule values (``Actor.hyperparameters``), [] float32 each
+    replay_hyper: dict  # the replay's (``Replay.hyperparameters``: gamma; alpha, beta0 if prioritised)
+    acting_params: Any  # ``agent.params`` from before the latest update
 
 
 class MemberSpec(NamedTuple):
@@ -122,7 +143,7 @@ def refresh_member(spec: MemberSpec, replay_state, pending: TDErrors, replay_hyp
 def train_member(spec: MemberSpec, params, agent_state, batches, log_metrics=True, member_axis=None):
     """``gradient_steps`` updates on ``batches [G, B, ...]``, one after the other ->
     ``(agent_state, metrics (means over the updates), priority [G, B])``; ``log_metrics`` and
-    ``member_axis`` (the name of the vmap axis this runs under): as ``jaxdqn.agent.update``'s. A Python loop
+    ``member_axis`` (the name of the vmap axis this runs under): as ``jaxdqn.agent.agent.update``'s. A Python loop
     (unrolled when traced): under ``lax.scan`` the same update took longer on CPU (MinAtar CNN and
     MLP alike), and ``G`` is small and fixed."""
     agent_state = agent_state._replace(params=params)

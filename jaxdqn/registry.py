@@ -13,7 +13,7 @@ from typing import Any
 
 class Registry(dict):
     """``{name: entry}`` of one seam; ``field`` is what picks it (``"learner"``), ``how`` how a
-    user adds one (``"jaxdqn.learners.register_learner"``)."""
+    user adds one (``"jaxdqn.agent.learners.register_learner"``)."""
 
     def __init__(self, field: str, how: str, entries: dict[str, Any]):
         super().__init__(entries)

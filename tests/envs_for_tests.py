@@ -7,7 +7,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig, TrainConfig
-from jaxdqn.replay import RESET, TERMINATED, TRUNCATED
+from jaxdqn.kernels.layout import RESET, TERMINATED, TRUNCATED
 
 
 class CountingEnv(gym.Env):

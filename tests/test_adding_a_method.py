@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from flat import flat
 
-from jaxdqn import learners, state_paths, targets
-from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn import state_paths, targets
+from jaxdqn.agent import learners, make_agent, make_optimizer
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
-from jaxdqn.networks import make_network
 from jaxdqn.types import Batch
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "adding-a-method.md"

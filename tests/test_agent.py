@@ -10,10 +10,11 @@ from flat import flat
 from jax.flatten_util import ravel_pytree
 
 from jaxdqn import state_paths
-from jaxdqn.agent import make_agent, make_optimizer, unravel
+from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent.agent import unravel
+from jaxdqn.agent.learners import Learner, make_learner
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
-from jaxdqn.learners import Learner, make_learner
-from jaxdqn.networks import make_network
 from jaxdqn.replay import make_replay
 from jaxdqn.types import Batch
 

@@ -8,10 +8,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from jaxdqn.agent.networks import NatureCNN, make_network
 from jaxdqn.host import atari
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.training import train
-from jaxdqn.networks import NatureCNN, make_network
 from jaxdqn.presets import get_preset
 
 

@@ -24,7 +24,7 @@ from jaxdqn.core import seed_keys
 from jaxdqn.host.checkpoint import RunCheckpoints, checkpoint_dir, is_key
 from jaxdqn.host.loop import LoopState
 from jaxdqn.host.training import build_core, resume, train
-from jaxdqn.replay import RESET
+from jaxdqn.kernels.layout import RESET
 
 envs_for_tests.register()
 

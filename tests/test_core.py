@@ -8,14 +8,14 @@ from compile_logs import compile_records, logs_compiles_in_every_thread
 from flat import flat
 
 from jaxdqn import core as core_lib
-from jaxdqn import sum_tree
 from jaxdqn.actors import epsilon_greedy
 from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host.loop import RowStage
-from jaxdqn.networks import make_network
+from jaxdqn.kernels.layout import RESET
 from jaxdqn.policy import anneal_schedule, beta_schedule
-from jaxdqn.replay import RESET, make_replay
+from jaxdqn.replay import make_replay, sum_tree
 
 NUM_ENVS, OBS_DIM, NUM_ACTIONS, BATCH = 2, 3, 3, 8
 

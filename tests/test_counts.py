@@ -14,7 +14,7 @@ from envs_for_tests import counting_config
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.counts import StateCounts, projections, simhash
 from jaxdqn.host.training import train
-from jaxdqn.replay import RESET
+from jaxdqn.kernels.layout import RESET
 
 envs_for_tests.register()
 

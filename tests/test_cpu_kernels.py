@@ -14,9 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdqn import sum_tree
 from jaxdqn.kernels import dispatch, numba_ffi
 from jaxdqn.kernels import sum_tree as sum_tree_kernels
+from jaxdqn.replay import sum_tree
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ from flat import flat
 from jaxdqn import policy
 from jaxdqn.actors import act, make_actor
 from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import (
     AgentConfig,
     ExplorationConfig,
@@ -25,7 +26,6 @@ from jaxdqn.config import (
 )
 from jaxdqn.host.sweeps import grid
 from jaxdqn.host.training import build_core, member_field
-from jaxdqn.networks import make_network
 from jaxdqn.replay import make_replay
 
 Q = np.array([1.0, 0.2, 0.9, -0.5], np.float32)

@@ -12,9 +12,8 @@ import pytest
 from gymnasium.vector import AutoresetMode
 from test_replay import reference
 
-from jaxdqn import sum_tree
 from jaxdqn.host.atari import stack_frames
-from jaxdqn.replay import make_replay
+from jaxdqn.replay import make_replay, sum_tree
 
 K = 4
 

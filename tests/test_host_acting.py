@@ -8,11 +8,11 @@ import pytest
 from envs_for_tests import counting_config
 from flat import flat
 
-from jaxdqn import host_acting
+from jaxdqn.agent import host_forward as host_acting
+from jaxdqn.agent.host_forward import HostQ, supports
+from jaxdqn.agent.networks import MLP, QHead, QNetwork, make_network
 from jaxdqn.config import ExplorationConfig, NetworkConfig
 from jaxdqn.host.training import train
-from jaxdqn.host_acting import HostQ, supports
-from jaxdqn.networks import MLP, QHead, QNetwork, make_network
 
 envs_for_tests.register()
 
@@ -196,8 +196,8 @@ def test_host_q_before_bind_says_so():
 def test_member_blocks_are_views_of_each_devices_members_and_host_q_acts_on_them():
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    from jaxdqn.host_acting import member_blocks
-    from jaxdqn.packing import pack
+    from jaxdqn.agent.host_forward import member_blocks
+    from jaxdqn.agent.packing import pack
 
     network = make_network(NetworkConfig(hidden_sizes=(8,)), 3)
     obs = np.random.default_rng(5).normal(size=(4, 2, 5)).astype(np.float32)

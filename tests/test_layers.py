@@ -45,14 +45,18 @@ PURE_CORE = sorted(m for m in MODULES if layer_of(m) == "pure" and m != "jaxdqn"
 
 def imported_names(path: Path) -> set[str]:
     """Every module ``path`` imports anywhere in its code (lazy imports too), and for ``from M
-    import x`` also ``M.x`` (which may be a module)."""
+    import x`` also ``M.x`` (which may be a module). ``from P import m`` of a module ``m`` of the
+    package ``P`` names ``P.m`` alone: a package's modules import their siblings so, and that
+    does not make them depend on what the package re-exports."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
-            found.add(node.module)
-            found |= {f"{node.module}.{alias.name}" for alias in node.names}
+            named = {f"{node.module}.{alias.name}" for alias in node.names}
+            if not named <= set(MODULES):
+                found.add(node.module)
+            found |= named
     return found
 
 
@@ -62,7 +66,7 @@ def imports_of(module: str) -> set[str]:
 
 
 def test_the_parser_sees_the_imports():
-    assert "jaxdqn.kernels.dispatch" in imports_of("jaxdqn.sum_tree")
+    assert "jaxdqn.kernels.dispatch" in imports_of("jaxdqn.replay.sum_tree")
     assert "jaxdqn.host.loop" in imports_of("jaxdqn.host.training")
     assert {"kernels", "pure", "host", "cli"} == {layer_of(m) for m in MODULES}
 
@@ -139,7 +143,7 @@ def calls_jit(path: Path) -> list[int]:
 
 
 # the modules that build programs: the deep agents' and the tabular ones
-JIT_MODULES = ("jaxdqn.core", "jaxdqn.tabular_core")
+JIT_MODULES = ("jaxdqn.core", "jaxdqn.tabular.programs")
 
 
 def test_only_the_program_modules_call_jax_jit():
@@ -148,10 +152,60 @@ def test_only_the_program_modules_call_jax_jit():
     assert all(calls_jit(MODULES[m]) for m in JIT_MODULES), "the check must see their own jit calls"
 
 
-def test_agent_and_learners_do_not_import_replay():
-    for module in ("jaxdqn.agent", "jaxdqn.learners"):
-        assert not {name for name in imports_of(module) if "replay" in name or "sampler" in name}
-    assert "jaxdqn.learners" in imports_of("jaxdqn.agent")  # the parser does see its imports
+def test_the_agent_package_does_not_import_the_replay():
+    agent_modules = [m for m in MODULES if m == "jaxdqn.agent" or m.startswith("jaxdqn.agent.")]
+    assert len(agent_modules) > 3
+    for module in agent_modules:
+        assert not {name for name in imports_of(module) if name.startswith("jaxdqn.replay")}, module
+    assert "jaxdqn.agent.learners" in imports_of("jaxdqn.agent.agent")  # the parser does see its imports
+
+
+def room(module: str) -> str:
+    """The part of the package a module belongs to: its subpackage (``jaxdqn.replay``), or the
+    module itself at the top (``jaxdqn.core``)."""
+    return ".".join(module.split(".")[:2])
+
+
+def room_graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for module in MODULES:
+        graph.setdefault(room(module), set())
+        graph[room(module)] |= {room(name) for name in imports_of(module)} - {room(module), "jaxdqn"}
+    return graph
+
+
+def floors(graph: dict[str, set[str]]) -> dict[str, int]:
+    """Each room's floor: 1 for a room that imports no other, else one above the highest it imports
+    (so the number of floors is the longest chain of imports between rooms); a circle raises."""
+    found: dict[str, int] = {}
+
+    def floor(name: str, path: tuple[str, ...]) -> int:
+        if name in path:
+            raise AssertionError("a circle between rooms: " + " -> ".join([*path[path.index(name) :], name]))
+        if name not in found:
+            found[name] = 1 + max((floor(below, (*path, name)) for below in graph[name]), default=0)
+        return found[name]
+
+    for name in graph:
+        floor(name, ())
+    return found
+
+
+MAX_FLOORS = 9
+
+
+def test_the_package_is_a_few_rooms_on_few_floors():
+    """The shape of the house: at least three subpackages (areas a fork finds by folder), no circle
+    between them, and no chain of imports between its rooms longer than ``MAX_FLOORS``."""
+    graph = room_graph()
+    assert len({r for r in graph if r != "jaxdqn" and (PACKAGE / r.split(".")[1]).is_dir()}) >= 3
+    assert max(floors(graph).values()) <= MAX_FLOORS, floors(graph)
+
+
+def test_the_floor_count_sees_a_chain_and_a_circle():
+    assert floors({"a": {"b"}, "b": {"c"}, "c": set()}) == {"a": 3, "b": 2, "c": 1}
+    with pytest.raises(AssertionError, match="a -> b -> a"):
+        floors({"a": {"b"}, "b": {"a"}})
 
 
 def long_functions(path: Path) -> list[str]:

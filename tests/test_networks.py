@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxdqn.agent.networks import MinAtarCNN, ShiftedViewConv, make_network, pick_torso, relu, scale_inputs
 from jaxdqn.config import NetworkConfig
-from jaxdqn.networks import MinAtarCNN, ShiftedViewConv, make_network, pick_torso, relu, scale_inputs
 
 
 def test_mlp_sizes_and_activation():

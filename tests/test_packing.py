@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from jaxdqn.packing import PACK_BELOW, Packed, layout_of, pack, packed_like, unpacked
+from jaxdqn.agent.packing import PACK_BELOW, Packed, layout_of, pack, packed_like, unpacked
 
 
 def example_tree():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from test_replay import fill
 
-from jaxdqn import sum_tree
 from jaxdqn.host.loop import NonFiniteError, check_td_errors
+from jaxdqn.replay import sum_tree
 
 
 def leaves(state):

@@ -14,6 +14,9 @@ from flat import flat
 
 from jaxdqn import targets
 from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent.host_forward import HostQ
+from jaxdqn.agent.learners import DrawnNoise, categorical_loss, make_learner
+from jaxdqn.agent.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
 from jaxdqn.cli import parse_train_config
 from jaxdqn.config import (
     AgentConfig,
@@ -24,9 +27,6 @@ from jaxdqn.config import (
     TrainConfig,
 )
 from jaxdqn.host.training import train
-from jaxdqn.host_acting import HostQ
-from jaxdqn.learners import DrawnNoise, categorical_loss, make_learner
-from jaxdqn.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
 

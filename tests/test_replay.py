@@ -7,7 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxdqn.replay import CANDIDATES, RESET, make_replay
+from jaxdqn.kernels.layout import RESET
+from jaxdqn.replay import make_replay
+from jaxdqn.replay.samplers import CANDIDATES
 
 
 def fill(capacity, num_envs, steps, n_step=1, gamma=0.9, p_end=0.15, seed=0, after_add=None, **replay_kwargs):
@@ -271,7 +273,7 @@ def test_an_unknown_sampler_is_refused_naming_the_registered_ones():
 
 
 def test_a_registered_sampler_is_what_sample_runs(monkeypatch):
-    from jaxdqn import samplers
+    from jaxdqn.replay import samplers
 
     def newest_row(spec, state, key, batch_size, beta, gamma):  # every draw: env 0's row before the newest
         rows = jnp.full((batch_size,), ((state.count - 2) % spec.capacity) * spec.num_envs, jnp.int32)

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from test_replay import fill
 
-from jaxdqn import sum_tree
-from jaxdqn.replay import make_replay
+from jaxdqn.replay import make_replay, sum_tree
 
 
 def both(**kwargs):

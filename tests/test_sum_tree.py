@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from jaxdqn import sum_tree
+from jaxdqn.replay import sum_tree
 
 
 def tree_with(capacity, leaves, branching=sum_tree.BRANCHING):

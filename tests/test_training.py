@@ -11,13 +11,14 @@ import pytest
 from compile_logs import compile_records, logs_compiles_in_every_thread
 from envs_for_tests import counting_config as small
 
-from jaxdqn import cli, sum_tree
+from jaxdqn import cli
 from jaxdqn import core as core_lib
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.loop import NonFiniteError
 from jaxdqn.host.training import build_core, train
+from jaxdqn.kernels.layout import RESET
 from jaxdqn.presets import get_preset
-from jaxdqn.replay import RESET
+from jaxdqn.replay import sum_tree
 
 envs_for_tests.register()
 
@@ -370,7 +371,7 @@ def test_exploration_fraction_is_documented_and_applied_as_a_fraction_of_the_sch
 
 
 def test_a_run_samples_with_the_sampler_its_config_names(monkeypatch):
-    from jaxdqn import samplers
+    from jaxdqn.replay import samplers
 
     drawn = []
 

@@ -1,7 +1,7 @@
 """Orbax checkpoints of a whole run: ``RUN/checkpoints/STEP/`` with five items.
 
 - ``agent``: the agents of all seeds (params, target, optimiser, update count, key), alone so
-  that evaluation reads only them; saved unpacked (``jaxdqn.packing.unpacked``: flax's parameter
+  that evaluation reads only them; saved unpacked (``jaxdqn.agent.packing.unpacked``: flax's parameter
   tree, leaf by leaf) and packed again on restore with the template's layout.
 - ``train_state``: the rest of the ``TrainState`` (replay storage, cursor, sum tree and max
   priority; actor and noise block; pending TD errors). RNG keys are saved as
@@ -44,11 +44,11 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxdqn.agent.packing import packed_like, unpacked
 from jaxdqn.host import distributed
 from jaxdqn.host.faults import RunFault, cause_line, disk_is_full
 from jaxdqn.host.loop import ADDED_FIELDS, RENAMED_FIELDS, LoopState
-from jaxdqn.packing import packed_like, unpacked
-from jaxdqn.types import TrainState
+from jaxdqn.members import TrainState
 
 CHECKPOINTS = "checkpoints"
 T = TypeVar("T")

@@ -8,7 +8,7 @@ nearly flat in the number of envs; ``OneEnv`` for a single env (the step without
 whatever the other members, so a seed's env stream is a function of ``(seed, i)`` alone: the
 same in a run of 2 seeds or 64, in a sweep, and in a multi-host run. The autoreset mode is fixed
 to NEXT_STEP: the step after an episode end is a reset step whose action is ignored, and the
-core marks that row RESET so it is never stored as a transition (see ``jaxdqn.ring``). Atari
+core marks that row RESET so it is never stored as a transition (see ``jaxdqn.replay.ring``). Atari
 ids get the Nature-DQN preprocessing of ``jaxdqn.host.atari`` in every env (training envs: a life
 loss ends the episode but not the game, rewards clipped; evaluation envs: full games, raw
 score) and ``frame_stack = 4``; ale-py's own vector env (which skips that preprocessing) is

@@ -11,7 +11,8 @@ import gymnasium as gym
 import jax
 import numpy as np
 
-from jaxdqn.agent import QFunction
+from jaxdqn.agent.agent import QFunction
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
 from jaxdqn.core import greedy_program
 from jaxdqn.host.checkpoint import RunCheckpoints
@@ -19,7 +20,6 @@ from jaxdqn.host.envs import HostEnvs, check_same_observations, host_obs_dtype, 
 from jaxdqn.host.loop import evaluate
 from jaxdqn.host.metrics import evaluation_result, summarize
 from jaxdqn.host.tabular import TABLES, evaluate_tables
-from jaxdqn.networks import make_network
 
 
 def check_video_path(video) -> None:

@@ -34,8 +34,9 @@ from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.faults import NonFiniteError
 from jaxdqn.host.rewards import RewardStats, RewardTransform
-from jaxdqn.replay import pack_info
-from jaxdqn.types import Rows, TrainState
+from jaxdqn.members import TrainState
+from jaxdqn.replay.ring import pack_info
+from jaxdqn.replay.state import Rows
 
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
@@ -174,7 +175,7 @@ class Acting:
     """Step ``k``'s actions of every member from the actor's block (``jaxdqn.actors``): the plan
     is made once per block of ``K`` steps, and Q-values are computed only at steps where some env
     needs them, in numpy on a host copy of the acting parameters where the network has a numpy
-    forward (``jaxdqn.host_acting``), else by one jitted call on the actor's device whose result
+    forward (``jaxdqn.agent.host_forward``), else by one jitted call on the actor's device whose result
     is the only round trip."""
 
     def __init__(self, core: Core, state: TrainState, example_obs: np.ndarray, num_actions: int):

@@ -27,8 +27,8 @@ from collections import deque
 
 import numpy as np
 
+from jaxdqn.agent.learners import elementwise_loss
 from jaxdqn.config import SCHEDULED_VALUES, TrainConfig, with_hyper
-from jaxdqn.learners import elementwise_loss
 
 
 @dataclasses.dataclass(frozen=True)

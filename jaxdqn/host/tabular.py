@@ -27,13 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import tabular
 from jaxdqn.config import TabularConfig
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.loop import LoopState, check_finite, crossings, evaluate, finished_episodes
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, evaluation_result, summarize
 from jaxdqn.policy import anneal_schedule
-from jaxdqn.tabular_core import TabularCore, make_tabular_core, pack_tabular_inputs
+from jaxdqn.tabular import methods as tabular
+from jaxdqn.tabular.programs import TabularCore, make_tabular_core, pack_tabular_inputs
 
 UNIFORM_STREAM = 0x7AB1  # mixed into each seed's generator, apart from the envs' seeds
 BLOCK = 4096  # env steps of uniforms drawn at once

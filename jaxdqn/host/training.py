@@ -31,9 +31,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
-from jaxdqn import host_acting
 from jaxdqn.actors import make_actor
-from jaxdqn.agent import make_agent, make_optimizer
+from jaxdqn.agent import host_forward as host_acting
+from jaxdqn.agent.agent import make_agent, make_optimizer
+from jaxdqn.agent.networks import make_network
 from jaxdqn.config import SWEEPABLE, TrainConfig, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed, red_flags
 from jaxdqn.host.checkpoint import RunCheckpoints
@@ -43,10 +44,9 @@ from jaxdqn.host.faults import disk_is_full
 from jaxdqn.host.loop import LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
 from jaxdqn.host.runs import read_rows
-from jaxdqn.networks import make_network
+from jaxdqn.members import TrainState
 from jaxdqn.policy import beta_schedule
-from jaxdqn.replay import make_replay
-from jaxdqn.types import TrainState
+from jaxdqn.replay.buffer import make_replay
 
 
 class TrainResult(NamedTuple):

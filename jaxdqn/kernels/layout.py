@@ -1,9 +1,9 @@
 """The array layouts that the jnp programs and the CPU kernels share: one definition each, so a
 kernel and its jnp specification can never disagree on where a field lives.
 
-- The sum tree (``jaxdqn.sum_tree``): a ``BRANCHING``-ary tree stored level by level in one flat
+- The sum tree (``jaxdqn.replay.sum_tree``): a ``BRANCHING``-ary tree stored level by level in one flat
   array, leaves first (``level_layout``).
-- A replay row's info record (``jaxdqn.types.Rows.info``, ``ReplayState.info``): float32 fields
+- A replay row's info record (``jaxdqn.replay.state.Rows.info``, ``ReplayState.info``): float32 fields
   ``INFO_ACTION``, ``INFO_REWARD``, ``INFO_FLAGS``, the flag bits ``TERMINATED | TRUNCATED |
   RESET``, and the fields of a prioritised replay's int32 ``cursor``.
 

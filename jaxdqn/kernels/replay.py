@@ -2,7 +2,7 @@
 sampling, the draw of those rows too), the priority refresh of ``update_priorities`` and the
 windowed ``sync``, one call each.
 
-``jaxdqn.samplers`` builds each sampled transition from 1-step rows: the window's info records
+``jaxdqn.replay.samplers`` builds each sampled transition from 1-step rows: the window's info records
 (action, reward, flag bits: one 12-byte record a row, so one cache line), its return and
 discount, the observations at both of its ends and the importance weights. In jnp that is a
 chain of about a dozen dependent gathers and fusions, and XLA:CPU pays a fixed latency for each
@@ -16,8 +16,8 @@ sampleable) the same way. All loop over any leading batch axes, so they work und
 and inside any jitted program; the sampling kernels broadcast unbatched operands themselves
 (``vmap_method="expand_dims"``), so many keys sampling one buffer read it in place.
 
-The kernels repeat the jnp rules step for step (``jaxdqn.samplers``' ``window_jnp`` and
-``importance_weights``, ``jaxdqn.ring``'s ``row_valid``, ``jaxdqn.priorities``' ``refresh_jnp``)
+The kernels repeat the jnp rules step for step (``jaxdqn.replay.samplers``' ``window_jnp`` and
+``importance_weights``, ``jaxdqn.replay.ring``'s ``row_valid``, ``jaxdqn.replay.priorities``' ``refresh_jnp``)
 and their float32 arithmetic in the same order; observations of any dtype and shape are copied
 as bytes. Each draw's rows are prefetched a few draws ahead, so the cache misses of a large
 buffer overlap. Frame-stacked buffers keep the jnp path for sampling (their stacks are rebuilt from earlier rows).
@@ -78,7 +78,7 @@ def prefetch_window(obs, info, row, buffer_rows, num_envs, n_step, row_bytes):
 @njit
 def assemble_transitions(ring, count, rows, priority, exponent, gamma, n_step, outputs):
     """One buffer's n-step transitions from rows ``rows [B]`` (``slot * E + env``) drawn with
-    probabilities proportional to ``priority [B]`` (``jaxdqn.samplers``' ``window_jnp`` and
+    probabilities proportional to ``priority [B]`` (``jaxdqn.replay.samplers``' ``window_jnp`` and
     ``importance_weights``, step for step).
 
     ``ring``: ``(obs address, info [C*E*3] float32, capacity, envs, bytes per observation)`` of
@@ -251,7 +251,7 @@ def prioritized_sample_handler(frame):
 
 @njit(inline="always")
 def row_valid(info, first_row, count, capacity, num_envs, history, row):
-    """Whether buffer row ``row`` (``slot * E + env``) can start a transition: ``jaxdqn.ring``'s
+    """Whether buffer row ``row`` (``slot * E + env``) can start a transition: ``jaxdqn.replay.ring``'s
     ``row_valid`` (written, with a successor, not a RESET row, and with its stack's rows stored)."""
     if not 0 <= row < capacity * num_envs:
         return False
@@ -320,7 +320,7 @@ def sync_handler(frame):
     C, E, 3] float32``, ``cursor [..., 3] int32`` (``ReplayState.cursor``: the count of written
     steps, the last sync's, the running max priority's float32 bits) and ``index [..., K]
     int32``: leaves ``index`` get the running max priority where the row is valid and 0 where it is not
-    (``jaxdqn.priorities``' windowed ``sync``); a negative index skips its entry; attribute ``[C, E,
+    (``jaxdqn.replay.priorities``' windowed ``sync``); a negative index skips its entry; attribute ``[C, E,
     frame history, *tree layout]``."""
     if numba_ffi.answer_metadata(frame):
         return numba_ffi.ok()
@@ -407,7 +407,7 @@ def n_step_transitions(obs, info, cursor, rows, priority, beta, gamma, n_step: i
     """``(obs_tm1, a_tm1, r_t, discount_t, obs_t, weight)`` of the n-step windows that start at
     buffer rows ``rows [B]`` (``slot * E + env``) of one ring ``obs [C, E, *obs]``, ``info [C, E,
     3]`` holding ``cursor[0]`` written steps (``cursor [W] int32``: ``ReplayState.cursor``),
-    drawn with probabilities proportional to ``priority [B]`` (``jaxdqn.samplers``'
+    drawn with probabilities proportional to ``priority [B]`` (``jaxdqn.replay.samplers``'
     ``window_jnp`` and ``importance_weights``)."""
     check_ring(obs, info)
     if rows.ndim != 1 or priority.shape != rows.shape:
@@ -424,7 +424,7 @@ def n_step_transitions(obs, info, cursor, rows, priority, beta, gamma, n_step: i
 def prioritized_transitions(obs, info, cursor, tree, key_data, beta, gamma, n_step: int, batch_size: int):
     """``(obs_tm1, a_tm1, r_t, discount_t, obs_t, index, weight)``: ``batch_size`` rows drawn
     stratified from the ring's sum tree ``tree`` with threefry2x32 key data ``key_data [2]
-    uint32`` (``jaxdqn.sum_tree.sample_with_priorities``), and their ``n_step_transitions``, in
+    uint32`` (``jaxdqn.replay.sum_tree.sample_with_priorities``), and their ``n_step_transitions``, in
     one call."""
     check_ring(obs, info)
     check_tree(tree, info)
@@ -462,7 +462,7 @@ def check_tree(tree, info) -> None:
 def refresh_priorities(tree, cursor, index, td, alpha, eps):
     """``(nodes, cursor)`` after the positive leaves ``index [K]`` of the sum tree ``tree`` take
     ``(|td| + eps)**alpha`` where that is finite and the running max in ``cursor [3]`` follows
-    (``jaxdqn.priorities``' ``update_priorities``), both updated in place."""
+    (``jaxdqn.replay.priorities``' ``update_priorities``), both updated in place."""
     if index.ndim != 1 or td.shape != index.shape:
         raise ValueError(f"index of shape {index.shape} and td of shape {td.shape} must be the same one axis.")
     layout = sum_tree_kernels.tree_layout(tree.nodes, index, tree.capacity, tree.branching)
@@ -476,7 +476,7 @@ def refresh_priorities(tree, cursor, index, td, alpha, eps):
 def sync_priorities(tree, info, cursor, index, history: int):
     """``nodes`` after leaves ``index [K]`` (negative: skipped) of the sum tree ``tree`` over the
     ring of ``info [C, E, 3]`` holding ``cursor[0]`` steps take the running max priority of
-    ``cursor [3]`` where the row is valid and 0 where not (``jaxdqn.priorities``' windowed ``sync``),
+    ``cursor [3]`` where the row is valid and 0 where not (``jaxdqn.replay.priorities``' windowed ``sync``),
     updated in place."""
     check_info(info)
     check_tree(tree, info)

@@ -2,7 +2,7 @@
 (uniforms included) and the whole ``set``, each one call.
 
 On XLA:CPU every dependent kernel of a program costs a fixed latency whatever its size, so
-the jnp versions in ``jaxdqn.sum_tree`` cost their number of levels in kernels (and ``set`` a
+the jnp versions in ``jaxdqn.replay.sum_tree`` cost their number of levels in kernels (and ``set`` a
 scatter and a gather per level). These kernels do the same work as one FFI call each
 (``jaxdqn.kernels.numba_ffi``), looping over the trees of any leading batch axes, so they work under
 ``jax.vmap`` and inside any jitted program. The read-only ``find`` and ``sample`` broadcast
@@ -31,7 +31,7 @@ branchings run the same code with a
 runtime value.
 
 Each kernel is compiled (cached on disk by numba) and registered the first time a program uses
-it (``numba_ffi.Target``); ``jaxdqn.sum_tree`` imports this module when it first traces a CPU
+it (``numba_ffi.Target``); ``jaxdqn.replay.sum_tree`` imports this module when it first traces a CPU
 program.
 """
 
@@ -51,7 +51,7 @@ LOOKAHEAD = 16  # draws between the prefetch of a node's children and the draw t
 @njit(inline="always")
 def pick_child(nodes, first, branching, target):
     """``(child, target left)``: the child of the node whose children start at ``nodes[first]``
-    that holds ``target`` (the float32 steps of ``jaxdqn.sum_tree.find_jnp``, in its order)."""
+    that holds ``target`` (the float32 steps of ``jaxdqn.replay.sum_tree.find_jnp``, in its order)."""
     running = below_last = np.float32(0.0)
     last = 0
     for child in range(branching):
@@ -195,7 +195,7 @@ def sample_tree(nodes, base, offsets, branching, key_0, key_1, found, priorities
     """``found [B]`` items and their ``priorities [B]`` drawn stratified from the tree at
     ``nodes[base:]`` with the threefry2x32 key data ``(key_0, key_1)``: draw ``k`` is ``find((k
     + u_k) * (total / B))``, ``u = jax.random.uniform(key, (B,))``, ``total`` the top level's
-    nodes added left to right (``jaxdqn.sum_tree.total``)."""
+    nodes added left to right (``jaxdqn.replay.sum_tree.total``)."""
     batch, top_sums = found.size, np.empty(branching, np.float32)
     running_sums(nodes, base + offsets[offsets.size - 1], branching, top_sums)  # the last is the total
     stratum = top_sums[branching - 1] / np.float32(batch)
@@ -327,7 +327,7 @@ def tree_layout(nodes: jax.Array, queries: jax.Array, capacity: int, branching: 
 
 def find_leaves(nodes: jax.Array, targets: jax.Array, capacity: int, branching: int) -> tuple[jax.Array, jax.Array]:
     """``(items, priorities)``, each ``[..., B]``, of ``targets [..., B]`` in the trees
-    ``nodes [..., num_nodes]`` (``jaxdqn.sum_tree.find``)."""
+    ``nodes [..., num_nodes]`` (``jaxdqn.replay.sum_tree.find``)."""
     shapes = (jax.ShapeDtypeStruct(targets.shape, jnp.int32), jax.ShapeDtypeStruct(targets.shape, jnp.float32))
     call = jax.ffi.ffi_call(FIND.name, shapes, vmap_method="expand_dims")
     items, priorities = call(nodes, targets, layout=tree_layout(nodes, targets, capacity, branching))
@@ -339,7 +339,7 @@ def sample_leaves(
 ) -> tuple[jax.Array, jax.Array]:
     """``(items, priorities)``, each ``[..., batch_size]``, drawn stratified from the trees
     ``nodes [..., num_nodes]`` with threefry2x32 key data ``key_data [..., 2] uint32``
-    (``jaxdqn.sum_tree.sample``)."""
+    (``jaxdqn.replay.sum_tree.sample``)."""
     if key_data.shape[-1:] != (2,) or key_data.dtype != jnp.uint32:
         raise ValueError(
             f"key data of shape {key_data.shape} and dtype {key_data.dtype}: need [..., 2] uint32 (threefry2x32)."
@@ -354,7 +354,7 @@ def sample_leaves(
 
 def set_leaves(nodes: jax.Array, indices: jax.Array, values: jax.Array, capacity: int, branching: int) -> jax.Array:
     """``nodes [..., num_nodes]`` with leaves ``indices [..., K]`` set to ``values [..., K]`` and
-    their parents recomputed, in place (``jaxdqn.sum_tree.set``)."""
+    their parents recomputed, in place (``jaxdqn.replay.sum_tree.set``)."""
     shape = jax.ShapeDtypeStruct(nodes.shape, jnp.float32)
     call = jax.ffi.ffi_call(SET.name, shape, vmap_method="broadcast_all", input_output_aliases={0: 0})
     return call(nodes, indices, values, layout=tree_layout(nodes, indices, capacity, branching))

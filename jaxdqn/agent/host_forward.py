@@ -39,7 +39,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from jaxdqn.networks import (
+from jaxdqn.agent.networks import (
     MLP,
     CategoricalHead,
     DuelingHead,
@@ -53,7 +53,7 @@ from jaxdqn.networks import (
     shifted_views,
     tree_size,
 )
-from jaxdqn.packing import Packed
+from jaxdqn.agent.packing import Packed
 
 
 def _gelu(x):
@@ -240,7 +240,7 @@ def _q_network(module: QNetwork):
         torso, head = torso_of(params["torso"]), head_of(params["head"])
 
         def forward(obs, noise=None):
-            """``jaxdqn.networks.scale_inputs``, then the torso and the head."""
+            """``jaxdqn.agent.networks.scale_inputs``, then the torso and the head."""
             if one_hot is not None:
                 x = one_hot[obs]
             else:
@@ -316,7 +316,7 @@ class HostQ:
             parts = {name: type(getattr(network, name, None)).__name__ for name in ("torso", "head")}
             raise ValueError(
                 f"network with {parts}: host acting needs a numpy forward for each of its modules "
-                f"(jaxdqn.host_acting: MLP torsos with an activation in {sorted(ACTIVATIONS)}, the MinAtar CNN, "
+                f"(jaxdqn.agent.host_forward: MLP torsos with an activation in {sorted(ACTIVATIONS)}, the MinAtar CNN, "
                 "QHead, DuelingHead, CategoricalHead; declare one for another module with register_numpy_forward); "
                 "other networks act on device."
             )

@@ -1,9 +1,9 @@
-"""Samplers: how a batch of n-step transitions is drawn from the ring (``jaxdqn.ring``).
+"""Samplers: how a batch of n-step transitions is drawn from the ring (``jaxdqn.replay.ring``).
 
 A sampler is ``sample(spec, state, key, batch_size, beta, gamma) -> Batch`` (``batch_size``
 static; ``beta`` the importance exponent, ``gamma`` the discount, both possibly traced),
 registered by name in ``SAMPLERS`` with whether it reads the sum tree of priorities
-(``Sampler.prioritized``: the replay then keeps one, ``jaxdqn.priorities``). ``make_replay``
+(``Sampler.prioritized``: the replay then keeps one, ``jaxdqn.replay.priorities``). ``make_replay``
 picks one by its ``mode`` (``ReplaySpec.sampler``, ``ReplayConfig.mode``); a new one is
 ``register_sampler(name, Sampler(...))`` (a ``jaxdqn.registry.Registry``).
 
@@ -49,12 +49,13 @@ from typing import NamedTuple, cast
 import jax
 import jax.numpy as jnp
 
-from jaxdqn import ring, sum_tree
 from jaxdqn.kernels import dispatch
 from jaxdqn.kernels.layout import INFO_ACTION, INFO_FLAGS, INFO_REWARD, RESET, TERMINATED, TRUNCATED
 from jaxdqn.registry import Registry
-from jaxdqn.ring import ReplaySpec
-from jaxdqn.types import Batch, ReplayState
+from jaxdqn.replay import ring, sum_tree
+from jaxdqn.replay.ring import ReplaySpec
+from jaxdqn.replay.state import ReplayState
+from jaxdqn.types import Batch
 
 CANDIDATES = 4  # candidates per uniform draw; all 4 are invalid with probability p**4
 
@@ -191,7 +192,7 @@ def sample_prioritized(spec: ReplaySpec, state: ReplayState, key, batch_size: in
 
 SAMPLERS = Registry(
     "mode",
-    "jaxdqn.samplers.register_sampler",
+    "jaxdqn.replay.samplers.register_sampler",
     {
         "uniform": Sampler(sample_uniform),
         "prioritized": Sampler(sample_prioritized, prioritized=True),

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import tabular
+from jaxdqn.tabular import methods as tabular
 
 
 class TabularCore(NamedTuple):

@@ -1,11 +1,11 @@
 """The agent as pure functions: ``make_agent(cfg, network, optimizer, learner=None) -> Agent``.
 
-An agent is a network, an optimiser and a learner (``jaxdqn.learners``: the loss). ``update`` is
+An agent is a network, an optimiser and a learner (``jaxdqn.agent.learners``: the loss). ``update`` is
 the one gradient step every learner shares: the weighted loss, the optimiser, the target sync.
 Variants are chosen by Python ``if`` when the functions are built (the learner: double or not,
 Huber or L2); dueling lives in the network's head and n-step in the batch (``r_t``/``discount_t``
 arrive folded by the replay), so one update serves every combination. Parameters are flax's own
-tree (``{"params": {...}}``) held as a ``jaxdqn.packing.Packed``: its small leaves (biases,
+tree (``{"params": {...}}``) held as a ``jaxdqn.agent.packing.Packed``: its small leaves (biases,
 small kernels) in one vector, its large kernels whole, so the update reads each large kernel
 where it lies and writes its gradient in the kernel's layout, while a network of many small
 layers crosses each jitted call as one array or a few. The target copy and the optimiser's
@@ -33,10 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxdqn.agent.learners import DrawnNoise, Learner, make_learner
+from jaxdqn.agent.networks import noise_factors, noise_shapes, tree_size
+from jaxdqn.agent.packing import pack, unpacked
 from jaxdqn.config import AgentConfig, OptimizerConfig
-from jaxdqn.learners import DrawnNoise, Learner, make_learner
-from jaxdqn.networks import noise_factors, noise_shapes, tree_size
-from jaxdqn.packing import pack, unpacked
 from jaxdqn.state_paths import leaves
 from jaxdqn.types import AgentState, Batch
 
@@ -56,7 +56,7 @@ class Agent(NamedTuple):
       (``q_values.logits``, ``q_values.noise_size``, ``noise=`` for explicit network noise)
     - ``network``: the flax module, ``network.apply(params, obs) -> [N, A]`` (``params``:
       ``AgentState.params.unpack()``, the tree ``{"params": ...}``)
-    - ``learner``: the ``jaxdqn.learners.Learner`` that ``update`` minimises
+    - ``learner``: the ``jaxdqn.agent.learners.Learner`` that ``update`` minimises
     """
 
     init: Callable
@@ -278,7 +278,7 @@ def make_agent(
 ) -> Agent:
     """Bind a Q-network ``[B, *obs] -> [B, A]``, an optimiser and a learner into an ``Agent``.
 
-    ``learner`` defaults to the one ``cfg`` describes (``jaxdqn.learners.make_learner``: DQN or
+    ``learner`` defaults to the one ``cfg`` describes (``jaxdqn.agent.learners.make_learner``: DQN or
     Double DQN, Huber or L2); pass another (built on ``Agent.q_values`` of the same network) to
     change the learning rule and keep everything else. ``cfg`` also gives the target update's
     ``tau`` and period, or ``target_network=False``.

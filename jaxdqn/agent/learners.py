@@ -3,7 +3,7 @@
 A ``Learner`` bundles ``loss(params, target_params, batch: Batch, key, hyper) ->
 (per_sample [B], priority [B], metrics {name: []})`` and the hyperparameters it reads
 (``hyperparameters``, name -> built value). The agent's one update
-(``jaxdqn.agent.update``) minimises ``mean_b weights[b] * per_sample[b]`` with the optimiser,
+(``jaxdqn.agent.agent.update``) minimises ``mean_b weights[b] * per_sample[b]`` with the optimiser,
 syncs the target network and logs ``metrics`` next to its own ``loss`` and ``grad_norm``; the
 replay turns ``priority`` into sampling priorities ``(|priority| + eps)**alpha``. So a new method
 (a distributional loss, another target) is a new loss here; the update, the replay and the loop
@@ -39,8 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxdqn import targets
+from jaxdqn.agent.networks import expected_q
 from jaxdqn.config import AgentConfig
-from jaxdqn.networks import expected_q
 from jaxdqn.registry import Registry
 from jaxdqn.types import Batch
 
@@ -178,7 +178,7 @@ def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
 
 
 # name -> builder (cfg: AgentConfig, q_values) -> Learner
-LEARNERS = Registry("learner", "jaxdqn.learners.register_learner", {"q_learning": q_learning})
+LEARNERS = Registry("learner", "jaxdqn.agent.learners.register_learner", {"q_learning": q_learning})
 # ``@register_learner(name)`` over a builder makes it ``AgentConfig(learner=name)``; register it
 # before a run that names it is built or resumed
 register_learner = LEARNERS.register

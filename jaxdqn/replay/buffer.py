@@ -4,11 +4,11 @@
 ``functools.partial``, to the module-level functions that do the work, each replaceable and
 testable on its own:
 
-- ``jaxdqn.ring``: the preallocated ring of rows (one per env per step, ``[C, E, ...]`` per
+- ``jaxdqn.replay.ring``: the preallocated ring of rows (one per env per step, ``[C, E, ...]`` per
   seed; each observation stored once, frames once each), its writes and its row queries;
-- ``jaxdqn.samplers``: n-step transitions assembled at sample time, and the registered
+- ``jaxdqn.replay.samplers``: n-step transitions assembled at sample time, and the registered
   samplers (``uniform``, ``prioritized``) that pick their rows;
-- ``jaxdqn.priorities``: the sum tree of a prioritised replay, kept in step with the ring
+- ``jaxdqn.replay.priorities``: the sum tree of a prioritised replay, kept in step with the ring
   (``sync``) and with the learner's priorities (``update_priorities``).
 
 The whole state is a ``ReplayState`` pytree that ``jit``, ``vmap``, donation and orbax handle.
@@ -21,10 +21,10 @@ from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import NamedTuple
 
-from jaxdqn import priorities, ring
 from jaxdqn.kernels.layout import RESET, TERMINATED, TRUNCATED
-from jaxdqn.ring import ReplaySpec, pack_info
-from jaxdqn.samplers import CANDIDATES, SAMPLERS
+from jaxdqn.replay import priorities, ring
+from jaxdqn.replay.ring import ReplaySpec, pack_info
+from jaxdqn.replay.samplers import CANDIDATES, SAMPLERS
 
 __all__ = ["CANDIDATES", "RESET", "TERMINATED", "TRUNCATED", "Replay", "ReplaySpec", "make_replay", "pack_info"]
 
@@ -70,7 +70,7 @@ class Replay(NamedTuple):
 
 
 def sample(spec: ReplaySpec, state, key, batch_size: int, beta=1.0, gamma=None):
-    """``batch_size`` transitions from the spec's sampler (``jaxdqn.samplers.SAMPLERS``)."""
+    """``batch_size`` transitions from the spec's sampler (``jaxdqn.replay.samplers.SAMPLERS``)."""
     gamma = spec.gamma if gamma is None else gamma
     return SAMPLERS[spec.sampler].sample(spec, state, key, batch_size, beta, gamma)
 
@@ -91,7 +91,7 @@ def make_replay(
     kernels: bool = True,
 ) -> Replay:
     """Ring buffer of ``capacity`` rows for each of ``num_envs`` envs, n-step at sample time,
-        sampled in ``mode`` (a sampler's name in ``jaxdqn.samplers.SAMPLERS``: ``"uniform"``,
+        sampled in ``mode`` (a sampler's name in ``jaxdqn.replay.samplers.SAMPLERS``: ``"uniform"``,
         ``"prioritized"``, ``"latest"``; default ``"prioritized"`` with ``prioritized``, else
         ``"uniform"``); a prioritised sampler reads priorities ``(|td| + priority_eps)**alpha`` and
     weighs its rows by an importance exponent annealed from ``beta0`` (``policy.beta_schedule``).
@@ -99,7 +99,7 @@ def make_replay(
         ``sync_every``: the rows per env usually added between two ``sync`` calls (the training
         period in vector steps); longer gaps are handled exactly, by a slower path.
         ``frame_stack``: ``K > 1`` for observations ``[..., K]`` that stack the last ``K`` frames on
-        their last axis; each row then stores its newest frame only (``jaxdqn.ring``).
+        their last axis; each row then stores its newest frame only (``jaxdqn.replay.ring``).
         ``kernels``: on CPU, run the assembly of sampled transitions and the priority update as one
         kernel call each (``jaxdqn.kernels.replay``); ``False`` runs the jnp programs every other
         platform runs.

@@ -20,7 +20,7 @@ wrapped, the ``K - 1`` oldest rows of each env may miss frames that were overwri
 not sampleable (``(K - 1) / capacity`` of the rows).
 
 Every function that depends on the sizes takes the ``ReplaySpec`` first (``make_replay`` binds it); samplers
-(``jaxdqn.samplers``) and the priority upkeep (``jaxdqn.priorities``) read rows through the
+(``jaxdqn.replay.samplers``) and the priority upkeep (``jaxdqn.replay.priorities``) read rows through the
 queries here.
 """
 
@@ -32,16 +32,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn import sum_tree
 from jaxdqn.kernels.layout import CURSOR_COUNT, INFO_FLAGS, RESET, TERMINATED, TRUNCATED
-from jaxdqn.types import ReplayState, Rows
+from jaxdqn.replay import sum_tree
+from jaxdqn.replay.state import ReplayState, Rows
 
 
 @dataclasses.dataclass(frozen=True)
 class ReplaySpec:
     """The static description of one seed's replay (validated by ``jaxdqn.replay.make_replay``).
 
-    ``sampler`` names a registered sampler (``jaxdqn.samplers.SAMPLERS``); ``prioritized``
+    ``sampler`` names a registered sampler (``jaxdqn.replay.samplers.SAMPLERS``); ``prioritized``
     whether it reads a sum tree of priorities ``(|priority| + priority_eps)**alpha``, which the
     replay then keeps. ``sync_every``: the rows per env usually added between two priority syncs.
     ``kernels``: on CPU, run the sampled transitions, the priority refresh and the windowed sync

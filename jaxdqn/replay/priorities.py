@@ -1,5 +1,5 @@
 """The priorities of a prioritised replay (Schaul et al. 2016): one sum-tree leaf per row of the
-ring (``jaxdqn.ring``), ``p_i = (|priority_i| + eps)**alpha`` from the learner's priorities
+ring (``jaxdqn.replay.ring``), ``p_i = (|priority_i| + eps)**alpha`` from the learner's priorities
 (``|td|`` for Q-learning), 0 wherever a row cannot start a transition.
 
 ``extend`` leaves the tree alone: ``sync`` (once per update, in ``train_step``) gives the rows
@@ -21,11 +21,11 @@ from typing import cast
 import jax
 import jax.numpy as jnp
 
-from jaxdqn import ring, sum_tree
 from jaxdqn.kernels import dispatch
 from jaxdqn.kernels.layout import CURSOR_MAX_PRIORITY, CURSOR_SYNCED
-from jaxdqn.ring import ReplaySpec
-from jaxdqn.types import ReplayState
+from jaxdqn.replay import ring, sum_tree
+from jaxdqn.replay.ring import ReplaySpec
+from jaxdqn.replay.state import ReplayState
 
 
 def tree_of(state: ReplayState) -> sum_tree.SumTree:
