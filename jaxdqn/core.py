@@ -312,6 +312,54 @@ def check_network_noise(agent: Agent, example_obs: np.ndarray, sized: int) -> No
         )
 
 
+class Placement(NamedTuple):
+    """Where a core's state lives: ``actor`` (a device or sharding) holds the noise key, the
+    actor's values and, for device acting, the acting parameters; ``learner`` holds the agent and
+    the replay and runs the update. ``moves_acting_params``: device acting on another device than
+    the learner's, so each update's acting parameters are copied there (host acting reads them
+    where they are)."""
+
+    actor: Any
+    learner: Any
+    moves_acting_params: bool
+
+    def place(self, state: TrainState) -> TrainState:
+        """``state`` as ``init`` made it on the learner, its actor's fields moved to the actor."""
+        if self.actor == self.learner:
+            return state
+        actor_fields = ("noise_key", "actor_hyper") + (("acting_params",) if self.moves_acting_params else ())
+        return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, self.actor))
+
+    def acting(self, params):
+        """The acting parameters where acting reads them."""
+        return jax.device_put(params, self.actor) if self.moves_acting_params else params
+
+
+def init_inputs(keys, example_obs, member_values=None) -> tuple:
+    """``Programs.init``'s arguments: the keys, the observation as an array, and the member values
+    keyed by path tuples, float32."""
+    values = {tuple(path): np.asarray(value, np.float32) for path, value in (member_values or {}).items()}
+    return keys, np.asarray(example_obs), values
+
+
+def train_step(
+    jitted: Programs, placement: Placement, state: TrainState, rows: Rows, num_rows, env_step, log_metrics=True
+):
+    """``Core.train_step``: the learn program on ``state``'s leaves; the parameters from before
+    the update become the acting parameters (the host acts on them while the update runs)."""
+    params = state.agent.params
+    agent_state, replay_state, sample_key, pending_td, metrics, new_params = jitted.learn(
+        *learn_args(state, rows, num_rows, env_step, log_metrics)
+    )
+    return state._replace(
+        agent=agent_state._replace(params=new_params),
+        replay=replay_state,
+        sample_key=sample_key,
+        pending_td=pending_td,
+        acting_params=placement.acting(params),
+    ), metrics
+
+
 def make_core(
     *,
     agent: Agent,
@@ -348,30 +396,18 @@ def make_core(
     actor_placement = actor_placement or jax.devices()[0]
     learner_placement = learner_placement or actor_placement
     on_host = host_acting and supports(agent.network)
-    # the host reads acting parameters where they are; device acting wants them on its device
-    moves_acting_params = not on_host and actor_placement != learner_placement
+    placement = Placement(actor_placement, learner_placement, not on_host and actor_placement != learner_placement)
     jitted = compile_programs(spec, learner_placement)
-
-    def init_inputs(keys, example_obs, member_values=None) -> tuple:
-        values = {tuple(path): np.asarray(value, np.float32) for path, value in (member_values or {}).items()}
-        return keys, np.asarray(example_obs), values
 
     def init(keys, example_obs, member_values=None) -> TrainState:
         check_network_noise(agent, np.asarray(example_obs), network_noise)
-        state = jitted.init(*init_inputs(keys, example_obs, member_values))
-        if actor_placement == learner_placement:
-            return state
-        actor_fields = ("noise_key", "actor_hyper") + (("acting_params",) if moves_acting_params else ())
-        return state._replace(**jax.device_put({k: getattr(state, k) for k in actor_fields}, actor_placement))
+        return placement.place(jitted.init(*init_inputs(keys, example_obs, member_values)))
 
     def exploration(state: TrainState, env_step):
         noise_key, noise, values, block_noise = jitted.exploration(
             state.noise_key, np.int32(env_step), state.actor_hyper
         )
         return state._replace(noise_key=noise_key), noise, values, block_noise
-
-    def add_rows(state: TrainState, rows: Rows, num_rows):
-        return state._replace(replay=jitted.add_rows(state.replay, rows, np.int32(num_rows)))
 
     ahead = AheadOfTime()
 
@@ -383,25 +419,13 @@ def make_core(
             jobs["greedy"] = lambda: jitted.greedy.lower(state.agent.params, eval_obs).compile()
         ahead.submit(jobs)
 
-    def train_step(state: TrainState, rows: Rows, num_rows, env_step, log_metrics: bool = True):
-        params = state.agent.params  # the acting parameters from now on
-        agent_state, replay_state, sample_key, pending_td, metrics, new_params = jitted.learn(
-            *learn_args(state, rows, num_rows, env_step, log_metrics)
-        )
-        acting_params = jax.device_put(params, actor_placement) if moves_acting_params else params
-        return state._replace(
-            agent=agent_state._replace(params=new_params),
-            replay=replay_state,
-            sample_key=sample_key,
-            pending_td=pending_td,
-            acting_params=acting_params,
-        ), metrics
-
     return Core(
         init=init,
         exploration=exploration,
-        add_rows=add_rows,
-        train_step=ahead.first_waits(train_step, "learn"),
+        add_rows=lambda state, rows, num_rows: state._replace(
+            replay=jitted.add_rows(state.replay, rows, np.int32(num_rows))
+        ),
+        train_step=ahead.first_waits(functools.partial(train_step, jitted, placement), "learn"),
         mark_newest_reset=lambda state: state._replace(replay=jitted.mark_newest_reset(state.replay)),
         greedy_actions=ahead.first_waits(jitted.greedy, "greedy"),
         q_values=jitted.q_values,

@@ -21,7 +21,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "jaxdqn"
 HOST_PACKAGES = ["gymnasium", "orbax", "matplotlib"]
-MAX_FUNCTION_LINES = 100
+MAX_FUNCTION_LINES = 80
 LAYERS = ["kernels", "pure", "host", "cli"]  # bottom to top
 
 

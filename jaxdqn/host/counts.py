@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxdqn.host.processors import start_episode_sum
+
 # mixed into the SeedSequence of a member's projection, so it is independent of the run's other
 # host-side streams drawn from the same seed
 PROJECTION_STREAM = 0x51A5
@@ -58,6 +60,7 @@ class StateCounts:
         self.projection = projection
         self.beta = np.asarray(beta, np.float32)
         self.tables: list[dict[int, int]] = [{} for _ in range(projection.shape[0])]
+        self.last_bonus = np.zeros(0, np.float32)  # [M, E] the latest step's bonus (``process``)
 
     def visit(self, obs) -> np.ndarray:
         """Count one visit of each observation of ``obs [M, E, ...]`` and return ``n(phi(s))``
@@ -76,6 +79,25 @@ class StateCounts:
         """``[M, E]`` float32 ``beta / sqrt(n(phi(s')))`` for successors ``obs [M, E, ...]``,
         counting their visit first (so a state never seen before gets ``beta``)."""
         return self.beta[:, None] / np.sqrt(self.visit(obs)).astype(np.float32)
+
+    def process(self, stored: np.ndarray, obs, terminated: np.ndarray, resetting: np.ndarray) -> np.ndarray:
+        """A reward processor's step (``jaxdqn.host.processors``): the bonus of the successors
+        added to the stored rewards (the env's returns stay the env's)."""
+        self.last_bonus = self.bonus(obs)
+        return stored + self.last_bonus
+
+    def report(self, stored: np.ndarray) -> dict[str, np.ndarray]:
+        """Episode rows report the bonus's return (``intrinsic_return``)."""
+        return {"intrinsic_return": self.last_bonus}
+
+    def restore(self, host) -> None:
+        """The visit tables from ``host`` (a ``LoopState``), if it holds them."""
+        if host.count_codes is not None and host.count_visits is not None:
+            self.load(host.count_codes, host.count_visits)
+        start_episode_sum(host, "intrinsic_return")
+
+    def save(self, host) -> None:
+        host.count_codes, host.count_visits = self.to_arrays()
 
     def to_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """``(codes [M, N] uint64, visits [M, N] int64)``, each member's table padded with

@@ -12,9 +12,10 @@ written changes no result, since sampling only ever follows a write of all stage
 Training metrics (whatever the agent's update and its learner return) stay on device and are
 fetched every ``log_every`` steps, each checked for NaN/Inf, and logged with the actor's scheduled
 value under its name (``epsilon``); episode
-statistics are kept in numpy. The rewards the replay stores are the env's after
-``EnvConfig``'s transform (``jaxdqn.host.rewards``), and each write's rewards go into the
-statistics the red-flag checks read. The generator yields a ``Progress`` at every log or evaluation,
+statistics are kept in numpy. The rewards the replay stores are the env's after the run's reward
+processors (``jaxdqn.host.processors``: ``EnvConfig``'s transform, the count-based bonus), and
+each write's rewards go into the statistics the red-flag checks read. The loop reads what it
+needs of the configuration as ``LoopSettings``, not the ``TrainConfig``. The generator yields a ``Progress`` at every log or evaluation,
 so callers decide what to print or write; at a checkpoint period it also hands over the
 ``LoopState`` (iteration, pending outcome, running episodes, counters) to save.
 """
@@ -22,18 +23,17 @@ so callers decide what to print or write; at a checkpoint period it also hands o
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from jaxdqn.config import TrainConfig
 from jaxdqn.core import Core
-from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.faults import NonFiniteError
-from jaxdqn.host.rewards import RewardStats, RewardTransform
+from jaxdqn.host.processors import EPISODE_SUMS, RewardProcessors
+from jaxdqn.host.rewards import RewardStats
 from jaxdqn.members import TrainState
 from jaxdqn.replay.ring import pack_info
 from jaxdqn.replay.state import Rows
@@ -165,10 +165,26 @@ def stage_capacity(train_freq: int, num_envs: int, replay_capacity: int) -> int:
     return min(-(-train_freq // num_envs) + 1, replay_capacity)
 
 
-def run_stage(cfg: TrainConfig, envs: HostEnvs) -> RowStage:
-    """The stage that the loop of ``cfg`` fills with the rows of ``envs``."""
-    capacity = stage_capacity(cfg.loop.train_freq, cfg.num_envs, cfg.replay.capacity)
-    return RowStage(envs.shape[0], capacity, cfg.num_envs, envs.obs_shape, envs.obs_dtype)
+class LoopSettings(NamedTuple):
+    """What the loop reads of a run's configuration (``jaxdqn.host.training.loop_settings`` makes
+    it from a ``TrainConfig``). Steps count env steps per seed; ``seed`` seeds the evaluations."""
+
+    total_steps: int
+    num_envs: int
+    seed: int
+    learning_starts: int
+    train_freq: int
+    log_every: int
+    eval_every: int  # 0: only the final evaluation
+    eval_epsilon: float
+    checkpoint_every: int  # 0: only at the end
+    replay_capacity: int
+
+
+def run_stage(settings: LoopSettings, envs: HostEnvs) -> RowStage:
+    """The stage that the loop fills with the rows of ``envs``."""
+    capacity = stage_capacity(settings.train_freq, settings.num_envs, settings.replay_capacity)
+    return RowStage(envs.shape[0], capacity, settings.num_envs, envs.obs_shape, envs.obs_dtype)
 
 
 class Acting:
@@ -290,17 +306,16 @@ def evaluate(
     return returns
 
 
-def finished_episodes(host: LoopState, reward, terminated, truncated, step: int, bonus=None, stored=None) -> list[dict]:
-    """Add one vector step's ``reward [S, E]`` (and the count-based ``bonus [S, E]``, kept apart;
-    and, with a reward transform, the ``stored [S, E]`` rewards) to the running episodes (not to
-    reset steps) and return a row for each episode it ended (with ``intrinsic_return`` where
-    there is a bonus, ``stored_return`` where there is a transform); those start afresh."""
+def finished_episodes(host: LoopState, reward, terminated, truncated, step: int, sums=None) -> list[dict]:
+    """Add one vector step's ``reward [S, E]`` to the running episodes (not to reset steps), and
+    each of ``sums`` (row key -> ``[S, E]``, the reward processors' ``report``) to its own
+    running sum (``EPISODE_SUMS``), and return a row for each episode it ended, with every sum
+    under its key; those episodes start afresh."""
     live = ~host.resetting
+    running = {key: getattr(host, EPISODE_SUMS[key]) for key in sums or {}}
     np.add(host.episode_return, reward, out=host.episode_return, where=live)
-    if bonus is not None and host.episode_intrinsic is not None:
-        np.add(host.episode_intrinsic, bonus, out=host.episode_intrinsic, where=live)
-    if stored is not None and host.episode_stored is not None:
-        np.add(host.episode_stored, stored, out=host.episode_stored, where=live)
+    for key, value in (sums or {}).items():
+        np.add(running[key], value, out=running[key], where=live)
     host.episode_length += live
     host.resetting = terminated | truncated
     if not host.resetting.any():
@@ -313,15 +328,10 @@ def finished_episodes(host: LoopState, reward, terminated, truncated, step: int,
             "episodic_return": float(host.episode_return[s, e]),
             "episodic_length": int(host.episode_length[s, e]),
         }
-        if host.episode_intrinsic is not None:
-            row["intrinsic_return"] = float(host.episode_intrinsic[s, e])
-        if host.episode_stored is not None:
-            row["stored_return"] = float(host.episode_stored[s, e])
-        rows.append(row)
+        rows.append(row | {key: float(total[s, e]) for key, total in running.items()})
     host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
-    for running in (host.episode_intrinsic, host.episode_stored):
-        if running is not None:
-            running[host.resetting] = 0.0
+    for total in running.values():
+        total[host.resetting] = 0.0
     return rows
 
 
@@ -339,59 +349,69 @@ def metric_rows(host: LoopState, value_name: str, step: int, k: int) -> list[dic
     ]
 
 
-def begin_host(
-    cfg: TrainConfig, envs: HostEnvs, start: LoopState | None, counts: StateCounts | None
-) -> tuple[LoopState, RewardTransform | None]:
-    """The loop's host state (``start``, or fresh episodes of ``envs``) with the running sums
-    that count-based exploration and a reward transform add, and the transform (``None``: the
-    replay stores the env's rewards); ``counts`` and the transform take their saved state."""
-    host = start if start is not None else LoopState.begin(envs.reset())
-    if counts is not None:
-        if host.count_codes is not None and host.count_visits is not None:
-            counts.load(host.count_codes, host.count_visits)
-        if host.episode_intrinsic is None:
-            host.episode_intrinsic = np.zeros(host.episode_return.shape)
-    if not cfg.env.transforms:
-        return host, None
-    transform = RewardTransform(cfg.env, cfg.replay.gamma, envs.shape)
-    if host.reward_normalizer is not None:
-        transform.load(host.reward_normalizer)
-    if host.episode_stored is None:
-        host.episode_stored = np.zeros(host.episode_return.shape)
-    return host, transform
+def next_block(core: Core, state: TrainState, host: LoopState, acting: Acting, env_step: int) -> TrainState:
+    """Draw the actor's noise block of the ``noise_block`` vector steps from ``env_step`` on into
+    ``host`` (a checkpoint holds it) and hand it to ``acting``."""
+    state, noise, scheduled, network_noise = core.exploration(state, env_step)
+    host.noise, host.scheduled = np.asarray(noise), np.asarray(scheduled)
+    host.network_noise = None if network_noise is None else np.asarray(network_noise)
+    acting.new_block(host.noise, host.scheduled, host.network_noise)
+    return state
+
+
+def evaluation_rows(
+    settings: LoopSettings, core: Core, state: TrainState, eval_envs: HostEnvs, host: LoopState, step: int
+) -> list[dict]:
+    """One row per member of a greedy evaluation of the learner's parameters (each evaluation
+    seeds its envs anew, from the run's seed and the evaluations done)."""
+    host.num_evals += 1
+    seed = settings.seed + 7919 * host.num_evals
+    returns = evaluate(core.greedy_actions, state.agent.params, eval_envs, settings.eval_epsilon, seed)
+    return [
+        {"step": step, "seed": s, "eval_return": float(r.mean()), "eval_return_std": float(r.std())}
+        for s, r in enumerate(returns)
+    ]
+
+
+class Due(NamedTuple):
+    """What falls in one vector step ``(before, step]``: a log row, an evaluation, a checkpoint."""
+
+    log: bool
+    evaluation: bool
+    checkpoint: bool
+
+    @classmethod
+    def at(cls, settings: LoopSettings, before: int, step: int, final: bool) -> Due:
+        """The final step evaluates and checkpoints; a period of 0 never falls."""
+
+        def falls(period: int) -> bool:
+            return period > 0 and crossings(before, step, period) > 0
+
+        return cls(
+            falls(settings.log_every), final or falls(settings.eval_every), final or falls(settings.checkpoint_every)
+        )
 
 
 def training_loop(
-    cfg: TrainConfig,
+    settings: LoopSettings,
     core: Core,
     state: TrainState,
     envs: HostEnvs,
     eval_envs: HostEnvs,
     start: LoopState | None = None,
-    counts: StateCounts | None = None,
+    processors: Sequence = (),
 ) -> Iterator[Progress]:
-    """Run env steps per seed up to ``cfg.total_steps``, from ``start`` (a restored run; default:
-    reset the envs and begin); yield ``Progress`` at each log, evaluation and checkpoint period,
-    and once after the final evaluation, which always ends the run. With ``counts`` (count-based
-    exploration), every successor is counted and its bonus added to the reward the replay stores;
-    the logged returns stay the env's."""
-    loop, num_envs = cfg.loop, cfg.num_envs
-    host, transform = begin_host(cfg, envs, start, counts)
+    """Run env steps per seed up to ``settings.total_steps``, from ``start`` (a restored run;
+    default: reset the envs and begin); yield ``Progress`` at each log, evaluation and checkpoint
+    period, and once after the final evaluation, which always ends the run. ``processors``
+    (``jaxdqn.host.processors``) make the rewards the replay stores from the env's; the logged
+    returns stay the env's."""
+    num_envs, last = settings.num_envs, settings.total_steps // settings.num_envs - 1
+    host = start if start is not None else LoopState.begin(envs.reset())
+    process = RewardProcessors(processors, host)
     reward_stats = RewardStats(envs.shape[0], host.reward_stats)
-    rows: list[dict] = []
-    last = cfg.total_steps // num_envs - 1
-
-    def eval_rows(step):
-        host.num_evals += 1
-        seed = cfg.seed + 7919 * host.num_evals
-        returns = evaluate(core.greedy_actions, state.agent.params, eval_envs, loop.eval_epsilon, seed)
-        return [
-            {"step": step, "seed": s, "eval_return": float(r.mean()), "eval_return_std": float(r.std())}
-            for s, r in enumerate(returns)
-        ]
-
     float_obs = np.issubdtype(envs.obs_dtype, np.floating)
-    stage = run_stage(cfg, envs)
+    stage, rows = run_stage(settings, envs), []
 
     def take_rows() -> tuple[Rows, int]:
         """The staged rows, their stored rewards added to the statistics first."""
@@ -407,14 +427,11 @@ def training_loop(
         before, step = it * num_envs, (it + 1) * num_envs
         k = it % core.noise_block
         if k == 0 or host.noise is None or host.scheduled is None:
-            state, noise, scheduled, network_noise = core.exploration(state, it - k)
-            host.noise, host.scheduled = np.asarray(noise), np.asarray(scheduled)
-            host.network_noise = None if network_noise is None else np.asarray(network_noise)
-            acting.new_block(host.noise, host.scheduled, host.network_noise)
+            state = next_block(core, state, host, acting, it - k)
         actions = acting.actions(state, host.obs, k)
-        if step > loop.learning_starts:
-            updates = crossings(max(before, loop.learning_starts), step, loop.train_freq)
-            logged = metrics_logged(before, step, num_envs, loop.train_freq, loop.log_every)
+        if step > settings.learning_starts:
+            updates = crossings(max(before, settings.learning_starts), step, settings.train_freq)
+            logged = metrics_logged(before, step, num_envs, settings.train_freq, settings.log_every)
             for u in range(updates):  # dispatched; the envs step meanwhile
                 state, host.metrics = core.train_step(state, *take_rows(), it + 1, logged and u == updates - 1)
             if updates:
@@ -423,34 +440,22 @@ def training_loop(
         if float_obs:  # uint8 frames and bool grids are finite
             check_finite("observation", obs, step)
         check_finite("reward", reward, step)
-        stored = reward if transform is None else transform(reward, terminated, host.resetting)
-        bonus = None if counts is None else counts.bonus(obs)
-        if bonus is not None:
-            stored = stored + bonus
+        stored = process(reward, obs, terminated, host.resetting)
         stage.put(host.obs, actions, stored, terminated, truncated, host.resetting)
         if stage.full:
             state = core.add_rows(state, *take_rows())
         host.obs, host.iteration = obs, it + 1
-        rows += finished_episodes(
-            host, reward, terminated, truncated, step, bonus, None if transform is None else stored
-        )
+        rows += finished_episodes(host, reward, terminated, truncated, step, process.report(stored))
 
-        final = it == last
-        log_now = crossings(before, step, loop.log_every) > 0
-        eval_now = final or (loop.eval_every > 0 and crossings(before, step, loop.eval_every) > 0)
-        checkpoint_now = final or (cfg.checkpoint_every > 0 and crossings(before, step, cfg.checkpoint_every) > 0)
-        if checkpoint_now and stage.count:  # a checkpoint holds every row so far
-            state = core.add_rows(state, *take_rows())
-        if checkpoint_now and counts is not None:
-            host.count_codes, host.count_visits = counts.to_arrays()
-        if checkpoint_now:
+        due = Due.at(settings, before, step, it == last)
+        if due.checkpoint:  # a checkpoint holds every row so far, and the processors' state
+            state = core.add_rows(state, *take_rows()) if stage.count else state
+            process.save(host)
             host.reward_stats = reward_stats.array()
-        if checkpoint_now and transform is not None:
-            host.reward_normalizer = transform.state()
-        if log_now and host.metrics is not None:
+        if due.log and host.metrics is not None:
             rows += metric_rows(host, core.actor.value_name, step, k)
-        if eval_now:
-            rows += eval_rows(step)
-        if log_now or eval_now or checkpoint_now:
-            yield Progress(step, rows, state, host if checkpoint_now else None, reward_stats.array())
+        if due.evaluation:
+            rows += evaluation_rows(settings, core, state, eval_envs, host, step)
+        if any(due):
+            yield Progress(step, rows, state, host if due.checkpoint else None, reward_stats.array())
             rows = []

@@ -16,6 +16,7 @@ import numpy as np
 from gymnasium.wrappers.utils import update_mean_var_count_from_moments
 
 from jaxdqn.config import EnvConfig
+from jaxdqn.host.processors import start_episode_sum
 
 NORMALIZE_EPSILON = 1e-8  # gymnasium's NormalizeReward default
 
@@ -49,6 +50,23 @@ class RewardTransform:
         if self.clip is not None:
             out = np.clip(out, -self.clip, self.clip)
         return out.astype(np.float32)
+
+    def process(self, stored: np.ndarray, obs, terminated: np.ndarray, resetting: np.ndarray) -> np.ndarray:
+        """A reward processor's step (``jaxdqn.host.processors``): the transformed rewards."""
+        return self(stored, terminated, resetting)
+
+    def report(self, stored: np.ndarray) -> dict[str, np.ndarray]:
+        """Episode rows report the return the replay stored (``stored_return``)."""
+        return {"stored_return": stored}
+
+    def restore(self, host) -> None:
+        """The normaliser's statistics from ``host`` (a ``LoopState``), if it holds them."""
+        if host.reward_normalizer is not None:
+            self.load(host.reward_normalizer)
+        start_episode_sum(host, "stored_return")
+
+    def save(self, host) -> None:
+        host.reward_normalizer = self.state()
 
     def state(self) -> np.ndarray:
         """``[M, E + 3]``: each member's returns, then its mean, variance and count."""

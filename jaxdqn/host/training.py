@@ -41,8 +41,9 @@ from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.faults import disk_is_full
-from jaxdqn.host.loop import LoopState, run_stage, training_loop
+from jaxdqn.host.loop import LoopSettings, LoopState, run_stage, training_loop
 from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
+from jaxdqn.host.rewards import RewardTransform
 from jaxdqn.host.runs import read_rows
 from jaxdqn.members import TrainState
 from jaxdqn.policy import beta_schedule
@@ -378,6 +379,32 @@ class Started(NamedTuple):
     metrics_bytes: int
 
 
+def loop_settings(cfg: TrainConfig) -> LoopSettings:
+    """What the loop reads of ``cfg``."""
+    loop = cfg.loop
+    return LoopSettings(
+        total_steps=cfg.total_steps,
+        num_envs=cfg.num_envs,
+        seed=cfg.seed,
+        learning_starts=loop.learning_starts,
+        train_freq=loop.train_freq,
+        log_every=loop.log_every,
+        eval_every=loop.eval_every,
+        eval_epsilon=loop.eval_epsilon,
+        checkpoint_every=cfg.checkpoint_every,
+        replay_capacity=cfg.replay.capacity,
+    )
+
+
+def reward_processors(cfg: TrainConfig, envs: HostEnvs, count_beta: np.ndarray, seed_index) -> list:
+    """The run's reward processors (``jaxdqn.host.processors``), in order: ``EnvConfig``'s
+    transform where it has one, then the count-based bonus where some member's ``count_beta
+    [M]`` is positive."""
+    processors: list = [RewardTransform(cfg.env, cfg.replay.gamma, envs.shape)] if cfg.env.transforms else []
+    visit_counts = state_counts(cfg, envs, count_beta, seed_index)
+    return processors + ([visit_counts] if visit_counts is not None else [])
+
+
 def state_counts(cfg: TrainConfig, envs: HostEnvs, beta: np.ndarray, seed_index) -> StateCounts | None:
     """The visit counts of count-based exploration where some member's ``count_beta`` is
     positive (``beta [M]``, members of seed indices ``seed_index [M]``), else ``None``."""
@@ -421,7 +448,7 @@ def start_run(cfg, core, envs, eval_envs, init_args, checkpoints: RunCheckpoints
     core) and, when ``resuming``, restore the latest checkpoint over it (and the envs' state, or
     fresh episodes where it was not saved)."""
     eval_obs = jax.ShapeDtypeStruct((*eval_envs.shape, *envs.obs_shape), envs.obs_dtype)
-    core.compile_ahead(init_args, run_stage(cfg, envs).spec(), eval_obs)
+    core.compile_ahead(init_args, run_stage(loop_settings(cfg), envs).spec(), eval_obs)
     state = core.init(*init_args)
     if not (checkpoints and resuming):
         return Started(state, None, 0.0, 0)
@@ -500,6 +527,30 @@ def close_all(closables, *, quietly: bool) -> None:
         raise first
 
 
+def open_checkpoints(cfg: TrainConfig, resuming: bool) -> tuple[Path | None, Path | None, RunCheckpoints | None]:
+    """The run folder, this process's output folder in it and the checkpoints of all processes
+    (all ``None`` without ``cfg.out``); a fresh run refuses a folder that holds checkpoints."""
+    run_dir = Path(cfg.out) if cfg.out else None
+    out = distributed.process_dir(run_dir) if run_dir else None
+    checkpoints = RunCheckpoints(run_dir, cfg.checkpoint_keep) if run_dir else None
+    if checkpoints and not resuming and checkpoints.steps():
+        checkpoints.close()
+        raise ValueError(
+            f"out={cfg.out!r} already holds checkpoints of a run; continue it with jaxdqn train --resume "
+            f"{cfg.out} (jaxdqn.resume), or choose another out."
+        )
+    return run_dir, out, checkpoints
+
+
+def run_envs(cfg: TrainConfig, num_seeds: int, first_seed: int, groups: int) -> tuple[HostEnvs, HostEnvs]:
+    """The training envs and the evaluation envs (seeded apart) of this process's members."""
+    envs = HostEnvs(cfg.env_id, num_seeds, cfg.num_envs, cfg.seed, groups, first_seed=first_seed, env_cfg=cfg.env)
+    eval_envs = HostEnvs(
+        cfg.env_id, num_seeds, cfg.loop.eval_episodes, cfg.seed + 1, groups, False, first_seed, env_cfg=cfg.env
+    )
+    return envs, eval_envs
+
+
 def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: list[dict] | None = None) -> TrainResult:
     """A fresh run, or with ``resuming`` the continuation of the one saved in ``cfg.out``;
     ``settings`` makes it a sweep (see ``sweep``). In a multi-host run (``jaxdqn.host.distributed``)
@@ -515,20 +566,9 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     num_members = len(settings) * num_seeds
     if cfg.tensorboard:
         tensorboard_writer_class()  # fails now, naming the extra, if tensorboardX is missing
-    run_dir = Path(cfg.out) if cfg.out else None
-    out = distributed.process_dir(run_dir) if run_dir else None
-    checkpoints = RunCheckpoints(run_dir, cfg.checkpoint_keep) if run_dir else None  # of all processes
-    if checkpoints and not resuming and checkpoints.steps():
-        checkpoints.close()
-        raise ValueError(
-            f"out={cfg.out!r} already holds checkpoints of a run; continue it with jaxdqn train --resume "
-            f"{cfg.out} (jaxdqn.resume), or choose another out."
-        )
+    run_dir, out, checkpoints = open_checkpoints(cfg, resuming)
     groups = len(settings)
-    envs = HostEnvs(cfg.env_id, num_seeds, cfg.num_envs, cfg.seed, groups, first_seed=first_seed, env_cfg=cfg.env)
-    eval_envs = HostEnvs(
-        cfg.env_id, num_seeds, cfg.loop.eval_episodes, cfg.seed + 1, groups, False, first_seed, env_cfg=cfg.env
-    )
+    envs, eval_envs = run_envs(cfg, num_seeds, first_seed, groups)
     outputs, last_eval, live_flags, failed = None, {}, [], True
     with write_faults(checkpoints, out), contextlib.ExitStack() as closing:
         closing.callback(lambda: close_all((outputs, checkpoints, envs, eval_envs), quietly=failed))
@@ -545,7 +585,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         seed_index = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)
         keys = core_lib.member_keys(cfg.seed, seed_index)
         init_args = (keys, np.zeros(envs.obs_shape, envs.obs_dtype), values)
-        visit_counts = state_counts(cfg, envs, member_field(local, settings, "explore", "count_beta"), seed_index)
+        processors = reward_processors(local, envs, member_field(local, settings, "explore", "count_beta"), seed_index)
         started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
         state = started.state
         steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
@@ -563,7 +603,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             num_members=num_members,
         )
         clock = time.perf_counter()
-        for update in training_loop(local, core, state, envs, eval_envs, started.loop, visit_counts):
+        for update in training_loop(loop_settings(local), core, state, envs, eval_envs, started.loop, processors):
             state, steps = update.state, update.step
             rows = label_members(update.rows, num_seeds, first_seed, is_sweep)
             flagged = monitor.observe(rows, update.reward_stats)
