@@ -19,10 +19,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxdqn.builder import build_core
 from jaxdqn.core import seed_keys
 from jaxdqn.host.checkpoint import RunCheckpoints
 from jaxdqn.host.loop import LoopState
-from jaxdqn.host.training import build_core
 from jaxdqn.presets import get_preset
 
 

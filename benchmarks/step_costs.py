@@ -36,12 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdqn.agent import make_agent, make_optimizer
-from jaxdqn.agent.networks import make_network
+from jaxdqn.builder import agent_from, build_core, network_from
 from jaxdqn.core import MEMBER_AXIS, seed_keys
 from jaxdqn.host.envs import HostEnvs
 from jaxdqn.host.loop import RowStage
-from jaxdqn.host.training import build_core
 from jaxdqn.presets import get_preset
 from jaxdqn.types import Batch
 
@@ -90,9 +88,7 @@ def step_calls(cfg, num_seeds: int):
         holder["agent"], _, metrics = bare(holder["agent"], batch, weights)
         jax.block_until_ready(metrics)
 
-    agent = make_agent(
-        cfg.agent, make_network(cfg.network, envs.num_actions, envs.obs_shape), make_optimizer(cfg.optim)
-    )
+    agent = agent_from(cfg, network_from(cfg, envs.num_actions, envs.obs_shape))
     initial = jax.vmap(agent.init, in_axes=(0, None))(seed_keys(1, num_seeds), np.zeros(envs.obs_shape, np.float32))
     holder["agent"] = jax.tree.map(jnp.copy, initial)  # the target starts as the params' own buffer
     batch = bare_batch(cfg, num_seeds, envs.obs_shape, envs.obs_dtype, envs.num_actions)

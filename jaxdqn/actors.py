@@ -27,9 +27,10 @@ An ``Actor`` bundles:
 ``xp`` is the array namespace: ``numpy`` on the host, ``jax.numpy`` in traced code, with the same
 float32 arithmetic, so the two give the same actions (``act``; the tests hold them equal).
 
-``ACTORS`` maps the names ``ExplorationConfig.policy`` may take to builders ``(ExplorationConfig,
-horizon, num_actions) -> Actor`` (``horizon``: the schedules' length in vector steps);
-``make_actor`` looks the config's up, and ``register_actor`` adds one. Built in:
+``ACTORS`` maps the names ``ExplorationConfig.policy`` may take to builders ``(horizon,
+num_actions, **settings) -> Actor`` (``horizon``: the schedules' length in vector steps; the
+settings are keyword arguments, and a run passes the ``ExplorationConfig`` fields a builder
+names); ``make_actor`` looks one up, and ``register_actor`` adds one. Built in:
 ``epsilon-greedy``, ``boltzmann`` and ``value-noise`` (``jaxdqn.policy`` holds their arithmetic).
 Noisy nets need no actor noise: they explore through the network's own (``--network.noisy``,
 with epsilon at 0), and any of these actors may act on a noisy network's Q-values as well.
@@ -39,14 +40,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxdqn import policy
-from jaxdqn.config import ExplorationConfig
 from jaxdqn.registry import Registry
 
 
@@ -218,42 +218,64 @@ def value_noise(
     )
 
 
-def epsilon_greedy_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``epsilon_greedy`` with ``cfg``'s values and schedule shape over ``horizon`` vector steps
-    (unset epsilons at their defaults, ``ExplorationConfig.resolved``: a no-op where the caller
-    resolved them for its network)."""
-    cfg = cfg.resolved(noisy=False)
+def epsilon_greedy_of(
+    horizon: int,
+    num_actions: int,
+    *,
+    schedule: str = "linear",
+    start_e: float = 1.0,
+    end_e: float = 0.05,
+    exploration_fraction: float = 0.5,
+) -> Actor:
+    """``epsilon_greedy`` with its ``schedule`` shape (``policy.anneal_schedule``) over
+    ``horizon`` vector steps."""
     return epsilon_greedy(
-        policy.anneal_schedule(cfg.schedule, horizon),
-        start_e=cast(float, cfg.start_e),
-        end_e=cast(float, cfg.end_e),
-        exploration_fraction=cfg.exploration_fraction,
+        policy.anneal_schedule(schedule, horizon),
+        start_e=start_e,
+        end_e=end_e,
+        exploration_fraction=exploration_fraction,
     )
 
 
-def boltzmann_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``boltzmann`` with ``cfg``'s values and schedule shape over ``horizon`` vector steps."""
+def boltzmann_of(
+    horizon: int,
+    num_actions: int,
+    *,
+    schedule: str = "linear",
+    start_temperature: float = 1.0,
+    end_temperature: float = 0.01,
+    exploration_fraction: float = 0.5,
+) -> Actor:
+    """``boltzmann`` with its ``schedule`` shape over ``horizon`` vector steps."""
     return boltzmann(
-        policy.anneal_schedule(cfg.schedule, horizon),
-        start_temperature=cfg.start_temperature,
-        end_temperature=cfg.end_temperature,
-        exploration_fraction=cfg.exploration_fraction,
+        policy.anneal_schedule(schedule, horizon),
+        start_temperature=start_temperature,
+        end_temperature=end_temperature,
+        exploration_fraction=exploration_fraction,
     )
 
 
-def value_noise_of(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """``value_noise`` for ``num_actions`` actions, ``cfg``'s values and schedule shape over
-    ``horizon``."""
+def value_noise_of(
+    horizon: int,
+    num_actions: int,
+    *,
+    schedule: str = "linear",
+    start_eta: float = 1.0,
+    end_eta: float = 0.01,
+    exploration_fraction: float = 0.5,
+) -> Actor:
+    """``value_noise`` for ``num_actions`` actions, its ``schedule`` shape over ``horizon``."""
     return value_noise(
-        policy.anneal_schedule(cfg.schedule, horizon),
+        policy.anneal_schedule(schedule, horizon),
         num_actions,
-        start_eta=cfg.start_eta,
-        end_eta=cfg.end_eta,
-        exploration_fraction=cfg.exploration_fraction,
+        start_eta=start_eta,
+        end_eta=end_eta,
+        exploration_fraction=exploration_fraction,
     )
 
 
-# name -> builder (cfg: ExplorationConfig, horizon, num_actions) -> Actor
+# name -> builder (horizon, num_actions, **settings) -> Actor; a run passes a builder the
+# ``ExplorationConfig`` fields its signature names (``jaxdqn.builder.settings_for``)
 ACTORS = Registry(
     "policy",
     "jaxdqn.actors.register_actor",
@@ -264,7 +286,7 @@ ACTORS = Registry(
 register_actor = ACTORS.register
 
 
-def make_actor(cfg: ExplorationConfig, horizon: int, num_actions: int) -> Actor:
-    """The actor ``cfg.policy`` names for ``num_actions`` actions, its schedule over ``horizon``
-    vector steps."""
-    return ACTORS.lookup(cfg.policy)(cfg, horizon, num_actions)
+def make_actor(name: str, horizon: int, num_actions: int, **settings) -> Actor:
+    """The actor registered as ``name`` for ``num_actions`` actions, its schedule over
+    ``horizon`` vector steps, with its ``settings`` (keyword arguments of its builder)."""
+    return ACTORS.lookup(name)(horizon, num_actions, **settings)

@@ -49,6 +49,7 @@ from typing import Any, NamedTuple, cast
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import members
 from jaxdqn.actors import Actor
@@ -358,6 +359,34 @@ def train_step(
         pending_td=pending_td,
         acting_params=placement.acting(params),
     ), metrics
+
+
+# Sharding the members over the two CPU devices runs their update on both cores: it pays from
+# 8 members of the cartpole preset on; at 4 the update is too small to pay for the split.
+SHARD_MIN_MEMBERS = 8
+
+
+def placements(num_members: int, acts_on_host: bool = False):
+    """Where the actor and learner states live. On one CPU split into two JAX devices (``jaxdqn
+    train`` splits it so): with host acting and an even ``num_members >= SHARD_MIN_MEMBERS``, the
+    members sharded over both devices (the host needs no device to act, so the update gets both
+    cores); otherwise the actor on the first and the learner on the second, so that device acting
+    never queues behind the update. With more devices, or two or more accelerators, both sharded
+    over all devices along the member axis (``num_members`` must divide evenly); else the default
+    device."""
+    devices = jax.local_devices()  # this process's, in a multi-host run
+    if len(devices) < 2:
+        return devices[0], devices[0]
+    if devices[0].platform == "cpu" and len(devices) == 2:
+        if not (acts_on_host and num_members % 2 == 0 and num_members >= SHARD_MIN_MEMBERS):
+            return devices[0], devices[1]
+    elif num_members % len(devices):
+        raise ValueError(
+            f"num_members={num_members} (settings x num_seeds) cannot be sharded evenly over {len(devices)} devices; "
+            f"use a multiple of {len(devices)} members."
+        )
+    sharding = NamedSharding(Mesh(np.array(devices), ("members",)), PartitionSpec("members"))
+    return sharding, sharding
 
 
 def make_core(

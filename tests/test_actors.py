@@ -67,13 +67,13 @@ def test_an_unknown_policy_is_refused_naming_the_registered_ones():
     with pytest.raises(
         ValueError, match=r"policy='softmax' is unknown: choose one of \['boltzmann', 'epsilon-greedy', 'value-noise'\]"
     ):
-        make_actor(ExplorationConfig(policy="softmax"), 100, 2)
+        make_actor("softmax", 100, 2)
     with pytest.raises(ValueError, match="policy='' is invalid: name an actor"):
         ExplorationConfig(policy="")
 
 
 def test_make_actor_builds_epsilon_greedy_from_the_config():
-    actor = make_actor(ExplorationConfig(schedule="exponential", end_e=0.01), 100, 2)
+    actor = make_actor("epsilon-greedy", 100, 2, schedule="exponential", end_e=0.01)
     assert actor.value_name == "epsilon" and actor.noise_width == 2
     hyper = dict(actor.hyperparameters)
     assert hyper == {"start_e": 1.0, "end_e": 0.01, "exploration_fraction": 0.5}  # unset start_e: 1.0

@@ -15,7 +15,7 @@ from flat import flat
 from jaxdqn import state_paths, targets
 from jaxdqn.agent import learners, make_agent, make_optimizer
 from jaxdqn.agent.networks import make_network
-from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
+from jaxdqn.config import AgentConfig
 from jaxdqn.types import Batch
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "adding-a-method.md"
@@ -67,8 +67,8 @@ def test_a_swept_member_trains_as_the_same_setting_alone(example):
 
 
 def test_the_registered_learner_minimises_the_pseudo_huber_loss_at_the_members_scale(example):
-    network = make_network(NetworkConfig(hidden_sizes=(16,)), 2)
-    agent = make_agent(AgentConfig(learner="pseudo-huber"), network, make_optimizer(OptimizerConfig()))
+    network = make_network(2, hidden_sizes=(16,))
+    agent = make_agent(network, make_optimizer(), "pseudo-huber")
     state = agent.init(jax.random.key(0), jnp.zeros(4))
     assert {name: float(v) for name, v in state.learner_hyper.items()} == {"scale": 1.0}  # the declared default
     state = state_paths.write(state, {("learner_hyper", "scale"): jnp.float32(2.0)})
@@ -91,24 +91,22 @@ def test_a_sweep_of_a_value_the_learner_does_not_declare_is_refused_naming_what_
 
 
 def test_an_unknown_learner_is_refused_naming_the_registered_ones():
-    network = make_network(NetworkConfig(hidden_sizes=(16,)), 2)
+    network = make_network(2, hidden_sizes=(16,))
     with pytest.raises(
         ValueError, match=r"learner='c52' is unknown: choose one of \[.*'q_learning'.*\], or register it"
     ):
-        make_agent(AgentConfig(learner="c52"), network, make_optimizer(OptimizerConfig()))
+        make_agent(network, make_optimizer(), "c52")
 
 
 def test_a_learner_metric_may_not_take_a_reserved_name():
-    network = make_network(NetworkConfig(hidden_sizes=(16,)), 2)
-    base = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
+    network = make_network(2, hidden_sizes=(16,))
+    base = make_agent(network, make_optimizer())
 
     def clashing(params, target_params, batch, key, hyper):
         per_sample, priority, metrics = base.learner.loss(params, target_params, batch, key, hyper)
         return per_sample, priority, {**metrics, "loss": jnp.mean(per_sample)}
 
-    agent = make_agent(
-        AgentConfig(), network, make_optimizer(OptimizerConfig()), learner=base.learner._replace(loss=clashing)
-    )
+    agent = make_agent(network, make_optimizer(), base.learner._replace(loss=clashing))
     with pytest.raises(ValueError, match=r"the learner's metrics \['loss'\] use names reserved"):
         agent.update(agent.init(jax.random.key(0), jnp.zeros(4)), batch_of(jax.random.key(1)), jnp.ones(16))
 

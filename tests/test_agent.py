@@ -14,6 +14,7 @@ from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.agent.agent import unravel
 from jaxdqn.agent.learners import Learner, make_learner
 from jaxdqn.agent.networks import make_network
+from jaxdqn.builder import fields_of
 from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.replay import make_replay
 from jaxdqn.types import Batch
@@ -25,7 +26,8 @@ def build(
     opt_cfg=OptimizerConfig(learning_rate=1e-3),
     num_actions=2,
 ):
-    return make_agent(agent_cfg, make_network(net_cfg, num_actions), make_optimizer(opt_cfg))
+    network = make_network(num_actions, **fields_of(net_cfg))
+    return make_agent(network, make_optimizer(**fields_of(opt_cfg)), **fields_of(agent_cfg))
 
 
 def random_batch(key, batch_size=16, obs_dim=4, num_actions=2):
@@ -184,7 +186,7 @@ def test_config_errors(cfg, kwargs, match):
 
 
 def test_rmsprop_and_clipping_build():
-    opt = make_optimizer(OptimizerConfig(name="rmsprop", max_grad_norm=10.0))
+    opt = make_optimizer(name="rmsprop", max_grad_norm=10.0)
     params = jnp.ones(3)
     updates, _ = opt.update(jnp.full(3, 1e6), opt.init(params), params)
     assert np.all(np.isfinite(updates))
@@ -192,7 +194,7 @@ def test_rmsprop_and_clipping_build():
 
 
 def test_unravel_inverts_ravel_pytree_for_numpy_and_jax_parameters():
-    network = make_network(NetworkConfig(hidden_sizes=(5, 3), dueling=True), 4)
+    network = make_network(4, hidden_sizes=(5, 3), dueling=True)
     params = network.init(jax.random.key(0), jnp.zeros((1, 2)))
     flat, _ = ravel_pytree(params)
     shapes = jax.eval_shape(lambda: params)
@@ -207,9 +209,9 @@ def test_unravel_inverts_ravel_pytree_for_numpy_and_jax_parameters():
 
 
 def test_a_learner_that_draws_noise_gets_a_fresh_key_each_update_and_others_none():
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
-    probe = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()))
-    base_learner = make_learner(AgentConfig(), probe.q_values)
+    network = make_network(2, hidden_sizes=(8,))
+    probe = make_agent(network, make_optimizer())
+    base_learner = make_learner("q_learning", probe.q_values)
     base, keys = base_learner.loss, []
 
     def spy(params, target_params, batch, key, hyper):
@@ -220,7 +222,7 @@ def test_a_learner_that_draws_noise_gets_a_fresh_key_each_update_and_others_none
     for draws_noise in (True, False):
         keys.clear()
         learner = Learner(loss=spy, draws_noise=draws_noise, hyperparameters=base_learner.hyperparameters)
-        agent = make_agent(AgentConfig(), network, make_optimizer(OptimizerConfig()), learner=learner)
+        agent = make_agent(network, make_optimizer(), learner)
         state = agent.init(jax.random.key(0), jnp.zeros(4))
         noise = []
         for i in range(3):

@@ -8,7 +8,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from jaxdqn.agent.networks import NatureCNN, make_network
+from jaxdqn.agent.networks import NatureCNN
+from jaxdqn.builder import network_from
 from jaxdqn.host import atari
 from jaxdqn.host.envs import HostEnvs, make_env
 from jaxdqn.host.training import train
@@ -92,7 +93,7 @@ def test_atari_preset_is_the_nature_recipe():
     assert preset.explore.exploration_fraction * preset.schedule_horizon == 1_000_000 and preset.explore.end_e == 0.1
     assert (preset.optim.name, preset.optim.learning_rate, preset.optim.rmsprop_decay) == ("rmsprop", 2.5e-4, 0.95)
     assert preset.loop.eval_epsilon == 0.05 and preset.agent.loss == "huber"
-    assert isinstance(make_network(preset.network, 6, (84, 84, 4)).torso, NatureCNN)
+    assert isinstance(network_from(preset, 6, (84, 84, 4)).torso, NatureCNN)
 
 
 def test_missing_ale_py_names_the_extra(monkeypatch):
@@ -162,8 +163,8 @@ def test_vector_envs_of_any_size_get_the_preprocessing_of_a_single_env():
 @pytest.mark.slow
 def test_atari_evaluation_with_many_envs_runs_the_nature_cnn(tmp_path):
     """The preset's first evaluation (10 eval envs, 4 seeds) used to die inside the CNN."""
+    from jaxdqn.builder import build_core
     from jaxdqn.core import member_keys
-    from jaxdqn.host.training import build_core
 
     cfg = dataclasses.replace(pong_config(tmp_path, total_steps=400, learning_starts=300), num_seeds=4)
     envs = HostEnvs("ALE/Pong-v5", num_seeds=4, num_envs=10, seed=0, training=False)

@@ -19,11 +19,12 @@ from envs_for_tests import counting_config
 from flat import flat
 
 from jaxdqn import cli
+from jaxdqn.builder import build_core
 from jaxdqn.config import ExplorationConfig, LoopConfig, NetworkConfig, ReplayConfig
 from jaxdqn.core import seed_keys
 from jaxdqn.host.checkpoint import RunCheckpoints, checkpoint_dir, is_key
 from jaxdqn.host.loop import LoopState
-from jaxdqn.host.training import build_core, resume, train
+from jaxdqn.host.training import resume, train
 from jaxdqn.kernels.layout import RESET
 
 envs_for_tests.register()

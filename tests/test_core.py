@@ -11,7 +11,6 @@ from jaxdqn import core as core_lib
 from jaxdqn.actors import epsilon_greedy
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.agent.networks import make_network
-from jaxdqn.config import AgentConfig, NetworkConfig, OptimizerConfig
 from jaxdqn.host.loop import RowStage
 from jaxdqn.kernels.layout import RESET
 from jaxdqn.policy import anneal_schedule, beta_schedule
@@ -22,9 +21,10 @@ NUM_ENVS, OBS_DIM, NUM_ACTIONS, BATCH = 2, 3, 3, 8
 
 def make_test_agent(double=True):
     return make_agent(
-        AgentConfig(double=double, target_update_period=4),
-        make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), NUM_ACTIONS),
-        make_optimizer(OptimizerConfig(learning_rate=1e-2)),
+        make_network(NUM_ACTIONS, hidden_sizes=(16,), dueling=True),
+        make_optimizer(learning_rate=1e-2),
+        double=double,
+        target_update_period=4,
     )
 
 

@@ -17,15 +17,14 @@ from jaxdqn import policy
 from jaxdqn.actors import act, make_actor
 from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.agent.networks import make_network
+from jaxdqn.builder import build_core, fields_of
 from jaxdqn.config import (
     AgentConfig,
     ExplorationConfig,
-    NetworkConfig,
-    OptimizerConfig,
     TrainConfig,
 )
 from jaxdqn.host.sweeps import grid
-from jaxdqn.host.training import build_core, member_field
+from jaxdqn.host.training import member_field
 from jaxdqn.replay import make_replay
 
 Q = np.array([1.0, 0.2, 0.9, -0.5], np.float32)
@@ -89,7 +88,7 @@ def test_value_noise_draws_follow_their_gaussian_argmax_probabilities(eta):
 def test_host_and_device_forms_of_each_actor_take_the_same_actions(name):
     """The block of numbers the core draws (``Actor.draw``), one member's schedule value each;
     numpy (the host's acting path) and jitted jnp agree action for action."""
-    actor = make_actor(ExplorationConfig(policy=name), 100, 5)
+    actor = make_actor(name, 100, 5)
     members, steps, envs = 3, 64, 8
     noise = np.asarray(actor.draw(jax.random.key(0), (members, steps, envs, actor.noise_width)))
     values = np.random.default_rng(3).uniform(0.0, 2.0, (members, steps)).astype(np.float32)
@@ -105,8 +104,8 @@ def test_host_and_device_forms_of_each_actor_take_the_same_actions(name):
 
 def test_each_actor_draws_its_own_kind_of_noise_and_names_its_value():
     shape = (2, 4096, 1)
-    boltzmann = make_actor(ExplorationConfig(policy="boltzmann"), 100, 3)
-    noisy = make_actor(ExplorationConfig(policy="value-noise"), 100, 3)
+    boltzmann = make_actor("boltzmann", 100, 3)
+    noisy = make_actor("value-noise", 100, 3)
     assert (boltzmann.noise_width, boltzmann.value_name) == (1, "temperature")
     assert (noisy.noise_width, noisy.value_name) == (3, "eta")
     uniforms = np.asarray(boltzmann.draw(jax.random.key(1), (*shape, 1)))
@@ -124,7 +123,7 @@ def test_each_actor_draws_its_own_kind_of_noise_and_names_its_value():
     ],
 )
 def test_each_schedule_anneals_its_own_hyperparameters(name, start, end, fields):
-    actor = make_actor(ExplorationConfig(policy=name, schedule="exponential"), 100, 2)
+    actor = make_actor(name, 100, 2, schedule="exponential")
     assert set(actor.hyperparameters) == {*fields, "exploration_fraction"}  # what it reads, nothing else
     hyper = {**dict(zip(fields, (start, end))), "exploration_fraction": 0.5}
     values = np.asarray(actor.schedule(jnp.array([0, 25, 50, 99]), hyper))
@@ -169,8 +168,8 @@ def test_an_exponential_schedule_only_checks_the_policy_it_schedules():
 
 
 def chain_agent(agent_cfg):
-    network = make_network(NetworkConfig(hidden_sizes=(64,)), 2)
-    return make_agent(agent_cfg, network, make_optimizer(OptimizerConfig(learning_rate=1e-3)))
+    network = make_network(2, hidden_sizes=(64,))
+    return make_agent(network, make_optimizer(learning_rate=1e-3), **fields_of(agent_cfg))
 
 
 def test_without_a_target_network_the_bootstrap_is_the_online_network_before_the_update():

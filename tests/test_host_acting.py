@@ -11,7 +11,7 @@ from flat import flat
 from jaxdqn.agent import host_forward as host_acting
 from jaxdqn.agent.host_forward import HostQ, supports
 from jaxdqn.agent.networks import MLP, QHead, QNetwork, make_network
-from jaxdqn.config import ExplorationConfig, NetworkConfig
+from jaxdqn.config import ExplorationConfig
 from jaxdqn.host.training import train
 
 envs_for_tests.register()
@@ -31,7 +31,7 @@ def members(network, obs, num_members):
 @pytest.mark.parametrize("dueling", [False, True], ids=["q-head", "dueling"])
 @pytest.mark.parametrize("activation", ["relu", "tanh", "gelu", "silu", "elu"])
 def test_host_q_equals_the_flax_network(activation, dueling):
-    network = make_network(NetworkConfig(hidden_sizes=(32, 16), activation=activation, dueling=dueling), 3)
+    network = make_network(3, hidden_sizes=(32, 16), activation=activation, dueling=dueling)
     obs = np.random.default_rng(0).normal(size=(4, 5, 6)).astype(np.float32)  # [S, N, D]
     flat, trees = members(network, obs, 4)
     host_q = host_q_of(network, obs[0, 0])
@@ -44,7 +44,7 @@ def test_host_q_equals_the_flax_network(activation, dueling):
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.bool_])
 def test_host_q_scales_compact_inputs_as_the_network_does(dtype):
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    network = make_network(2, hidden_sizes=(8,))
     obs = np.random.default_rng(1).integers(0, 256 if dtype == np.uint8 else 2, size=(2, 3, 5)).astype(dtype)
     flat, trees = members(network, obs, 2)
     host_q = host_q_of(network, obs[0, 0])
@@ -54,8 +54,8 @@ def test_host_q_scales_compact_inputs_as_the_network_does(dtype):
 
 
 def test_the_nature_cnn_acts_on_device_and_host_q_says_why():
-    network = make_network(NetworkConfig(), 4, obs_shape=(84, 84, 4))
-    assert not supports(network) and supports(make_network(NetworkConfig(), 4))
+    network = make_network(4, obs_shape=(84, 84, 4))
+    assert not supports(network) and supports(make_network(4))
     with pytest.raises(ValueError, match="host acting needs a numpy forward for each of its modules"):
         host_q_of(network, np.zeros((84, 84, 4), np.uint8))
 
@@ -64,7 +64,7 @@ def test_the_nature_cnn_acts_on_device_and_host_q_says_why():
     "head", [{}, {"dueling": True}, {"distributional": True}], ids=["q-head", "dueling", "distributional"]
 )
 def test_the_minatar_cnn_on_the_host_equals_the_flax_network(head):
-    network = make_network(NetworkConfig(**head), 6, obs_shape=(10, 10, 4))
+    network = make_network(6, obs_shape=(10, 10, 4), **head)
     assert supports(network)
     obs = np.random.default_rng(2).random((3, 5, 10, 10, 4)) < 0.2  # [S, N, H, W, C] bool grids
     flat, trees = members(network, obs, 3)
@@ -112,9 +112,9 @@ def test_a_head_that_declares_a_numpy_forward_acts_on_the_host(monkeypatch):
 
 
 def test_bind_rejects_parameters_of_another_network():
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    network = make_network(2, hidden_sizes=(8,))
     host_q = host_q_of(network, np.zeros(3, np.float32))
-    other = make_network(NetworkConfig(hidden_sizes=(9,)), 2)
+    other = make_network(2, hidden_sizes=(9,))
     params, _ = members(other, np.zeros((1, 1, 3), np.float32), 2)
     with pytest.raises(ValueError, match=r"params of shapes .*\(2, 3, 9\).* do not match the network's .*\(3, 8\)"):
         host_q.bind(params)
@@ -147,24 +147,24 @@ def test_training_acts_the_same_on_the_host_and_on_device(explore):
 def test_host_acting_shards_enough_members_over_the_two_cpu_devices():
     import jax
 
-    from jaxdqn.host import training
+    from jaxdqn import core
 
     split = (jax.devices()[0], jax.devices()[1])
-    assert training.placements(8, acts_on_host=False) == split  # device acting: actor and learner apart
-    assert training.placements(6, acts_on_host=True) == split  # too small an update to split
-    assert training.placements(9, acts_on_host=True) == split  # cannot be halved
-    actor, learner = training.placements(8, acts_on_host=True)
+    assert core.placements(8, acts_on_host=False) == split  # device acting: actor and learner apart
+    assert core.placements(6, acts_on_host=True) == split  # too small an update to split
+    assert core.placements(9, acts_on_host=True) == split  # cannot be halved
+    actor, learner = core.placements(8, acts_on_host=True)
     assert actor == learner and set(learner.device_set) == set(jax.devices()[:2])
 
 
 @pytest.mark.slow
 def test_sharded_members_train_as_on_one_learner_device(monkeypatch):
-    from jaxdqn.host import training
+    from jaxdqn import core
 
     cfg = counting_config(num_seeds=8, explore=ExplorationConfig(start_e=1.0, end_e=0.0, exploration_fraction=0.3))
     sharded = train(cfg, progress=False)
     assert all(len(leaf.sharding.device_set) == 2 for leaf in jax.tree.leaves(sharded.state.agent.params))
-    monkeypatch.setattr(training, "SHARD_MIN_MEMBERS", 10**6)
+    monkeypatch.setattr(core, "SHARD_MIN_MEMBERS", 10**6)
     single = train(cfg, progress=False)
     assert all(len(leaf.sharding.device_set) == 1 for leaf in jax.tree.leaves(single.state.agent.params))
     np.testing.assert_array_equal(sharded.state.replay.action, single.state.replay.action)
@@ -188,7 +188,7 @@ def test_acting_computes_q_values_only_where_some_env_acts_greedily(monkeypatch,
 
 
 def test_host_q_before_bind_says_so():
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 2)
+    network = make_network(2, hidden_sizes=(8,))
     with pytest.raises(RuntimeError, match=r"call bind\(params\) first"):
         host_q_of(network, np.zeros(3, np.float32))(np.zeros((1, 1, 3), np.float32))
 
@@ -199,7 +199,7 @@ def test_member_blocks_are_views_of_each_devices_members_and_host_q_acts_on_them
     from jaxdqn.agent.host_forward import member_blocks
     from jaxdqn.agent.packing import pack
 
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 3)
+    network = make_network(3, hidden_sizes=(8,))
     obs = np.random.default_rng(5).normal(size=(4, 2, 5)).astype(np.float32)
     stacked, _ = members(network, obs, 4)
     host_q = host_q_of(network, obs[0, 0])
@@ -224,7 +224,7 @@ def test_member_blocks_are_views_of_each_devices_members_and_host_q_acts_on_them
 
 
 def test_host_q_binds_views_that_act_as_contiguous_copies():
-    network = make_network(NetworkConfig(hidden_sizes=(8,)), 3)
+    network = make_network(3, hidden_sizes=(8,))
     host_q = host_q_of(network, np.zeros(4, np.float32))
     params, _ = members(network, np.zeros((1, 1, 4), np.float32), 3)
     rng = np.random.default_rng(0)

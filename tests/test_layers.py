@@ -227,3 +227,10 @@ def test_the_length_check_sees_a_long_function(tmp_path):
     body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
     (tmp_path / "long.py").write_text(f"def long():\n{body}\n")
     assert long_functions(tmp_path / "long.py") == [f"long ({MAX_FUNCTION_LINES + 1} lines, line 1)"]
+
+
+def test_the_builder_is_the_one_pure_module_that_knows_both_configs_and_pieces():
+    """The pieces take plain arguments: no pure module but the edge (``jaxdqn.builder``) and the
+    presets (configs themselves) reads a config class, and the configs know no piece."""
+    assert {m for m in PURE_CORE if "jaxdqn.config" in imports_of(m)} == {"jaxdqn.builder", "jaxdqn.presets"}
+    assert imports_of("jaxdqn.config") == set()

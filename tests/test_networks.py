@@ -9,7 +9,7 @@ from jaxdqn.config import NetworkConfig
 
 
 def test_mlp_sizes_and_activation():
-    net = make_network(NetworkConfig(hidden_sizes=(7, 5), activation="tanh"), num_actions=3)
+    net = make_network(3, hidden_sizes=(7, 5), activation="tanh")
     params = net.init(jax.random.key(0), jnp.zeros((1, 4)))
     shapes = sorted(tuple(x.shape) for x in jax.tree.leaves(params))
     assert shapes == sorted([(4, 7), (7,), (7, 5), (5,), (5, 3), (3,)])
@@ -28,7 +28,7 @@ def test_relu_has_flax_values_and_gradient_and_passes_nan():
 
 
 def test_dueling_advantages_have_zero_mean_per_state():
-    net = make_network(NetworkConfig(hidden_sizes=(16,), dueling=True), num_actions=4)
+    net = make_network(4, hidden_sizes=(16,), dueling=True)
     obs = jax.random.normal(jax.random.key(1), (32, 6))
     params = net.init(jax.random.key(0), obs)
     q, state = net.apply(params, obs, capture_intermediates=True)
@@ -40,7 +40,7 @@ def test_dueling_advantages_have_zero_mean_per_state():
 
 
 def test_uint8_observations_are_cast():
-    net = make_network(NetworkConfig(hidden_sizes=(8,)), num_actions=2)
+    net = make_network(2, hidden_sizes=(8,))
     obs = jnp.full((2, 3, 3), 255, jnp.uint8)
     params = net.init(jax.random.key(0), obs)
     assert net.apply(params, obs).dtype == jnp.float32
@@ -63,7 +63,7 @@ def test_network_config_errors(kwargs, match):
     [("minatar", (10, 10, 4), 128), ("nature", (84, 84, 4), 512)],
 )
 def test_cnn_torsos_have_the_papers_layers(torso, obs_shape, features):
-    net = make_network(NetworkConfig(torso=torso), num_actions=6, obs_shape=obs_shape)
+    net = make_network(6, obs_shape=obs_shape, torso=torso)
     obs = jnp.zeros((2, *obs_shape), jnp.uint8)
     params = net.init(jax.random.key(0), obs)
     kernels = [x.shape for x in jax.tree.leaves(params) if x.ndim == 4]
@@ -79,9 +79,9 @@ def test_cnn_torsos_have_the_papers_layers(torso, obs_shape, features):
 def test_auto_torso_follows_the_observation_shape():
     assert pick_torso((4,)) == "mlp" and pick_torso(None) == "mlp"
     assert pick_torso((10, 10, 6)) == "minatar" and pick_torso((84, 84, 4)) == "nature"
-    assert isinstance(make_network(NetworkConfig(), 3, (10, 10, 4)).torso, MinAtarCNN)
+    assert isinstance(make_network(3, obs_shape=(10, 10, 4)).torso, MinAtarCNN)
     with pytest.raises(ValueError, match=r"torso='nature' needs \[H, W, C\] observations; got shape \(4,\)"):
-        make_network(NetworkConfig(torso="nature"), 3, (4,))
+        make_network(3, obs_shape=(4,), torso="nature")
     with pytest.raises(ValueError, match="torso='resnet' is invalid"):
         NetworkConfig(torso="resnet")
 

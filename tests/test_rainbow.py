@@ -17,12 +17,12 @@ from jaxdqn.agent import make_agent, make_optimizer
 from jaxdqn.agent.host_forward import HostQ
 from jaxdqn.agent.learners import DrawnNoise, categorical_loss, make_learner
 from jaxdqn.agent.networks import CategoricalHead, NoisyDense, categorical_support, make_network, noise_factors
+from jaxdqn.builder import fields_of
 from jaxdqn.cli import parse_train_config
 from jaxdqn.config import (
     AgentConfig,
     ExplorationConfig,
     NetworkConfig,
-    OptimizerConfig,
     ReplayConfig,
     TrainConfig,
 )
@@ -133,7 +133,7 @@ def test_categorical_head_reads_q_as_the_expectation_and_duels_over_atoms():
 
 def test_distributional_network_from_the_config():
     cfg = NetworkConfig(hidden_sizes=(8,), distributional=True, num_atoms=11, v_min=-5.0, v_max=5.0)
-    network = make_network(cfg, 4, (3,))
+    network = make_network(4, obs_shape=(3,), **fields_of(cfg))
     assert isinstance(network.head, CategoricalHead)
     np.testing.assert_array_equal(network.head.support, categorical_support(-5.0, 5.0, 11))
     params = network.init(jax.random.key(0), jnp.zeros((1, 3)))
@@ -195,8 +195,8 @@ def test_noisy_weights_have_the_mean_and_variance_of_factorised_noise():
 
 def rainbow_agent(hidden=(16,), num_actions=3, obs_dim=4, **network):
     cfg = NetworkConfig(hidden_sizes=hidden, dueling=True, distributional=True, num_atoms=11, noisy=True, **network)
-    net = make_network(cfg, num_actions, (obs_dim,))
-    return net, make_agent(AgentConfig(double=True), net, make_optimizer(OptimizerConfig()))
+    net = make_network(num_actions, obs_shape=(obs_dim,), **fields_of(cfg))
+    return net, make_agent(net, make_optimizer(), double=True)
 
 
 def test_the_update_draws_fresh_independent_noise_for_each_pass():
@@ -217,8 +217,8 @@ def test_the_update_draws_fresh_independent_noise_for_each_pass():
         def noise_size(self, obs_shape, dtype):
             return agent.q_values.noise_size(obs_shape, dtype)
 
-    learner = make_learner(AgentConfig(double=True), Recording())
-    recording = make_agent(AgentConfig(double=True), net, make_optimizer(OptimizerConfig()), learner)
+    learner = make_learner("q_learning", Recording(), double=True)
+    recording = make_agent(net, make_optimizer(), learner)
     state = recording.init(jax.random.key(0), np.zeros(4, np.float32))
     batch = Batch(
         obs_tm1=jnp.ones((8, 4)),
@@ -241,9 +241,7 @@ def test_noise_drawn_ahead_is_the_noise_the_updates_key_draws():
     """A learner that draws randomness of its own gets the update's key instead, and draws the
     network's noise from it inside the update: the same draws, so the same training."""
     net, agent = rainbow_agent()
-    by_key = make_agent(
-        AgentConfig(double=True), net, make_optimizer(OptimizerConfig()), agent.learner._replace(draws_noise=True)
-    )
+    by_key = make_agent(net, make_optimizer(), agent.learner._replace(draws_noise=True))
     example = np.zeros(4, np.float32)
     ahead, inside = agent.init(jax.random.key(0), example), by_key.init(jax.random.key(0), example)
     assert ahead.noise.shape == (3, agent.q_values.noise_size((4,), np.float32)) and inside.noise is None
@@ -281,8 +279,8 @@ def test_noisy_network_noise_changes_q_and_none_means_the_mean_weights():
 @pytest.mark.parametrize("obs_shape", [(6,), (10, 10, 4)], ids=["mlp", "minatar-cnn"])
 def test_host_acting_gives_the_device_actions_for_distributional_and_noisy_networks(noisy, dueling, obs_shape):
     cfg = NetworkConfig(hidden_sizes=(32, 16), dueling=dueling, distributional=True, num_atoms=21, noisy=noisy)
-    net = make_network(cfg, 4, obs_shape)
-    agent = make_agent(AgentConfig(), net, make_optimizer(OptimizerConfig()))
+    net = make_network(4, obs_shape=obs_shape, **fields_of(cfg))
+    agent = make_agent(net, make_optimizer())
     grid = len(obs_shape) == 3  # MinAtar's bool grids
     example = np.zeros(obs_shape, bool if grid else np.float32)
     states = jax.vmap(agent.init, in_axes=(0, None))(jax.random.split(jax.random.key(0), 3), example)

@@ -11,8 +11,9 @@ from envs_for_tests import counting_config
 
 from jaxdqn import core as core_lib
 from jaxdqn import state_paths
+from jaxdqn.builder import build_core
 from jaxdqn.config import SWEEPABLE, ExplorationConfig, ReplayConfig
-from jaxdqn.host.training import STATE_PATHS, build_core, member_values, sweep
+from jaxdqn.host.training import STATE_PATHS, member_values, sweep
 
 envs_for_tests.register()
 

@@ -203,12 +203,12 @@ def test_members_are_sharded_over_devices_with_the_results_of_one_device():
 def test_members_that_do_not_divide_over_the_devices_are_refused(monkeypatch):
     import jax
 
-    from jaxdqn.host import training
+    from jaxdqn import core
 
     devices = [jax.devices()[0]] * 3
-    monkeypatch.setattr(training.jax, "local_devices", lambda: devices)
+    monkeypatch.setattr(core.jax, "local_devices", lambda: devices)
     with pytest.raises(ValueError, match=r"num_members=4 .* cannot be sharded evenly over 3 devices"):
-        training.placements(4)
+        core.placements(4)
 
 
 @pytest.mark.slow

@@ -13,9 +13,10 @@ from envs_for_tests import counting_config as small
 
 from jaxdqn import cli
 from jaxdqn import core as core_lib
+from jaxdqn.builder import build_core
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.loop import NonFiniteError
-from jaxdqn.host.training import build_core, train
+from jaxdqn.host.training import train
 from jaxdqn.kernels.layout import RESET
 from jaxdqn.presets import get_preset
 from jaxdqn.replay import sum_tree
@@ -302,9 +303,9 @@ def test_compilation_cache_can_be_turned_off_and_leaves_jaxs_own_folder(tmp_path
 
 @pytest.mark.parametrize("spread_value", [1.0, float("nan")], ids=["finite", "nan"])
 def test_the_loop_logs_and_checks_whatever_metrics_the_agent_returns(monkeypatch, tmp_path, spread_value):
-    from jaxdqn.host import training
+    from jaxdqn import builder
 
-    real = training.make_agent
+    real = builder.make_agent
 
     def renamed(*args, **kwargs):
         agent = real(*args, **kwargs)
@@ -315,7 +316,7 @@ def test_the_loop_logs_and_checks_whatever_metrics_the_agent_returns(monkeypatch
 
         return agent._replace(update=update)
 
-    monkeypatch.setattr(training, "make_agent", renamed)
+    monkeypatch.setattr(builder, "make_agent", renamed)
     cfg = dataclasses.replace(small(loop=LoopConfig(learning_starts=32, train_freq=4, log_every=50)), out=str(tmp_path))
     if spread_value != spread_value:
         with pytest.raises(NonFiniteError, match=r"non-finite training spread at env step 50 in seed 0"):

@@ -1,4 +1,4 @@
-"""The agent as pure functions: ``make_agent(cfg, network, optimizer, learner=None) -> Agent``.
+"""The agent as pure functions: ``make_agent(network, optimizer, learner="q_learning", ...) -> Agent``.
 
 An agent is a network, an optimiser and a learner (``jaxdqn.agent.learners``: the loss). ``update`` is
 the one gradient step every learner shares: the weighted loss, the optimiser, the target sync.
@@ -36,7 +36,6 @@ import optax
 from jaxdqn.agent.learners import DrawnNoise, Learner, make_learner
 from jaxdqn.agent.networks import noise_factors, noise_shapes, tree_size
 from jaxdqn.agent.packing import pack, unpacked
-from jaxdqn.config import AgentConfig, OptimizerConfig
 from jaxdqn.state_paths import leaves
 from jaxdqn.types import AgentState, Batch
 
@@ -140,28 +139,37 @@ class QFunction:
         return self.apply(params, obs, noise, method="logits")
 
 
-def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
-    """Adam, or centred RMSProp with epsilon inside the sqrt (Nature DQN), optionally after
-    global-norm clipping.
+def make_optimizer(
+    *,
+    name: str = "adam",
+    learning_rate: float = 2.5e-4,
+    adam_eps: float = 1e-8,
+    rmsprop_decay: float = 0.95,
+    rmsprop_eps: float = 0.01 / 32**2,
+    max_grad_norm: float | None = None,
+) -> optax.GradientTransformation:
+    """Adam (``name="adam"``), or centred RMSProp with epsilon inside the sqrt (Nature DQN,
+    ``"rmsprop"``), after global-norm clipping to ``max_grad_norm`` unless it is ``None``.
 
     Built with ``optax.inject_hyperparams``: the learning rate and the clipping norm live in the
     optimiser state (``opt_state.hyperparams``), so members of one process may differ in them
     (a sweep writes them, ``jaxdqn.state_paths``).
     """
 
-    def build(learning_rate, max_grad_norm):
-        if cfg.name == "adam":
-            opt = optax.adam(learning_rate, eps=cfg.adam_eps)
-        else:
-            opt = optax.rmsprop(
-                learning_rate, decay=cfg.rmsprop_decay, eps=cfg.rmsprop_eps, centered=True, eps_in_sqrt=True
-            )
-        if cfg.max_grad_norm is None:
-            return opt
-        return optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
+    if name not in ("adam", "rmsprop"):
+        raise ValueError(f"name={name!r} is not an optimiser; choose 'adam' or 'rmsprop'.")
+    clips = max_grad_norm is not None
 
-    max_grad_norm = math.inf if cfg.max_grad_norm is None else cfg.max_grad_norm
-    return optax.inject_hyperparams(build)(learning_rate=cfg.learning_rate, max_grad_norm=max_grad_norm)
+    def build(learning_rate, max_grad_norm):
+        if name == "adam":
+            opt = optax.adam(learning_rate, eps=adam_eps)
+        else:
+            opt = optax.rmsprop(learning_rate, decay=rmsprop_decay, eps=rmsprop_eps, centered=True, eps_in_sqrt=True)
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), opt) if clips else opt
+
+    return optax.inject_hyperparams(build)(
+        learning_rate=learning_rate, max_grad_norm=max_grad_norm if clips else math.inf
+    )
 
 
 # names a learner's metrics may not take: the update's own, the core's count of non-finite
@@ -274,25 +282,35 @@ def update(
 
 
 def make_agent(
-    cfg: AgentConfig, network: nn.Module, optimizer: optax.GradientTransformation, learner: Learner | None = None
+    network: nn.Module,
+    optimizer: optax.GradientTransformation,
+    learner: str | Learner = "q_learning",
+    *,
+    tau: float = 1.0,
+    target_update_period: int = 50,
+    target_network: bool = True,
+    **learner_settings,
 ) -> Agent:
     """Bind a Q-network ``[B, *obs] -> [B, A]``, an optimiser and a learner into an ``Agent``.
 
-    ``learner`` defaults to the one ``cfg`` describes (``jaxdqn.agent.learners.make_learner``: DQN or
-    Double DQN, Huber or L2); pass another (built on ``Agent.q_values`` of the same network) to
-    change the learning rule and keep everything else. ``cfg`` also gives the target update's
-    ``tau`` and period, or ``target_network=False``.
+    ``learner``: a registered learner's name, built on the network's ``QFunction`` with
+    ``learner_settings`` (``jaxdqn.agent.learners.make_learner``; ``"q_learning"`` takes
+    ``double``, ``loss`` and ``huber_delta``), or a ``Learner`` built on ``QFunction(network)``,
+    which changes the learning rule and keeps everything else. The target network follows the
+    online one every ``target_update_period`` updates by ``tau`` (Polyak; 1 copies), or is the
+    online network itself with ``target_network=False``.
     """
-
     q_values = QFunction(network)
-
-    learner = learner if learner is not None else make_learner(cfg, q_values)
+    if isinstance(learner, str):
+        learner = make_learner(learner, q_values, **learner_settings)
+    elif learner_settings:
+        raise TypeError(f"learner settings {sorted(learner_settings)} are for a learner by name; this one is built.")
     return Agent(
         init=functools.partial(
             init_state,
             q_values=q_values,
             optimizer=optimizer,
-            target={"tau": cfg.tau, "target_update_period": cfg.target_update_period},
+            target={"tau": tau, "target_update_period": target_update_period},
             learner=learner,
         ),
         update=functools.partial(
@@ -300,7 +318,7 @@ def make_agent(
             learner=learner,
             optimizer=optimizer,
             q_values=q_values,
-            target_network=cfg.target_network,
+            target_network=target_network,
         ),
         q_values=q_values,
         network=network,

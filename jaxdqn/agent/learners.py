@@ -22,10 +22,11 @@ stay as they are.
 ``q_learning`` learner is the one or the other as the network's head is scalar or categorical,
 so ``--network.distributional`` alone makes a run C51. With noisy layers each network pass of a
 loss (online, selector, target) draws its own noise from the update's key (``pass_keys``).
-``LEARNERS`` maps the names ``AgentConfig.learner`` may take to builders ``(AgentConfig,
-q_values) -> Learner``, where ``q_values`` is the agent's ``jaxdqn.agent.QFunction`` (callable as
-``q_values(params, obs, key=None)``); ``make_learner`` looks the config's up, and
-``register_learner`` adds one.
+``LEARNERS`` maps the names ``AgentConfig.learner`` may take to builders ``(q_values, **settings)
+-> Learner``, where ``q_values`` is the agent's ``jaxdqn.agent.QFunction`` (callable as
+``q_values(params, obs, key=None)``) and the settings are keyword arguments (a run passes the
+``AgentConfig`` fields a builder names); ``make_learner`` looks one up, and ``register_learner``
+adds one.
 """
 
 from __future__ import annotations
@@ -40,7 +41,6 @@ import jax.numpy as jnp
 
 from jaxdqn import targets
 from jaxdqn.agent.networks import expected_q
-from jaxdqn.config import AgentConfig
 from jaxdqn.registry import Registry
 from jaxdqn.types import Batch
 
@@ -167,23 +167,25 @@ def categorical_loss(params, target_params, batch: Batch, key, hyper: Mapping, *
     return cross_entropy, cross_entropy, metrics
 
 
-def q_learning(cfg: AgentConfig, q_values: Callable) -> Learner:
-    """Q-learning with ``cfg.double``, bound to the network's ``q_values``: ``categorical_loss``
-    where the network's head is categorical (``q_values.support`` is set), else
-    ``q_learning_loss`` with ``cfg.loss`` and ``cfg.huber_delta``."""
+def q_learning(q_values: Callable, *, double: bool = False, loss: str = "l2", huber_delta: float = 1.0) -> Learner:
+    """Q-learning (Double Q-learning with ``double``), bound to the network's ``q_values``:
+    ``categorical_loss`` where the network's head is categorical (``q_values.support`` is set),
+    else ``q_learning_loss`` with the ``loss`` (``"l2"`` or ``"huber"``) and ``huber_delta``."""
     if getattr(q_values, "support", None) is not None:
-        return Learner(loss=functools.partial(categorical_loss, q_values=q_values, double=cfg.double))
-    loss = functools.partial(q_learning_loss, q_values=q_values, double=cfg.double, loss=cfg.loss)
-    return Learner(loss=loss, hyperparameters=MappingProxyType({"huber_delta": cfg.huber_delta}))
+        return Learner(loss=functools.partial(categorical_loss, q_values=q_values, double=double))
+    per_sample = functools.partial(q_learning_loss, q_values=q_values, double=double, loss=loss)
+    return Learner(loss=per_sample, hyperparameters=MappingProxyType({"huber_delta": huber_delta}))
 
 
-# name -> builder (cfg: AgentConfig, q_values) -> Learner
+# name -> builder (q_values, **settings) -> Learner; a run passes a builder the ``AgentConfig``
+# fields its signature names (``jaxdqn.builder.settings_for``)
 LEARNERS = Registry("learner", "jaxdqn.agent.learners.register_learner", {"q_learning": q_learning})
 # ``@register_learner(name)`` over a builder makes it ``AgentConfig(learner=name)``; register it
 # before a run that names it is built or resumed
 register_learner = LEARNERS.register
 
 
-def make_learner(cfg: AgentConfig, q_values: Callable) -> Learner:
-    """The learner ``cfg.learner`` names, bound to the network's ``q_values(params, obs)``."""
-    return LEARNERS.lookup(cfg.learner)(cfg, q_values)
+def make_learner(name: str, q_values: Callable, **settings) -> Learner:
+    """The learner registered as ``name``, bound to the network's ``q_values(params, obs)`` with
+    its ``settings`` (keyword arguments of its builder)."""
+    return LEARNERS.lookup(name)(q_values, **settings)

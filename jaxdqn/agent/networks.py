@@ -3,7 +3,7 @@
 ``QNetwork(torso, head)`` maps ``[B, *obs_shape] -> [B, A]``. Heads only see the torso's
 features, so a new head is a new module passed to ``QNetwork``; the agent and the loop never
 change. Torsos: an MLP for vectors, the MinAtar CNN for small grids and the Nature CNN for frames,
-picked from the observation shape unless ``NetworkConfig.torso`` names one. Inputs are scaled on
+picked from the observation shape unless ``make_network(torso=)`` names one. Inputs are scaled on
 device: uint8 frames to [0, 1] (``/ 255``), bool grids to 0/1, floats as they are, so the replay
 keeps the compact dtype.
 
@@ -28,8 +28,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from jaxdqn.config import NetworkConfig
 
 
 def relu(x):
@@ -345,23 +343,38 @@ def pick_torso(obs_shape: tuple[int, ...] | None) -> str:
 
 
 def make_network(
-    cfg: NetworkConfig, num_actions: int, obs_shape: tuple[int, ...] | None = None, num_states: int | None = None
+    num_actions: int,
+    *,
+    obs_shape: tuple[int, ...] | None = None,
+    num_states: int | None = None,
+    torso: str = "auto",
+    hidden_sizes: tuple[int, ...] = (120, 84),
+    activation: str = "relu",
+    dueling: bool = False,
+    distributional: bool = False,
+    num_atoms: int = 51,
+    v_min: float = -10.0,
+    v_max: float = 10.0,
+    noisy: bool = False,
+    noisy_sigma0: float = 0.5,
 ) -> QNetwork:
-    """The Q-network that ``cfg`` describes for ``num_actions`` actions; ``torso="auto"`` picks
-    it from ``obs_shape`` (``pick_torso``). ``num_states``: observations are the integer states
-    of a ``Discrete`` space of that size, one-hot encoded by the network (an MLP torso)."""
-    kind = pick_torso(obs_shape) if cfg.torso == "auto" else cfg.torso
-    sigma0 = cfg.noisy_sigma0 if cfg.noisy else None
-    torso: nn.Module
+    """The Q-network for ``num_actions`` actions: the ``torso`` (``"mlp"`` of ``hidden_sizes`` and
+    ``activation``, ``"minatar"``, ``"nature"``; ``"auto"`` picks it from ``obs_shape``,
+    ``pick_torso``) and a Q, dueling or categorical head (``num_atoms`` on ``[v_min, v_max]``),
+    every dense layer noisy with ``noisy`` (``noisy_sigma0``). ``num_states``: observations are
+    the integer states of a ``Discrete`` space of that size, one-hot encoded by the network."""
+    kind = pick_torso(obs_shape) if torso == "auto" else torso
+    sigma0 = noisy_sigma0 if noisy else None
+    body: nn.Module
     if kind == "mlp":
-        torso = MLP(cfg.hidden_sizes, cfg.activation, noisy_sigma0=sigma0)
+        body = MLP(tuple(hidden_sizes), activation, noisy_sigma0=sigma0)
     else:
         if obs_shape is not None and len(obs_shape) != 3:
             raise ValueError(f"torso={kind!r} needs [H, W, C] observations; got shape {obs_shape}.")
-        torso = MinAtarCNN(noisy_sigma0=sigma0) if kind == "minatar" else NatureCNN(noisy_sigma0=sigma0)
+        body = MinAtarCNN(noisy_sigma0=sigma0) if kind == "minatar" else NatureCNN(noisy_sigma0=sigma0)
     head: nn.Module
-    if cfg.distributional:
-        head = CategoricalHead(num_actions, cfg.num_atoms, cfg.v_min, cfg.v_max, cfg.dueling, sigma0)
+    if distributional:
+        head = CategoricalHead(num_actions, num_atoms, v_min, v_max, dueling, sigma0)
     else:
-        head = (DuelingHead if cfg.dueling else QHead)(num_actions, noisy_sigma0=sigma0)
-    return QNetwork(torso=torso, head=head, num_states=num_states)
+        head = (DuelingHead if dueling else QHead)(num_actions, noisy_sigma0=sigma0)
+    return QNetwork(torso=body, head=head, num_states=num_states)

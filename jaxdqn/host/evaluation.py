@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from jaxdqn.agent.agent import QFunction
-from jaxdqn.agent.networks import make_network
+from jaxdqn.builder import network_from
 from jaxdqn.config import require, require_finite, require_int, train_config_from_dict
 from jaxdqn.core import greedy_program
 from jaxdqn.host.checkpoint import RunCheckpoints
@@ -112,7 +112,7 @@ def evaluate_run(
             check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)
         # greedy actions need the network only: the run's learner, actor and sampler (a fork's,
         # perhaps not registered in this process) are not built
-        network = make_network(cfg.network, envs.num_actions, envs.obs_shape, envs.num_states)
+        network = network_from(cfg, envs.num_actions, envs.obs_shape, envs.num_states)
         greedy_actions = greedy_program(QFunction(network))
         returns = evaluate(greedy_actions, params, envs, epsilon, seed)
     finally:

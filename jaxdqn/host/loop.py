@@ -15,9 +15,10 @@ value under its name (``epsilon``); episode
 statistics are kept in numpy. The rewards the replay stores are the env's after the run's reward
 processors (``jaxdqn.host.processors``: ``EnvConfig``'s transform, the count-based bonus), and
 each write's rewards go into the statistics the red-flag checks read. The loop reads what it
-needs of the configuration as ``LoopSettings``, not the ``TrainConfig``. The generator yields a ``Progress`` at every log or evaluation,
-so callers decide what to print or write; at a checkpoint period it also hands over the
-``LoopState`` (iteration, pending outcome, running episodes, counters) to save.
+needs of the configuration as ``LoopSettings``, not the ``TrainConfig``. The generator yields a
+``Progress`` at every log or evaluation, so callers decide what to print or write; at a
+checkpoint period it also hands over the ``LoopState`` (iteration, pending outcome, running
+episodes, counters) to save.
 """
 
 from __future__ import annotations
@@ -373,23 +374,9 @@ def evaluation_rows(
     ]
 
 
-class Due(NamedTuple):
-    """What falls in one vector step ``(before, step]``: a log row, an evaluation, a checkpoint."""
-
-    log: bool
-    evaluation: bool
-    checkpoint: bool
-
-    @classmethod
-    def at(cls, settings: LoopSettings, before: int, step: int, final: bool) -> Due:
-        """The final step evaluates and checkpoints; a period of 0 never falls."""
-
-        def falls(period: int) -> bool:
-            return period > 0 and crossings(before, step, period) > 0
-
-        return cls(
-            falls(settings.log_every), final or falls(settings.eval_every), final or falls(settings.checkpoint_every)
-        )
+def falls(before: int, step: int, period: int) -> bool:
+    """Whether a multiple of ``period`` lies in ``(before, step]`` (a period of 0 never falls)."""
+    return period > 0 and step // period != before // period
 
 
 def training_loop(
@@ -447,15 +434,18 @@ def training_loop(
         host.obs, host.iteration = obs, it + 1
         rows += finished_episodes(host, reward, terminated, truncated, step, process.report(stored))
 
-        due = Due.at(settings, before, step, it == last)
-        if due.checkpoint:  # a checkpoint holds every row so far, and the processors' state
+        final = it == last
+        log_now = falls(before, step, settings.log_every)
+        eval_now = final or falls(before, step, settings.eval_every)
+        checkpoint_now = final or falls(before, step, settings.checkpoint_every)
+        if checkpoint_now:  # a checkpoint holds every row so far, and the processors' state
             state = core.add_rows(state, *take_rows()) if stage.count else state
             process.save(host)
             host.reward_stats = reward_stats.array()
-        if due.log and host.metrics is not None:
+        if log_now and host.metrics is not None:
             rows += metric_rows(host, core.actor.value_name, step, k)
-        if due.evaluation:
+        if eval_now:
             rows += evaluation_rows(settings, core, state, eval_envs, host, step)
-        if any(due):
-            yield Progress(step, rows, state, host if due.checkpoint else None, reward_stats.array())
+        if log_now or eval_now or checkpoint_now:
+            yield Progress(step, rows, state, host if checkpoint_now else None, reward_stats.array())
             rows = []

@@ -26,6 +26,7 @@ import numpy as np
 
 # an episode row's key -> the LoopState field of its running sum ([S, E] float64)
 EPISODE_SUMS = {"intrinsic_return": "episode_intrinsic", "stored_return": "episode_stored"}
+NO_SUMS: dict[str, np.ndarray] = {}  # what a run without processors reports (never written to)
 
 
 class RewardProcessors:
@@ -45,6 +46,8 @@ class RewardProcessors:
 
     def report(self, stored: np.ndarray) -> dict[str, np.ndarray]:
         """The values of this step's episode sums, by their row key."""
+        if not self.processors:  # every env step of most runs: no work
+            return NO_SUMS
         return {key: value for processor in self.processors for key, value in processor.report(stored).items()}
 
     def save(self, host) -> None:

@@ -28,13 +28,9 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdqn import core as core_lib
-from jaxdqn.actors import make_actor
-from jaxdqn.agent import host_forward as host_acting
-from jaxdqn.agent.agent import make_agent, make_optimizer
-from jaxdqn.agent.networks import make_network
+from jaxdqn.builder import build_core
 from jaxdqn.config import SWEEPABLE, TrainConfig, train_config_from_dict, with_hyper
 from jaxdqn.host import counts, distributed, red_flags
 from jaxdqn.host.checkpoint import RunCheckpoints
@@ -46,8 +42,6 @@ from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, sum
 from jaxdqn.host.rewards import RewardTransform
 from jaxdqn.host.runs import read_rows
 from jaxdqn.members import TrainState
-from jaxdqn.policy import beta_schedule
-from jaxdqn.replay.buffer import make_replay
 
 
 class TrainResult(NamedTuple):
@@ -55,82 +49,6 @@ class TrainResult(NamedTuple):
     state: TrainState  # leading axis: members, setting-major (member k * num_seeds + i)
     config: TrainConfig
     settings: list  # the sweep's settings (dicts of sweep name -> value); [{}] for a plain run
-
-
-# Sharding the members over the two CPU devices runs their update on both cores: it pays from
-# 8 members of the cartpole preset on; at 4 the update is too small to pay for the split.
-SHARD_MIN_MEMBERS = 8
-
-
-def placements(num_members: int, acts_on_host: bool = False):
-    """Where the actor and learner states live. On one CPU split into two JAX devices (``jaxdqn
-    train`` splits it so): with host acting and an even ``num_members >= SHARD_MIN_MEMBERS``, the
-    members sharded over both devices (the host needs no device to act, so the update gets both
-    cores); otherwise the actor on the first and the learner on the second, so that device acting
-    never queues behind the update. With more devices, or two or more accelerators, both sharded
-    over all devices along the member axis (``num_members`` must divide evenly); else the default
-    device."""
-    devices = jax.local_devices()  # this process's, in a multi-host run
-    if len(devices) < 2:
-        return devices[0], devices[0]
-    if devices[0].platform == "cpu" and len(devices) == 2:
-        if not (acts_on_host and num_members % 2 == 0 and num_members >= SHARD_MIN_MEMBERS):
-            return devices[0], devices[1]
-    elif num_members % len(devices):
-        raise ValueError(
-            f"num_members={num_members} (settings x num_seeds) cannot be sharded evenly over {len(devices)} devices; "
-            f"use a multiple of {len(devices)} members."
-        )
-    sharding = NamedSharding(Mesh(np.array(devices), ("members",)), PartitionSpec("members"))
-    return sharding, sharding
-
-
-def build_core(
-    cfg: TrainConfig,
-    num_actions: int,
-    num_members: int | None = None,
-    obs_shape: tuple[int, ...] | None = None,
-    frame_stack: int = 1,
-    num_states: int | None = None,
-) -> core_lib.Core:
-    """Wire the pure pieces that ``cfg`` describes for ``num_members`` members (default:
-    ``cfg.num_seeds``) and observations of ``obs_shape`` (which picks the torso) that stack
-    ``frame_stack`` frames on their last axis (stored once each by the replay), or are the
-    integer states of a ``Discrete`` space of ``num_states``; the exploration schedule runs per
-    vector step."""
-    network = make_network(cfg.network, num_actions, obs_shape, num_states)
-    acts_on_host = cfg.loop.host_acting and host_acting.supports(network)
-    actor_placement, learner_placement = placements(num_members or cfg.num_seeds, acts_on_host)
-    agent = make_agent(cfg.agent, network, make_optimizer(cfg.optim))
-    rc = cfg.replay
-    replay = make_replay(
-        capacity=rc.capacity,
-        num_envs=cfg.num_envs,
-        n_step=rc.n_step,
-        gamma=rc.gamma,
-        prioritized=rc.prioritized,
-        mode=rc.mode,
-        alpha=rc.alpha,
-        beta0=rc.beta0,
-        priority_eps=rc.priority_eps,
-        sync_every=-(-cfg.loop.train_freq // cfg.num_envs),
-        frame_stack=frame_stack,
-    )
-    vector_steps = cfg.schedule_horizon // cfg.num_envs
-    return core_lib.make_core(
-        agent=agent,
-        replay=replay,
-        num_envs=cfg.num_envs,
-        batch_size=rc.batch_size,
-        actor=make_actor(cfg.explore.resolved(cfg.network.noisy), vector_steps, num_actions),
-        beta_fn=beta_schedule(vector_steps) if replay.prioritized else None,
-        gradient_steps=cfg.loop.gradient_steps,
-        host_acting=cfg.loop.host_acting,
-        actor_placement=actor_placement,
-        learner_placement=learner_placement,
-        # sizes a noisy network's acting noise (its size depends on the shape only)
-        example_obs=None if obs_shape is None else jax.ShapeDtypeStruct(tuple(obs_shape), np.float32),
-    )
 
 
 def train(cfg: TrainConfig, *, progress: bool = True) -> TrainResult:
