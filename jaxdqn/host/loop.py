@@ -313,10 +313,12 @@ def finished_episodes(host: LoopState, reward, terminated, truncated, step: int,
     running sum (``EPISODE_SUMS``), and return a row for each episode it ended, with every sum
     under its key; those episodes start afresh."""
     live = ~host.resetting
-    running = {key: getattr(host, EPISODE_SUMS[key]) for key in sums or {}}
     np.add(host.episode_return, reward, out=host.episode_return, where=live)
-    for key, value in (sums or {}).items():
-        np.add(running[key], value, out=running[key], where=live)
+    running: dict[str, np.ndarray] = {}
+    if sums:  # most runs have none: this runs every env step
+        running = {key: getattr(host, EPISODE_SUMS[key]) for key in sums}
+        for key, value in sums.items():
+            np.add(running[key], value, out=running[key], where=live)
     host.episode_length += live
     host.resetting = terminated | truncated
     if not host.resetting.any():
@@ -329,7 +331,9 @@ def finished_episodes(host: LoopState, reward, terminated, truncated, step: int,
             "episodic_return": float(host.episode_return[s, e]),
             "episodic_length": int(host.episode_length[s, e]),
         }
-        rows.append(row | {key: float(total[s, e]) for key, total in running.items()})
+        for key, total in running.items():
+            row[key] = float(total[s, e])
+        rows.append(row)
     host.episode_return[host.resetting], host.episode_length[host.resetting] = 0.0, 0
     for total in running.values():
         total[host.resetting] = 0.0
