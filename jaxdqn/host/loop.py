@@ -16,9 +16,10 @@ statistics are kept in numpy. The rewards the replay stores are the env's after 
 processors (``jaxdqn.host.processors``: ``EnvConfig``'s transform, the count-based bonus), and
 each write's rewards go into the statistics the red-flag checks read. The loop reads what it
 needs of the configuration as ``LoopSettings``, not the ``TrainConfig``. The generator yields a
-``Progress`` at every log or evaluation, so callers decide what to print or write; at a
-checkpoint period it also hands over the ``LoopState`` (iteration, pending outcome, running
-episodes, counters) to save.
+``Progress`` at every log or evaluation, so callers decide what to print or write
+(``training.run`` hands each to its trackers, ``jaxdqn.host.trackers``); at a checkpoint period
+it also hands over the ``LoopState`` (iteration, pending outcome, running episodes, counters) to
+save.
 """
 
 from __future__ import annotations

@@ -38,9 +38,10 @@ from jaxdqn.host.counts import StateCounts
 from jaxdqn.host.envs import HostEnvs, check_same_observations
 from jaxdqn.host.faults import disk_is_full
 from jaxdqn.host.loop import LoopSettings, LoopState, run_stage, training_loop
-from jaxdqn.host.metrics import JsonlWriter, ProgressBar, TensorBoardWriter, summarize, tensorboard_writer_class
+from jaxdqn.host.metrics import summarize, tensorboard_writer_class
 from jaxdqn.host.rewards import RewardTransform
 from jaxdqn.host.runs import read_rows
+from jaxdqn.host.trackers import CheckpointSaver, LatestEvaluations, Outputs, RedFlags, Tracker
 from jaxdqn.members import TrainState
 
 
@@ -241,52 +242,6 @@ def restart_envs(cfg: TrainConfig, core: core_lib.Core, envs: HostEnvs, state: T
     return core.mark_newest_reset(state), fresh
 
 
-class Outputs:
-    """The sinks of a run's rows: ``metrics.jsonl`` (and ``config.json``, ``sweep.json``) in this
-    process's folder ``out``, TensorBoard, the progress bar; each optional."""
-
-    def __init__(
-        self,
-        cfg: TrainConfig,
-        out: Path | None,
-        settings: list[dict] | None,
-        *,
-        first_step: int,
-        metrics_bytes: int,
-        resuming: bool,
-        progress: bool,
-        num_members: int,
-    ):
-        self.writer = self.board = self.bar = None
-        if out:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-            if settings is not None:
-                (out / "sweep.json").write_text(json.dumps({"settings": settings}, indent=2))
-            self.writer = JsonlWriter(out / "metrics.jsonl", truncate_to=metrics_bytes)
-            if cfg.tensorboard:
-                purge_step = first_step + 1 if resuming else None
-                try:
-                    self.board = TensorBoardWriter(out / "tensorboard", purge_step=purge_step)
-                except BaseException:  # the run's finally sees no Outputs: close what is open
-                    self.writer.close()
-                    raise
-        if progress:
-            self.bar = ProgressBar(cfg.total_steps, num_members, initial=first_step)
-
-    def write(self, step: int, rows: list[dict]) -> None:
-        for sink in (self.writer, self.board):
-            if sink:
-                sink.write(rows)
-        if self.bar:
-            self.bar.update(step, rows)
-
-    def close(self) -> None:
-        for closable in (self.bar, self.board, self.writer):
-            if closable:
-                closable.close()
-
-
 class Started(NamedTuple):
     """Where a run's loop starts: the train state, the loop state (``None``: a fresh start), the
     wall time and ``metrics.jsonl`` bytes of the run before a resume."""
@@ -347,11 +302,26 @@ def run_settings_flags(cfg: TrainConfig, settings: list[dict] | None, envs: Host
     return rows
 
 
-def member_monitor(cfg: TrainConfig, gamma: np.ndarray, num_seeds: int, first_seed: int, is_sweep: bool):
+def red_flag_tracker(
+    cfg: TrainConfig,
+    local: TrainConfig,
+    settings: list[dict],
+    first_seed: int,
+    is_sweep: bool,
+    resumed_out: Path | None,
+    started: Started,
+) -> RedFlags:
     """The live red-flag checks of this process's members, labelled as ``label_members`` labels
-    their rows, each with its own discount (``gamma [M]``)."""
+    their rows, each with its own discount; a resumed run's checks go on from the rows it had
+    written in ``resumed_out``."""
+    gamma = member_field(local, settings, "replay", "gamma")
+    num_seeds = local.num_seeds
     labels = [(m // num_seeds if is_sweep else None, first_seed + m % num_seeds) for m in range(len(gamma))]
-    return red_flags.Monitor(cfg, labels, gamma)
+    monitor = red_flags.Monitor(cfg, labels, gamma)
+    earlier = None
+    if resumed_out and (resumed_out / "metrics.jsonl").exists():
+        earlier = monitor.replay(written_rows(resumed_out / "metrics.jsonl", started.metrics_bytes))
+    return RedFlags(monitor, earlier)
 
 
 def written_rows(path: Path, size: int) -> list[dict]:
@@ -487,7 +457,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     run_dir, out, checkpoints = open_checkpoints(cfg, resuming)
     groups = len(settings)
     envs, eval_envs = run_envs(cfg, num_seeds, first_seed, groups)
-    outputs, last_eval, live_flags, failed = None, {}, [], True
+    outputs, failed = None, True
     with write_faults(checkpoints, out), contextlib.ExitStack() as closing:
         closing.callback(lambda: close_all((outputs, checkpoints, envs, eval_envs), quietly=failed))
         check_same_observations(cfg.env_id, envs.observation_space, eval_envs.observation_space)
@@ -507,9 +477,7 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
         started = start_run(local, core, envs, eval_envs, init_args, checkpoints, resuming)
         state = started.state
         steps = first_step = started.loop.iteration * cfg.num_envs if started.loop else 0
-        monitor = member_monitor(cfg, member_field(local, settings, "replay", "gamma"), num_seeds, first_seed, is_sweep)
-        if resuming and out and (out / "metrics.jsonl").exists():  # the checks go on where they were
-            live_flags = monitor.replay(written_rows(out / "metrics.jsonl", started.metrics_bytes))
+        flags = red_flag_tracker(cfg, local, settings, first_seed, is_sweep, out if resuming else None, started)
         outputs = Outputs(
             cfg,
             out,
@@ -520,30 +488,25 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
             progress=progress,
             num_members=num_members,
         )
+        latest = LatestEvaluations()
+        trackers: list[Tracker] = [flags, outputs, latest]
+        if checkpoints:
+            sweep_settings = settings if is_sweep else None
+            trackers.append(CheckpointSaver(checkpoints, outputs, envs, cfg, sweep_settings, started.wall_s))
         clock = time.perf_counter()
         for update in training_loop(loop_settings(local), core, state, envs, eval_envs, started.loop, processors):
             state, steps = update.state, update.step
             rows = label_members(update.rows, num_seeds, first_seed, is_sweep)
-            flagged = monitor.observe(rows, update.reward_stats)
-            outputs.write(steps, rows + flagged)
-            live_flags += flagged
-            last_eval.update({r["seed"]: r["eval_return"] for r in update.rows if "eval_return" in r})  # by member
-            if checkpoints and outputs.writer and update.checkpoint:
-                meta = {
-                    "step": steps,
-                    "metrics_bytes": outputs.writer.tell(),
-                    "wall_s": started.wall_s + time.perf_counter() - clock,
-                    "envs": envs.get_state(),
-                    "settings": settings if is_sweep else None,
-                }
-                checkpoints.save(steps, state, update.checkpoint, meta, dataclasses.asdict(cfg))
+            for tracker in trackers:
+                rows = rows + tracker.observe(update, rows)
         elapsed = time.perf_counter() - clock
         failed = False
-    final = distributed.setting_major(distributed.gather([last_eval[m] for m in range(num_members)]), groups).tolist()
+    final = distributed.gather([latest.by_member[m] for m in range(num_members)])
+    final = distributed.setting_major(final, groups).tolist()
     sps = (steps - first_step) * num_members / elapsed
     summary = run_summary(cfg, steps, sps, started.wall_s + elapsed, state, final, settings, is_sweep)
     summary["acting"] = "host" if core.host_q else "device"  # where the loop computed Q-values
-    summary["red_flags"] = settings_flags + live_flags
+    summary["red_flags"] = settings_flags + flags.flags
     if run_dir and out and distributed.is_main():
         with write_faults(checkpoints, out):
             write_run_dir(run_dir, out, summary)
