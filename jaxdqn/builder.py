@@ -44,6 +44,10 @@ def settings_for(builder: Callable, section, exclude: tuple[str, ...] = ()) -> d
     return {name: value for name, value in fields.items() if name in named}
 
 
+# the AgentConfig fields make_agent takes itself; the others are its learner's settings
+AGENT_OWN_FIELDS = ("learner", "tau", "target_update_period", "target_network")
+
+
 def network_from(
     cfg: TrainConfig, num_actions: int, obs_shape: tuple[int, ...] | None = None, num_states: int | None = None
 ) -> QNetwork:
@@ -55,7 +59,7 @@ def agent_from(cfg: TrainConfig, network: QNetwork) -> Agent:
     """The agent of ``cfg.agent`` and ``cfg.optim`` on ``network``: its learner built with the
     ``AgentConfig`` fields the learner's builder names."""
     agent = cfg.agent
-    learner_settings = settings_for(LEARNERS.lookup(agent.learner), agent, exclude=("learner",))
+    learner_settings = settings_for(LEARNERS.lookup(agent.learner), agent, exclude=AGENT_OWN_FIELDS)
     return make_agent(
         network,
         make_optimizer(**fields_of(cfg.optim)),

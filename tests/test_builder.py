@@ -9,7 +9,7 @@ from envs_for_tests import counting_config
 
 from jaxdqn.actors import ACTORS, epsilon_greedy_of, make_actor
 from jaxdqn.agent import make_agent, make_network, make_optimizer
-from jaxdqn.agent.learners import q_learning
+from jaxdqn.agent.learners import LEARNERS, q_learning
 from jaxdqn.builder import actor_from, agent_from, fields_of, network_from, settings_for
 from jaxdqn.config import AgentConfig, ExplorationConfig, NetworkConfig, OptimizerConfig
 
@@ -92,3 +92,18 @@ def test_a_learner_given_built_refuses_settings_for_a_learner_by_name():
 def test_an_unknown_optimiser_is_refused_by_name():
     with pytest.raises(ValueError, match=r"name='sgd' is not an optimiser; choose 'adam' or 'rmsprop'"):
         make_optimizer(name="sgd")
+
+
+def test_a_learner_that_takes_any_settings_gets_the_learners_fields_not_the_agents(monkeypatch):
+    seen = {}
+
+    def anything(q_values, **settings):
+        seen.update(settings)
+        return q_learning(q_values)
+
+    monkeypatch.setitem(LEARNERS, "anything", anything)
+    cfg = counting_config(agent=AgentConfig(learner="anything", double=True, tau=0.5))
+    agent = agent_from(cfg, network_from(cfg, 2, (1,)))
+    assert seen == {"double": True, "loss": "l2", "huber_delta": 1.0}
+    state = agent.init(jax.random.key(0), np.zeros(1, np.float32))
+    assert float(state.hyper["tau"]) == 0.5
