@@ -44,8 +44,11 @@ def settings_for(builder: Callable, section, exclude: tuple[str, ...] = ()) -> d
     return {name: value for name, value in fields.items() if name in named}
 
 
-# the AgentConfig fields make_agent takes itself; the others are its learner's settings
-AGENT_OWN_FIELDS = ("learner", "tau", "target_update_period", "target_network")
+# the names make_agent takes itself (read off its signature); the other AgentConfig fields are its
+# learner's settings
+AGENT_OWN_FIELDS = tuple(
+    name for name, p in inspect.signature(make_agent).parameters.items() if p.kind is not p.VAR_KEYWORD
+)
 
 
 def network_from(
@@ -58,17 +61,10 @@ def network_from(
 def agent_from(cfg: TrainConfig, network: QNetwork) -> Agent:
     """The agent of ``cfg.agent`` and ``cfg.optim`` on ``network``: its learner built with the
     ``AgentConfig`` fields the learner's builder names."""
-    agent = cfg.agent
-    learner_settings = settings_for(LEARNERS.lookup(agent.learner), agent, exclude=AGENT_OWN_FIELDS)
-    return make_agent(
-        network,
-        make_optimizer(**fields_of(cfg.optim)),
-        agent.learner,
-        tau=agent.tau,
-        target_update_period=agent.target_update_period,
-        target_network=agent.target_network,
-        **learner_settings,
-    )
+    fields = fields_of(cfg.agent)
+    own = {name: value for name, value in fields.items() if name in AGENT_OWN_FIELDS}
+    learner_settings = settings_for(LEARNERS.lookup(cfg.agent.learner), cfg.agent, exclude=AGENT_OWN_FIELDS)
+    return make_agent(network, make_optimizer(**fields_of(cfg.optim)), **own, **learner_settings)
 
 
 def actor_from(cfg: TrainConfig, num_actions: int) -> Actor:
