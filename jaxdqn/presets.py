@@ -163,16 +163,18 @@ PRESETS["rainbow"] = TrainConfig(
     loop=LoopConfig(learning_starts=10_000, train_freq=4, log_every=10_000, eval_every=50_000),
 )
 # "Revisiting Rainbow" (Obando-Ceron & Castro 2021) on MinAtar: Adam 1e-4 with epsilon 3.125e-4,
-# batch 32, buffer 100k, 3-step, 51 atoms on [-100, 100], an update every 4 steps, the target
-# copied every 1000 steps (250 updates), replay start 1000; evaluation as ``minatar``'s (epsilon
-# 0.05), so the two compare. Rainbow's parts are Hessel et al.'s (sigma0 0.5, epsilon 0, beta
-# 0.4 -> 1) on the ``minatar`` torso; the paper's configs use sigma0 0.1, epsilon 0.01, beta 0.5
-# and no hidden layer.
+# batch 32, buffer 100k, 3-step, 51 atoms, an update every 4 steps, the target copied every 1000
+# steps (250 updates), replay start 1000; evaluation as ``minatar``'s (epsilon 0.05), so the two
+# compare. Rainbow's parts are Hessel et al.'s (sigma0 0.5, epsilon 0, beta 0.4 -> 1, the support
+# [-10, 10]) on the ``minatar`` torso; the paper's configs use sigma0 0.1, epsilon 0.01, beta 0.5,
+# no hidden layer and [-100, 100]. MinAtar's rewards are 0 or 1 per step, as clipped Atari's, so
+# its returns-to-go lie in about [0, 10]: on [-100, 100] the atoms are 4 apart and a value spans
+# one or two of them (Benchmarks, MinAtar, has the Asterix runs that showed it).
 PRESETS["rainbow-minatar"] = TrainConfig(
     env_id="MinAtar/Breakout-v1",
     num_seeds=4,
     total_steps=5_000_000,
-    network=rainbow_network(torso="minatar", v_min=-100.0, v_max=100.0),
+    network=rainbow_network(torso="minatar", v_min=-10.0, v_max=10.0),
     optim=OptimizerConfig(learning_rate=1e-4, adam_eps=3.125e-4),
     agent=AgentConfig(double=True, target_update_period=250),
     replay=dataclasses.replace(RAINBOW_REPLAY, capacity=100_000, batch_size=32),

@@ -370,6 +370,7 @@ def test_rainbow_presets_hold_the_published_settings():
     minatar = get_preset("rainbow-minatar")
     assert (minatar.optim.learning_rate, minatar.optim.adam_eps, minatar.replay.batch_size) == (1e-4, 3.125e-4, 32)
     assert minatar.agent.target_update_period * minatar.loop.train_freq == 1000 and minatar.loop.learning_starts == 1000
+    assert (minatar.network.v_min, minatar.network.v_max) == (-10.0, 10.0)  # MinAtar's 0/1 rewards, as C51 on Atari
     atari = get_preset("rainbow-atari")
     assert (atari.optim.learning_rate, atari.optim.adam_eps, atari.network.v_max) == (6.25e-5, 1.5e-4, 10.0)
     assert atari.agent.target_update_period * atari.loop.train_freq == 8_000 and atari.loop.learning_starts == 20_000
