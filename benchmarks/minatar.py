@@ -5,13 +5,15 @@ A cell is one (game, preset) pair, trained as one ``jaxdqn train`` process of 4 
 episodes per seed). It checkpoints, so a cell stopped within a session continues where it
 stopped. A finished cell writes ``benchmarks/results/minatar/GAME-PRESET.json`` (a few KB: the
 final evaluation per seed, the evaluation and training-return curves per seed, wall time, SPS,
-the commit, the machine and MinAtar's version), which is committed as soon as it exists: run
-folders do not outlive a session, the JSON files are the campaign's results.
+the commit, the machine, MinAtar's version and the learning settings), which is committed as
+soon as it exists: run folders do not outlive a session, the JSON files are the campaign's
+results. A cell is stale once the settings its preset resolves to differ from the recorded ones
+(a preset changed): the report marks it and ``--next`` reruns it after the missing cells.
 
     pip install -e ".[bench,minatar]"
     python benchmarks/minatar.py --cell Breakout-v1 minatar   # one cell (continues its run folder)
     python benchmarks/minatar.py --cell Breakout-v1 minatar-train-freq-4   # a control (CONTROLS)
-    python benchmarks/minatar.py --next                        # the first cell without a JSON file
+    python benchmarks/minatar.py --next                        # the first missing cell, else the first stale one
     python benchmarks/minatar.py                               # the table and one PNG per game, from the JSON files
 
 The cell process runs at low priority (``--nice``, default 19); pause it (SIGSTOP, e.g. with
@@ -21,6 +23,7 @@ The cell process runs at low priority (``--nice``, default 19); pause it (SIGSTO
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -42,6 +45,7 @@ CELLS = tuple((game, preset) for game in GAMES for preset in PRESETS)  # each ga
 CONTROLS = {"minatar-train-freq-4": ("minatar", ("--loop.train-freq", "4"))}
 RUNS = {preset: (preset, ()) for preset in PRESETS} | CONTROLS  # name -> (preset, flags)
 NUM_SEEDS, TOTAL_STEPS, EVAL_EVERY = 4, 1_000_000, 50_000
+NOT_LEARNING = ("out", "checkpoint_every", "checkpoint_keep", "tensorboard")  # TrainConfig fields
 RESULTS = Path(__file__).resolve().parent / "results" / "minatar"
 PLOTS = Path(__file__).resolve().parent / "plots"
 # The MinAtar paper's DQN (Young & Tian 2019: its network, 30 runs, the full set of 6 actions),
@@ -61,16 +65,68 @@ def cell_file(game: str, name: str) -> Path:
     return RESULTS / f"{game}-{name}.json"
 
 
+def train_flags(game: str, name: str) -> list[str]:
+    """The ``jaxdqn train`` flags of a cell or control ``name`` on ``game``, less ``--out``."""
+    preset, flags = RUNS[name]
+    return [
+        *("--preset", preset, "--env-id", f"MinAtar/{game}", "--num-seeds", str(NUM_SEEDS)),
+        *("--total-steps", str(TOTAL_STEPS), "--loop.eval-every", str(EVAL_EVERY), *flags),
+    ]
+
+
+def learning_settings(config: dict) -> dict:
+    """A run's ``TrainConfig`` as a JSON dict (its ``config.json``), less the fields that only say
+    where and how often it saves (``NOT_LEARNING``): what decides what the cell learns."""
+    return {key: value for key, value in json.loads(json.dumps(config)).items() if key not in NOT_LEARNING}
+
+
+def current_settings(game: str, name: str) -> dict:
+    """The settings a cell of ``name`` on ``game`` trains with under this tree's code."""
+    from jaxdqn.cli import parse_train_config
+
+    return learning_settings(dataclasses.asdict(parse_train_config(train_flags(game, name))))
+
+
+def changed_settings(recorded: dict, current: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the settings that differ between two ``learning_settings``, over the
+    keys both have: a field added to the config since (with a default that keeps the old
+    behaviour) is not a change."""
+    changed = []
+    for key in recorded.keys() & current.keys():
+        if isinstance(recorded[key], dict) and isinstance(current[key], dict):
+            changed += changed_settings(recorded[key], current[key], f"{prefix}{key}.")
+        elif recorded[key] != current[key]:
+            changed.append(f"{prefix}{key}")
+    return sorted(changed)
+
+
+def stale_because(game: str, name: str) -> list[str]:
+    """Why the finished cell ``name`` on ``game`` no longer stands for this tree's code: the
+    settings that changed since it was trained (``[]``: it stands; a cell without recorded
+    settings is stale, as nothing says what trained it)."""
+    cell = json.loads(cell_file(game, name).read_text())
+    if "settings" not in cell:
+        return ["(no settings recorded)"]
+    return changed_settings(cell["settings"], current_settings(game, name))
+
+
 def train_cell(game: str, name: str, out: Path, nice: int) -> None:
     """Train the cell or control ``name`` into ``out``, continuing a run that was stopped; low
-    priority."""
-    preset, flags = RUNS[name]
+    priority. A run folder trained with other settings is refused (it would stand for a cell it
+    is not)."""
+    from jaxdqn.host.runs import read_config
+
+    if (out / "config.json").exists():
+        changed = changed_settings(learning_settings(read_config(out)), current_settings(game, name))
+        if changed:
+            raise SystemExit(
+                f"{out}: trained with other settings than {name} on {game} has now ({', '.join(changed)}); "
+                "move it away or pick another --root"
+            )
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not (out / "summary.json").exists():
         command = ["jaxdqn", "train", "--resume", str(out)]
     elif not (out / "summary.json").exists():
-        command = ["jaxdqn", "train", "--preset", preset, "--env-id", f"MinAtar/{game}"]
-        command += ["--num-seeds", str(NUM_SEEDS), "--total-steps", str(TOTAL_STEPS), "--out", str(out)]
-        command += ["--loop.eval-every", str(EVAL_EVERY), *flags]
+        command = ["jaxdqn", "train", *train_flags(game, name), "--out", str(out)]
     else:
         return
     print("$", " ".join(command), flush=True)
@@ -112,7 +168,8 @@ def cell_result(game: str, name: str, out: Path, code: dict) -> dict:
 
     summary = json.loads((out / "summary.json").read_text())
     steps, values = load_curves(out, "eval_return")
-    every = read_config(out)["loop"]["eval_every"]
+    config = read_config(out)
+    every = config["loop"]["eval_every"]
     train_steps, train_values = load_curves(out, "episodic_return", bin_steps=every)
     preset, flags = RUNS[name]
     return {
@@ -126,6 +183,7 @@ def cell_result(game: str, name: str, out: Path, code: dict) -> dict:
         # the training episodes' mean return per seed in each window between evaluations (the
         # policy as it trains, exploring): a noisy network's evaluation on its mean weights differs
         "train_curve": {"step": [int(s) for s in train_steps], "episodic_return": np.round(train_values, 3).tolist()},
+        "settings": learning_settings(config),  # what trained it: a cell is stale once they change
         "wall_s": round(summary["wall_s"], 1),
         "sps": round(summary["sps"], 1),
         **code,
@@ -163,18 +221,21 @@ def report(plots: bool = True) -> None:
         "/ 5M frames | wall (s) | SPS | commit |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    pairs = []
+    pairs, stale = [], {}
     for game in GAMES:
         cells = {name: json.loads(cell_file(game, name).read_text()) for name in RUNS if cell_file(game, name).exists()}
         for name, cell in cells.items():
             final = np.asarray(cell["final_eval_return"])
             lo, hi = bootstrap_ci(final)
+            changed = stale_because(game, name)
+            stale[f"{game} {name}"] = changed
             print(
-                f"| {game} | `{name}` | {cell['num_seeds']} x {cell['total_steps']:,} | {final.mean():.2f} "
-                f"({lo:.2f}-{hi:.2f}) | {iqm(final):.2f} | {late_mean(cell):.2f} | {PAPER_DQN[game][0]:g} / "
-                f"{PAPER_DQN[game][1]:g} | {cell['wall_s']:.0f} | {cell['sps']:,.0f} | `{cell['commit'][:7]}` |"
+                f"| {game} | `{name}`{' (stale)' if changed else ''} | {cell['num_seeds']} x {cell['total_steps']:,} "
+                f"| {final.mean():.2f} ({lo:.2f}-{hi:.2f}) | {iqm(final):.2f} | {late_mean(cell):.2f} | "
+                f"{PAPER_DQN[game][0]:g} / {PAPER_DQN[game][1]:g} | {cell['wall_s']:.0f} | {cell['sps']:,.0f} | "
+                f"`{cell['commit'][:7]}` |"
             )
-        if all(preset in cells for preset in PRESETS):
+        if all(preset in cells and not stale[f"{game} {preset}"] for preset in PRESETS):
             pairs.append([np.mean(cells[preset]["final_eval_return"]) for preset in PRESETS])
         if cells and plots:
             fig = new_figure((6, 4))
@@ -190,9 +251,16 @@ def report(plots: bool = True) -> None:
             print(f"  plot: {save_figure(fig, PLOTS / name, dpi=110)}")
     dqn, rainbow = PRESETS
     at_or_above = sum(mean_rainbow >= mean_dqn for mean_dqn, mean_rainbow in pairs)
-    print(f"`{rainbow}` at or above `{dqn}` (final mean): {at_or_above} of {len(pairs)} games with both cells")
+    print(f"`{rainbow}` at or above `{dqn}` (final mean): {at_or_above} of {len(pairs)} games with both cells current")
     missing = [f"{g} {p}" for g, p in CELLS if not cell_file(g, p).exists()]
-    print(f"cells done: {len(CELLS) - len(missing)} of {len(CELLS)}; missing: {', '.join(missing) or 'none'}")
+    stale_cells = sum(bool(stale.get(f"{game} {preset}")) for game, preset in CELLS)
+    print(
+        f"cells done: {len(CELLS) - len(missing)} of {len(CELLS)}, {stale_cells} of them stale; "
+        f"missing: {', '.join(missing) or 'none'}"
+    )
+    for cell, changed in stale.items():
+        if changed:
+            print(f"stale (to rerun: its settings changed since): {cell}: {', '.join(changed)}")
 
 
 def main() -> None:
@@ -200,7 +268,9 @@ def main() -> None:
     sys.path[:] = [entry for entry in sys.path if Path(entry or ".").resolve() != here]
     parser = argparse.ArgumentParser()
     parser.add_argument("--cell", nargs=2, metavar=("GAME", "NAME"), help="run one cell (a preset) or control")
-    parser.add_argument("--next", action="store_true", help="run the first cell without a JSON file")
+    parser.add_argument(
+        "--next", action="store_true", help="run the first cell without a JSON file, else the first stale one"
+    )
     parser.add_argument("--root", type=Path, default=Path("runs/minatar"), help="the cells' run folders")
     parser.add_argument("--nice", type=int, default=19, help="the cell process's niceness")
     args = parser.parse_args()
@@ -211,8 +281,9 @@ def main() -> None:
         run_cell(game, name, args.root, args.nice)
     elif args.next:
         todo = [cell for cell in CELLS if not cell_file(*cell).exists()]
+        todo = todo or [cell for cell in CELLS if stale_because(*cell)]
         if not todo:
-            print("every cell is done")
+            print("every cell is done and current")
             return
         run_cell(*todo[0], args.root, args.nice)
     report()

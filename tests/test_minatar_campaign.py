@@ -23,14 +23,17 @@ def campaign(monkeypatch, tmp_path):
     return module
 
 
-def finished_cell(final: list[float], curve: list[list[float]] | None = None) -> dict:
-    """A Breakout ``minatar`` cell's JSON of 4 seeds x 1M steps with ``final`` returns (its curve:
-    ``curve``, per seed, ending at 1M steps; by default ``final`` alone)."""
+def finished_cell(
+    campaign, final: list[float], curve: list[list[float]] | None = None, game="Breakout-v1", name="minatar"
+) -> dict:
+    """A current ``name`` cell's JSON on ``game`` of 4 seeds x 1M steps with ``final`` returns
+    (its curve: ``curve``, per seed, ending at 1M steps; by default ``final`` alone)."""
     curve = curve or [[value] for value in final]
     steps = list(range(1_000_000 - 500_000 * (len(curve[0]) - 1), 1_000_001, 500_000))
     return {
-        "game": "Breakout-v1",
-        "preset": "minatar",
+        "game": game,
+        "preset": campaign.RUNS[name][0],
+        "settings": campaign.current_settings(game, name),
         "num_seeds": 4,
         "total_steps": 1_000_000,
         "final_eval_return": final,
@@ -62,6 +65,8 @@ def test_a_finished_cell_writes_its_compact_result(campaign, tmp_path):
     train = result["train_curve"]
     assert train["step"][-1] == 1200 and np.asarray(train["episodic_return"]).shape == (2, len(train["step"]))
     assert result["minatar"] and result["machine"]["llvm_cpu"] and len(result["commit"]) >= 40
+    settings = result["settings"]  # the run's own: 2 seeds, 1200 steps, not the cell's
+    assert (settings["num_seeds"], settings["network"]["torso"]) == (2, "minatar") and "out" not in settings
     assert len(json.dumps(result)) < 4000  # compact: committed as it is
 
 
@@ -71,13 +76,13 @@ def test_the_cells_pair_each_games_presets_and_the_report_reads_the_json_files(c
         ("Breakout-v1", "rainbow-minatar"),
     )
     campaign.RESULTS.mkdir(parents=True)
-    cell = finished_cell([9.0, 10.0, 11.0, 12.0], curve=[[8, 9], [9, 10], [10, 11], [11, 12]])
+    cell = finished_cell(campaign, [9.0, 10.0, 11.0, 12.0], curve=[[8, 9], [9, 10], [10, 11], [11, 12]])
     campaign.cell_file("Breakout-v1", "minatar").write_text(json.dumps(cell))
     campaign.report(plots=False)
     out = capsys.readouterr().out
     assert "| Breakout-v1 | `minatar` | 4 x 1,000,000 | 10.50 (" in out and "| 9.5 / 10 |" in out
     assert "| 10.00 | 9.5 / 10 |" in out  # the last evaluations' mean, (8 + 9 + ... + 12) / 8
-    assert "cells done: 1 of 10; missing: Breakout-v1 rainbow-minatar," in out
+    assert "cells done: 1 of 10, 0 of them stale; missing: Breakout-v1 rainbow-minatar," in out
     assert "at or above `minatar` (final mean): 0 of 0 games" in out
 
 
@@ -85,11 +90,66 @@ def test_the_report_counts_the_games_where_rainbow_is_at_or_above_dqn(campaign, 
     campaign.RESULTS.mkdir(parents=True)
     for game, dqn, rainbow in (("Breakout-v1", 10.0, 8.0), ("Asterix-v1", 5.0, 5.0), ("Freeway-v1", 50.0, 51.0)):
         for preset, final in (("minatar", dqn), ("rainbow-minatar", rainbow)):
-            cell = {**finished_cell([final] * 4), "game": game, "preset": preset}
+            cell = finished_cell(campaign, [final] * 4, game=game, name=preset)
             campaign.cell_file(game, preset).write_text(json.dumps(cell))
-    campaign.cell_file("Seaquest-v1", "minatar").write_text(json.dumps(finished_cell([1.0] * 4)))  # no pair yet
+    seaquest = finished_cell(campaign, [1.0] * 4, game="Seaquest-v1")  # no pair yet
+    campaign.cell_file("Seaquest-v1", "minatar").write_text(json.dumps(seaquest))
     campaign.report(plots=False)
     assert "`rainbow-minatar` at or above `minatar` (final mean): 2 of 3 games" in capsys.readouterr().out
+
+
+def test_a_cell_whose_preset_changed_since_is_stale_reported_and_rerun_next(campaign, capsys):
+    campaign.RESULTS.mkdir(parents=True)
+    for game, preset in campaign.CELLS:
+        campaign.cell_file(game, preset).write_text(
+            json.dumps(finished_cell(campaign, [5.0] * 4, game=game, name=preset))
+        )
+    assert all(not campaign.stale_because(*cell) for cell in campaign.CELLS)
+    old = finished_cell(campaign, [8.0] * 4, game="Breakout-v1", name="rainbow-minatar")
+    old["settings"]["network"]["v_max"] = 100.0  # trained before the preset's support changed
+    campaign.cell_file("Breakout-v1", "rainbow-minatar").write_text(json.dumps(old))
+    assert campaign.stale_because("Breakout-v1", "rainbow-minatar") == ["network.v_max"]
+    campaign.report(plots=False)
+    out = capsys.readouterr().out
+    assert "| Breakout-v1 | `rainbow-minatar` (stale) |" in out
+    assert "stale (to rerun: its settings changed since): Breakout-v1 rainbow-minatar: network.v_max" in out
+    assert "(final mean): 4 of 4 games with both cells current" in out  # Breakout's pair left out
+    assert "cells done: 10 of 10, 1 of them stale; missing: none" in out
+    ran = []
+    campaign.run_cell = lambda *cell_and_flags: ran.append(cell_and_flags[:2])
+    campaign.report = lambda: None
+    campaign.sys.argv = ["minatar.py", "--next"]
+    campaign.main()
+    assert ran == [("Breakout-v1", "rainbow-minatar")]
+
+
+def test_settings_compare_over_the_fields_both_have(campaign):
+    recorded = {"network": {"v_max": 100.0}, "seed": 1}
+    assert campaign.changed_settings(recorded, {"network": {"v_max": 100.0, "added_later": 3}, "seed": 1}) == []
+    assert campaign.changed_settings(recorded, {"network": {"v_max": 10.0}, "seed": 2}) == ["network.v_max", "seed"]
+
+
+def test_a_run_folder_trained_with_other_settings_is_refused(campaign, monkeypatch, tmp_path):
+    import dataclasses
+
+    from jaxdqn.cli import parse_train_config
+
+    out = tmp_path / "out"
+    out.mkdir()
+    config = dataclasses.asdict(parse_train_config(campaign.train_flags("Asterix-v1", "rainbow-minatar")))
+    config["network"]["v_max"] = 100.0
+    (out / "config.json").write_text(json.dumps(config))
+    commands = []
+    monkeypatch.setattr(campaign.subprocess, "run", lambda command, **kwargs: commands.append(command))
+    with pytest.raises(
+        SystemExit, match=r"out: trained with other settings than rainbow-minatar on Asterix-v1 .*network.v_max"
+    ):
+        campaign.train_cell("Asterix-v1", "rainbow-minatar", out, nice=0)
+    assert commands == []
+    config["network"]["v_max"] = 10.0  # the preset's: the run folder goes on
+    (out / "config.json").write_text(json.dumps(config))
+    campaign.train_cell("Asterix-v1", "rainbow-minatar", out, nice=0)
+    assert len(commands) == 1
 
 
 def test_a_control_trains_its_preset_with_its_flags_and_reports_beside_the_cells(
@@ -100,10 +160,13 @@ def test_a_control_trains_its_preset_with_its_flags_and_reports_beside_the_cells
     campaign.train_cell("Breakout-v1", "minatar-train-freq-4", tmp_path / "out", nice=0)
     (command,) = commands
     assert command[command.index("--preset") + 1] == "minatar"
-    assert command[-2:] == ["--loop.train-freq", "4"]
+    assert command[command.index("--loop.train-freq") + 1] == "4"
     assert ("Breakout-v1", "minatar-train-freq-4") not in campaign.CELLS  # a control, not a cell
     campaign.RESULTS.mkdir(parents=True)
-    cell = {**finished_cell([5.0, 6.0, 7.0, 8.0]), "control": "minatar-train-freq-4"}
+    cell = {
+        **finished_cell(campaign, [5.0, 6.0, 7.0, 8.0], name="minatar-train-freq-4"),
+        "control": "minatar-train-freq-4",
+    }
     campaign.cell_file("Breakout-v1", "minatar-train-freq-4").write_text(json.dumps(cell))
     campaign.report(plots=False)
     out = capsys.readouterr().out
