@@ -6,7 +6,7 @@ evaluation every 5,000), with one thing broken; the healthy run is ``cartpole-fa
 Runs go to ``runs/red_flags/NAME`` (a finished run is kept, so the script can be stopped and
 started again); the doctor reports go to ``runs/red_flags/NAME/doctor.txt`` and are printed;
 the figure is ``plots/red_flags.png``: max Q and the discounted return-to-go of the diverging,
-overestimating and healthy runs, and the evaluations of the collapsing one.
+overestimating and healthy runs, and the evaluations of the collapsing run's flagged seeds.
 
     python benchmarks/red_flags.py [--runs healthy divergence ...] [--plot-only]
 """
@@ -22,7 +22,7 @@ import numpy as np
 
 from jaxdqn.host.plots import new_figure, plot_curve, save_figure, seed_statistic
 from jaxdqn.host.red_flags import mean_return_to_go
-from jaxdqn.host.runs import load_curves
+from jaxdqn.host.runs import load_curves, read_rows
 
 ROOT = Path("runs/red_flags")
 PLOTS = Path(__file__).parent / "plots"
@@ -35,14 +35,17 @@ BROKEN_SETTINGS = [
     "--replay.capacity", "2000", "--optim.learning-rate", "0.005", "--agent.target-update-period", "1",
     "--explore.exploration-fraction", "0.02", "--replay.batch-size", "8",
 ]  # fmt: skip
+LR_005 = ["--optim.learning-rate", "0.05"]
 OVERESTIMATING = ["--replay.gamma", "0.999", "--optim.learning-rate", "3e-3", "--loop.learning-starts", "2000"]
 RUNS = {
     "healthy": ["--preset", "cartpole-fast"],
     "settings": [*SHORT, *BROKEN_SETTINGS],
     "large-rewards": [*SHORT, "--total-steps", "3000", "--env.reward-scale", "1000"],
     "narrow-support": [*SHORT, "--network.distributional"],  # C51's default [-10, 10]
+    "wide-support": [*SHORT, "--network.distributional", "--network.v-min", "-5000", "--network.v-max", "5000"],
     "divergence": [*SHORT, "--total-steps", "15000", "--optim.learning-rate", "0.5", *NO_TARGET],
-    "collapse": [*SHORT, "--total-steps", "40000", "--loop.log-every", "1000", "--optim.learning-rate", "0.05"],
+    # lr 0.05 makes a chaotic run in which some seeds learn and lose it: 16 seeds, so that some do
+    "collapse": [*SHORT, "--total-steps", "40000", "--num-seeds", "16", "--loop.log-every", "1000", *LR_005],
     "overestimation": [*SHORT, *OVERESTIMATING, *NO_TARGET],
     "q-collapsed": [*SHORT, "--total-steps", "20000", "--optim.learning-rate", "1e-7"],
 }
@@ -97,7 +100,8 @@ def figure() -> Path:
         ax.legend(fontsize=7)
     ax = axes[2]
     steps, values = load_curves(ROOT / "collapse", "eval_return")
-    for seed in range(values.shape[0]):
+    flagged = sorted({row["seed"] for row in read_rows(ROOT / "collapse") if row.get("red_flag") == "collapse"})
+    for seed in flagged:  # the seeds that collapsed (the run's 16 would hide them)
         ax.plot(steps, values[seed], marker="o", lw=1, label=f"collapse, seed {seed}")
     steps, values = load_curves(ROOT / "healthy", "eval_return")
     mean = seed_statistic(values)[0]

@@ -181,6 +181,33 @@ def test_narrow_support_fires_when_the_returns_leave_a_distributional_support():
     assert monitor().observe([*episodes, metric(550)], ones()) == []
 
 
+def test_wide_support_fires_from_half_the_run_when_the_returns_stay_within_one_gap_of_zero():
+    """Episodes of 100 steps returning 1 have a mean discounted return-to-go of about 0.4: within
+    the gap of 4 between [-100, 100]'s 51 atoms, not within [-10, 10]'s gap of 0.4 when they
+    return 5; judged only from half the run's 1,000 steps, and not before any reward."""
+    g = mean_return_to_go(1.0, 100, 0.99)
+    assert 0.3 < g < 0.5
+
+    def support_monitor(v_max: float) -> Monitor:
+        cfg = with_(network={"distributional": True, "v_min": -v_max, "v_max": v_max})
+        return Monitor(dataclasses.replace(cfg, total_steps=1_000), [(None, 0)], [0.99])
+
+    sparse = [episode(50 * i, episodic_return=1.0, length=100) for i in range(1, 6)]
+    wide = support_monitor(100.0)
+    assert wide.observe([*sparse, metric(450)], ones()) == []  # before half the run
+    flagged = wide.observe([metric(500)], ones())
+    assert names(flagged) == ["wide-support"] and flagged[0]["step"] == 500
+    assert (
+        f"averaged at most {g:.3g} in size: {g / 4:.2g} of the gap of 4 between the 51 atoms" in flagged[0]["evidence"]
+    )
+    richer = [episode(50 * i, episodic_return=5.0, length=100) for i in range(1, 6)]
+    assert support_monitor(10.0).observe([*richer, metric(500)], ones()) == []  # 1.9: 4.7 gaps of 0.4
+    nothing = [episode(50 * i, episodic_return=0.0, length=100) for i in range(1, 6)]
+    assert support_monitor(100.0).observe([*nothing, metric(500)], ones()) == []  # no reward yet: not judged
+    scalar = Monitor(dataclasses.replace(with_(), total_steps=1_000), [(None, 0)], [0.99])
+    assert scalar.observe([*sparse, metric(500)], ones()) == []
+
+
 def test_overestimation_needs_a_10x_gap_for_two_logs_inside_the_bound():
     rewards = ones(low=0.0, high=3.0)  # values in [0, 300]: a gap must exceed 30
     episodes = [episode(100 * i, episodic_return=10.0, length=10) for i in range(1, 7)]
@@ -414,10 +441,12 @@ def test_a_run_without_target_at_gamma_0999_overestimates(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_at_learning_rate_005_collapses(tmp_path):
-    """The best evaluation early, then lost: flagged in some of 4 seeds."""
+    """The best evaluation early, then lost: flagged in some of 32 seeds. Which seeds collapse
+    depends on the CPU's float sums (3 of 8 on the machine it was built on), so the
+    run has enough seeds for one of them to, on any machine."""
     loop = dataclasses.replace(SHORT, log_every=1_000)
     cfg = short_cartpole(
-        tmp_path, "collapsing", total_steps=40_000, num_seeds=4, optim={"learning_rate": 0.05}, loop=loop
+        tmp_path, "collapsing", total_steps=40_000, num_seeds=32, optim={"learning_rate": 0.05}, loop=loop
     )
     assert "collapse" in names(train(cfg, progress=False).summary["red_flags"])
 

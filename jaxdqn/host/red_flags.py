@@ -28,7 +28,7 @@ from collections import deque
 import numpy as np
 
 from jaxdqn.agent.learners import elementwise_loss
-from jaxdqn.config import SCHEDULED_VALUES, TrainConfig, with_hyper
+from jaxdqn.config import SCHEDULED_VALUES, NetworkConfig, TrainConfig, with_hyper
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +101,14 @@ CHECKLIST: tuple[Flag, ...] = (
         "or scale the rewards (--env.reward-scale)",
     ),
     Flag(
+        "wide-support",
+        "a distributional support far wider than the returns",
+        "the returns lie closer to zero than the support's atoms are to each other, so the head puts every value "
+        "on the two atoms nearest zero and can hardly tell the actions apart",
+        "narrow --network.v-min and --network.v-max to the discounted returns the agent reaches (C51's [-10, 10] "
+        "for rewards of 0 or 1 per step), or add atoms (--network.num-atoms)",
+    ),
+    Flag(
         "divergence",
         "Q-values beyond what any policy can earn",
         "|Q| above max |r| / (1 - gamma) cannot be a value of these rewards: the updates diverge",
@@ -152,6 +160,8 @@ LOSS_GROWTH = 100.0  # two orders of magnitude ...
 LOSS_LEVEL = 0.1  # ... to above the loss of a TD error of a tenth of the values' range
 COLLAPSE_KEPT = 0.25  # the latest evaluations kept less than a quarter of the best's gain
 COLLAPSE_NOISE = 2.0  # ... and fell by more than this many standard errors of the two means' difference
+WIDE_SUPPORT_GAPS = 1.0  # the returns must reach this many gaps between atoms from zero ...
+WIDE_SUPPORT_FROM = 0.5  # ... judged from half the run on, once the agent has learned what it will
 
 
 def flag_row(name: str, step: int, evidence: str, **labels) -> dict:
@@ -265,6 +275,7 @@ class MemberHistory:
 
     returns_to_go: deque = dataclasses.field(default_factory=lambda: deque(maxlen=RECENT_EPISODES))
     first_returns: list = dataclasses.field(default_factory=list)  # the env returns of the first 10 episodes
+    largest_return_to_go: float = 0.0  # the largest size of the recent returns-to-go's mean so far
     q: deque = dataclasses.field(default_factory=lambda: deque(maxlen=max(GROWTH_LOGS, FLAT_LOGS) + 1))
     q_state_std: deque = dataclasses.field(default_factory=lambda: deque(maxlen=FLAT_LOGS))
     losses: deque = dataclasses.field(default_factory=lambda: deque(maxlen=LOSS_WINDOW))
@@ -325,7 +336,7 @@ class Monitor:
                     member.q.append((row["q_max"], row["q_mean"]))
                     member.q_state_std.append(row.get("q_state_std", math.nan))
                 if reward_stats is not None and reward_stats[m, 3] > 0:
-                    found += self.check_values(member, reward_stats[m], m)
+                    found += self.check_values(member, reward_stats[m], m, row["step"])
             labels = {key: row[key] for key in ("setting", "seed") if key in row}
             for name, evidence in found:
                 if name not in member.fired:
@@ -337,12 +348,16 @@ class Monitor:
     def take_episode(member: MemberHistory, row: dict, gamma: float) -> None:
         stored = row.get("stored_return", row["episodic_return"] + row.get("intrinsic_return", 0.0))
         member.returns_to_go.append(mean_return_to_go(stored, row["episodic_length"], gamma))
+        g = member.recent_return_to_go()
+        if g is not None:
+            member.largest_return_to_go = max(member.largest_return_to_go, abs(g))
         if len(member.first_returns) < 10:
             member.first_returns.append(row["episodic_return"])
 
-    def check_values(self, member: MemberHistory, stats: np.ndarray, m: int) -> list[tuple[str, str]]:
-        """The flags of a metric row: rewards, divergence, overestimation, flat Q, rising loss
-        (``stats``: the member's row of ``observe``'s ``reward_stats``)."""
+    def check_values(self, member: MemberHistory, stats: np.ndarray, m: int, step: int) -> list[tuple[str, str]]:
+        """The flags of a metric row at ``step``: rewards, the support, divergence,
+        overestimation, flat Q, rising loss (``stats``: the member's row of ``observe``'s
+        ``reward_stats``)."""
         found = []
         r_min, r_max, rms = float(stats[0]), float(stats[1]), math.sqrt(stats[2] / stats[3])
         if rms > MAX_REWARD:
@@ -354,6 +369,8 @@ class Monitor:
         g = member.recent_return_to_go()
         if g is not None and self.cfg.network.distributional:
             found += check_support(member, g, self.cfg.network.v_min, self.cfg.network.v_max)
+            if step >= WIDE_SUPPORT_FROM * self.cfg.total_steps:
+                found += check_wide_support(member, self.cfg.network)
         if g is not None and member.q:
             found += check_overestimation(member, g, r_min, r_max, gamma)
             found += check_flat(member, g)
@@ -406,6 +423,26 @@ def check_support(member: MemberHistory, g: float, v_min: float, v_max: float) -
     episodes = len(member.returns_to_go)
     evidence = f"the discounted return-to-go of the last {episodes} episodes averaged {g:.4g}"
     return [("narrow-support", f"{evidence}, outside the support [{v_min:g}, {v_max:g}]")]
+
+
+def check_wide_support(member: MemberHistory, network: NetworkConfig) -> list[tuple[str, str]]:
+    """``wide-support``: the largest size the recent episodes' mean discounted return-to-go has
+    reached (``MemberHistory.largest_return_to_go``) is below ``WIDE_SUPPORT_GAPS`` of the
+    support's gaps ``(v_max - v_min) / (num_atoms - 1)``: the counterpart of ``narrow-support``.
+    MinAtar's rewards of 0 or 1 per step on [-100, 100] are the case: their returns-to-go of
+    about 0.3-3 fall between the atoms 0 and 4. Called from half the run on
+    (``WIDE_SUPPORT_FROM``), as an agent's returns start small and rise as it learns; a run
+    that has earned no reward yet is not judged."""
+    gap = (network.v_max - network.v_min) / (network.num_atoms - 1)
+    largest = member.largest_return_to_go
+    if largest == 0.0 or largest >= WIDE_SUPPORT_GAPS * gap:
+        return []
+    evidence = (
+        f"the discounted return-to-go of the recent episodes averaged at most {largest:.3g} in size: "
+        f"{largest / gap:.2g} of the gap of {gap:.3g} between the {network.num_atoms} atoms of "
+        f"[{network.v_min:g}, {network.v_max:g}]"
+    )
+    return [("wide-support", evidence)]
 
 
 def check_divergence(member: MemberHistory, r_min: float, r_max: float, gamma: float) -> list[tuple[str, str]]:
