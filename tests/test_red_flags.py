@@ -181,10 +181,11 @@ def test_narrow_support_fires_when_the_returns_leave_a_distributional_support():
     assert monitor().observe([*episodes, metric(550)], ones()) == []
 
 
-def test_wide_support_fires_from_half_the_run_when_the_returns_stay_within_one_gap_of_zero():
+def test_wide_support_fires_from_half_the_run_when_the_returns_stay_within_half_a_gap_of_zero():
     """Episodes of 100 steps returning 1 have a mean discounted return-to-go of about 0.4: within
-    the gap of 4 between [-100, 100]'s 51 atoms, not within [-10, 10]'s gap of 0.4 when they
-    return 5; judged only from half the run's 1,000 steps, and not before any reward."""
+    half the gap of 4 between [-100, 100]'s 51 atoms; episodes returning 5 (1.9) are not within
+    half of [-10, 10]'s gap of 0.4. Judged only from half the run's 1,000 steps, and not before
+    any reward."""
     g = mean_return_to_go(1.0, 100, 0.99)
     assert 0.3 < g < 0.5
 
@@ -202,6 +203,8 @@ def test_wide_support_fires_from_half_the_run_when_the_returns_stay_within_one_g
     )
     richer = [episode(50 * i, episodic_return=5.0, length=100) for i in range(1, 6)]
     assert support_monitor(10.0).observe([*richer, metric(500)], ones()) == []  # 1.9: 4.7 gaps of 0.4
+    assert support_monitor(10.0).observe([*sparse, metric(500)], ones()) == []  # about one gap of 0.4
+    assert names(support_monitor(30.0).observe([*sparse, metric(500)], ones())) == ["wide-support"]  # a third of 1.2
     nothing = [episode(50 * i, episodic_return=0.0, length=100) for i in range(1, 6)]
     assert support_monitor(100.0).observe([*nothing, metric(500)], ones()) == []  # no reward yet: not judged
     scalar = Monitor(dataclasses.replace(with_(), total_steps=1_000), [(None, 0)], [0.99])

@@ -103,8 +103,8 @@ CHECKLIST: tuple[Flag, ...] = (
     Flag(
         "wide-support",
         "a distributional support far wider than the returns",
-        "the returns lie closer to zero than the support's atoms are to each other, so the head puts every value "
-        "on the two atoms nearest zero and can hardly tell the actions apart",
+        "the returns lie within half a gap between the support's atoms of zero, so most of every value's "
+        "probability sits on the atom nearest zero and the actions' distributions can hardly differ",
         "narrow --network.v-min and --network.v-max to the discounted returns the agent reaches (C51's [-10, 10] "
         "for rewards of 0 or 1 per step), or add atoms (--network.num-atoms)",
     ),
@@ -160,7 +160,7 @@ LOSS_GROWTH = 100.0  # two orders of magnitude ...
 LOSS_LEVEL = 0.1  # ... to above the loss of a TD error of a tenth of the values' range
 COLLAPSE_KEPT = 0.25  # the latest evaluations kept less than a quarter of the best's gain
 COLLAPSE_NOISE = 2.0  # ... and fell by more than this many standard errors of the two means' difference
-WIDE_SUPPORT_GAPS = 1.0  # the returns must reach this many gaps between atoms from zero ...
+WIDE_SUPPORT_GAPS = 0.5  # the returns must reach this many gaps between atoms from zero ...
 WIDE_SUPPORT_FROM = 0.5  # ... judged from half the run on, once the agent has learned what it will
 
 
