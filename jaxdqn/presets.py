@@ -167,9 +167,10 @@ PRESETS["rainbow"] = TrainConfig(
 # steps (250 updates), replay start 1000; evaluation as ``minatar``'s (epsilon 0.05), so the two
 # compare. Rainbow's parts are Hessel et al.'s (sigma0 0.5, epsilon 0, beta 0.4 -> 1, the support
 # [-10, 10]) on the ``minatar`` torso; the paper's configs use sigma0 0.1, epsilon 0.01, beta 0.5,
-# no hidden layer and [-100, 100]. MinAtar's rewards are 0 or 1 per step, as clipped Atari's, so
-# its returns-to-go lie in about [0, 10]: on [-100, 100] the atoms are 4 apart and a value spans
-# one or two of them (Benchmarks, MinAtar, has the Asterix runs that showed it).
+# no hidden layer and [-100, 100]. MinAtar's rewards are 0 or 1 per step, as clipped Atari's, and
+# its episodes' discounted returns-to-go are about 0.3-3: on [-100, 100] the atoms are 4 apart, so
+# every value lies between the atoms 0 and 4 (the ``wide-support`` red flag; Benchmarks, MinAtar,
+# has the Asterix runs that showed it).
 PRESETS["rainbow-minatar"] = TrainConfig(
     env_id="MinAtar/Breakout-v1",
     num_seeds=4,
