@@ -97,9 +97,11 @@ class NoisyDense(nn.Module):
 
     Init for fan-in ``p``: ``mu ~ U[-1/sqrt(p), 1/sqrt(p)]``, ``sigma = sigma0 / sqrt(p)``. The
     factors ``f_in [..., p]``, ``f_out [..., features]`` are read from the ``"noise"`` collection
-    (``noise_factors`` draws them); a leading batch axis gives each row its own draw. They are
-    applied as ``((x * f_in) @ sigma_W + sigma_b) * f_out``, so the noisy weight matrix is never
-    formed. Without a ``"noise"`` collection the layer is ``x @ mu_W + mu_b`` (the mean weights).
+    (``noise_factors`` draws them); a leading batch axis gives each row its own draw. One draw
+    for every row (an update's) forms the noisy weights and makes one matmul: the pass that forms
+    them costs a fraction of a second matmul over a batch of rows. A draw per row (acting, one
+    per env) is applied as ``((x * f_in) @ sigma_W + sigma_b) * f_out``, which forms no matrix
+    per row. Without a ``"noise"`` collection the layer is ``x @ mu_W + mu_b`` (the mean weights).
     """
 
     features: int
@@ -115,12 +117,13 @@ class NoisyDense(nn.Module):
         mu_bias = self.param("mu_bias", mu, (self.features,))
         sigma_kernel = self.param("sigma_kernel", sigma, (fan_in, self.features))
         sigma_bias = self.param("sigma_bias", sigma, (self.features,))
-        y = matmul(x, mu_kernel) + mu_bias
         if not (self.is_initializing() or self.has_variable("noise", "f_in")):
-            return y
+            return matmul(x, mu_kernel) + mu_bias
         f_in = self.variable("noise", "f_in", jnp.zeros, (fan_in,), jnp.float32).value
         f_out = self.variable("noise", "f_out", jnp.zeros, (self.features,), jnp.float32).value
-        return y + (matmul(x * f_in, sigma_kernel) + sigma_bias) * f_out
+        if f_in.ndim == 1:  # one draw for every row
+            return matmul(x, mu_kernel + sigma_kernel * (f_in[:, None] * f_out)) + (mu_bias + sigma_bias * f_out)
+        return matmul(x, mu_kernel) + mu_bias + (matmul(x * f_in, sigma_kernel) + sigma_bias) * f_out
 
 
 def dense(features: int, noisy_sigma0: float | None, name: str) -> nn.Module:
