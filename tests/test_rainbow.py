@@ -388,7 +388,7 @@ def test_a_rainbow_run_acts_the_same_on_the_host_and_on_device():
     on_device = train(dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, host_acting=False)), progress=False)
     assert (on_host.summary["acting"], on_device.summary["acting"]) == ("host", "device")
     np.testing.assert_array_equal(on_host.state.replay.action, on_device.state.replay.action)
-    np.testing.assert_array_equal(on_host.state.agent.params, on_device.state.agent.params)
+    jax.tree.map(np.testing.assert_array_equal, on_host.state.agent.params, on_device.state.agent.params)
     actions = np.asarray(on_host.state.replay.action)
     assert len(np.unique(actions)) > 1  # the noise makes the greedy choice vary
 
