@@ -10,6 +10,7 @@ import envs_for_tests
 import numpy as np
 import pytest
 from envs_for_tests import counting_config
+from flat import flat
 
 from jaxdqn.config import ExplorationConfig, LoopConfig, ReplayConfig
 from jaxdqn.host.counts import StateCounts, projections, simhash
@@ -121,5 +122,5 @@ def test_a_run_with_counts_resumes_bit_for_bit(tmp_path):
     )
     whole, resumed = envs_for_tests.whole_and_resumed(cfg, tmp_path, split=150)
     np.testing.assert_array_equal(np.asarray(resumed.state.replay.info), np.asarray(whole.state.replay.info))
-    np.testing.assert_array_equal(np.asarray(resumed.state.agent.params), np.asarray(whole.state.agent.params))
+    np.testing.assert_array_equal(flat(resumed.state.agent.params), flat(whole.state.agent.params))
     assert (tmp_path / "halves" / "metrics.jsonl").read_bytes() == (tmp_path / "whole" / "metrics.jsonl").read_bytes()

@@ -496,6 +496,7 @@ def test_healthy_presets_raise_no_flag_and_doctor_exits_0(tmp_path, preset, caps
 @pytest.mark.slow
 @pytest.mark.parametrize(("preset", "steps"), [("lunarlander", 60_000), ("minatar", 40_000)])
 def test_healthy_presets_raise_no_flag_slow(tmp_path, preset, steps):
+    pytest.importorskip({"lunarlander": "Box2D", "minatar": "minatar"}[preset], reason=f"{preset} needs its extra")
     cfg = get_preset(preset)
     loop = dataclasses.replace(cfg.loop, log_every=1_000, eval_every=10_000)
     cfg = dataclasses.replace(cfg, total_steps=steps, num_seeds=2, loop=loop, out=str(tmp_path / preset))

@@ -170,7 +170,7 @@ from jaxdqn.host.training import sweep
 envs_for_tests.register()
 result = sweep(counting_config(), [{{"learning_rate": 1e-3}}, {{"learning_rate": 1e-2}}], progress=False)
 params = jax.tree.leaves(result.state.agent.params)
-kernel = result.state.agent.params["params"]["head"]["Dense_0"]["kernel"]
+kernel = params[0]  # the packed parameters' first vector, [members, n]
 print(json.dumps({{
     "devices": len(jax.devices()),
     "spec": [list(getattr(x.sharding, "spec", [])) for x in (kernel, result.state.replay.obs)],
