@@ -170,11 +170,11 @@ from jaxdqn.host.training import sweep
 envs_for_tests.register()
 result = sweep(counting_config(), [{{"learning_rate": 1e-3}}, {{"learning_rate": 1e-2}}], progress=False)
 params = jax.tree.leaves(result.state.agent.params)
-kernel = params[0]  # the packed parameters' first vector, [members, n]
+vector = params[0]  # the packed parameters' first vector, [members, n]
 print(json.dumps({{
     "devices": len(jax.devices()),
-    "spec": [list(getattr(x.sharding, "spec", [])) for x in (kernel, result.state.replay.obs)],
-    "shards": [list(s.data.shape) for s in kernel.addressable_shards],
+    "spec": [list(getattr(x.sharding, "spec", [])) for x in (vector, result.state.replay.obs)],
+    "shards": [list(s.data.shape) for s in vector.addressable_shards],
     "params": [np.asarray(leaf).reshape(leaf.shape[0], -1).tolist() for leaf in params],
     "final": result.summary["final_eval_return"],
 }}))
