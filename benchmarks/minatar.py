@@ -228,14 +228,14 @@ def report(plots: bool = True) -> None:
             final = np.asarray(cell["final_eval_return"])
             lo, hi = bootstrap_ci(final)
             changed = stale_because(game, name)
-            stale[f"{game} {name}"] = changed
+            stale[game, name] = changed
             print(
                 f"| {game} | `{name}`{' (stale)' if changed else ''} | {cell['num_seeds']} x {cell['total_steps']:,} "
                 f"| {final.mean():.2f} ({lo:.2f}-{hi:.2f}) | {iqm(final):.2f} | {late_mean(cell):.2f} | "
                 f"{PAPER_DQN[game][0]:g} / {PAPER_DQN[game][1]:g} | {cell['wall_s']:.0f} | {cell['sps']:,.0f} | "
                 f"`{cell['commit'][:7]}` |"
             )
-        if all(preset in cells and not stale[f"{game} {preset}"] for preset in PRESETS):
+        if all(preset in cells and not stale[game, preset] for preset in PRESETS):
             pairs.append([np.mean(cells[preset]["final_eval_return"]) for preset in PRESETS])
         if cells and plots:
             fig = new_figure((6, 4))
@@ -253,14 +253,14 @@ def report(plots: bool = True) -> None:
     at_or_above = sum(mean_rainbow >= mean_dqn for mean_dqn, mean_rainbow in pairs)
     print(f"`{rainbow}` at or above `{dqn}` (final mean): {at_or_above} of {len(pairs)} games with both cells current")
     missing = [f"{g} {p}" for g, p in CELLS if not cell_file(g, p).exists()]
-    stale_cells = sum(bool(stale.get(f"{game} {preset}")) for game, preset in CELLS)
+    stale_cells = sum(bool(stale.get(cell)) for cell in CELLS)
     print(
         f"cells done: {len(CELLS) - len(missing)} of {len(CELLS)}, {stale_cells} of them stale; "
         f"missing: {', '.join(missing) or 'none'}"
     )
-    for cell, changed in stale.items():
+    for (game, name), changed in stale.items():
         if changed:
-            print(f"stale (to rerun: its settings changed since): {cell}: {', '.join(changed)}")
+            print(f"stale (to rerun: its settings changed since): {game} {name}: {', '.join(changed)}")
 
 
 def main() -> None:
