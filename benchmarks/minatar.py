@@ -41,8 +41,13 @@ CELLS = tuple((game, preset) for game in GAMES for preset in PRESETS)  # each ga
 # Controls: a preset with flags, trained and stored as a cell is (``GAME-NAME.json``) to explain a
 # cell's result; not among the 10 cells. ``minatar-train-freq-4``: the DQN making one update per
 # 4 steps, as ``rainbow-minatar`` does (and "Revisiting Rainbow"'s DQN did), where ``minatar``
-# makes one per step: with it, the pair also compares at one replay ratio.
-CONTROLS = {"minatar-train-freq-4": ("minatar", ("--loop.train-freq", "4"))}
+# makes one per step: with it, the pair also compares at one replay ratio. ``rainbow-minatar-train-
+# freq-1``: the other way to one ratio, Rainbow making one update per step as ``minatar`` does (4x
+# its updates; the target still synced every 250 updates, as the DQN control keeps its 1000).
+CONTROLS = {
+    "minatar-train-freq-4": ("minatar", ("--loop.train-freq", "4")),
+    "rainbow-minatar-train-freq-1": ("rainbow-minatar", ("--loop.train-freq", "1")),
+}
 RUNS = {preset: (preset, ()) for preset in PRESETS} | CONTROLS  # name -> (preset, flags)
 NUM_SEEDS, TOTAL_STEPS, EVAL_EVERY = 4, 1_000_000, 50_000
 NOT_LEARNING = ("out", "checkpoint_every", "checkpoint_keep", "tensorboard")  # TrainConfig fields
