@@ -170,7 +170,8 @@ PRESETS["rainbow"] = TrainConfig(
 # no hidden layer and [-100, 100]. MinAtar's rewards are 0 or 1 per step, as clipped Atari's, and
 # its episodes' discounted returns-to-go are about 0.3-3: on [-100, 100] the atoms are 4 apart, so
 # every value lies between the atoms 0 and 4 (the ``wide-support`` red flag; Benchmarks, MinAtar,
-# has the Asterix runs that showed it).
+# has the Asterix runs that showed it). A game played well can pass 10 (SpaceInvaders' best seed:
+# ``narrow-support`` late in its 1M-step cell).
 PRESETS["rainbow-minatar"] = TrainConfig(
     env_id="MinAtar/Breakout-v1",
     num_seeds=4,
