@@ -41,9 +41,9 @@ CELLS = tuple((game, preset) for game in GAMES for preset in PRESETS)  # each ga
 # Controls: a preset with flags, trained and stored as a cell is (``GAME-NAME.json``) to explain a
 # cell's result; not among the 10 cells. ``minatar-train-freq-4``: the DQN making one update per
 # 4 steps, as ``rainbow-minatar`` does (and "Revisiting Rainbow"'s DQN did), where ``minatar``
-# makes one per step: with it, the pair also compares at one replay ratio. ``rainbow-minatar-train-
-# freq-1``: the other way to one ratio, Rainbow making one update per step as ``minatar`` does (4x
-# its updates; the target still synced every 250 updates, as the DQN control keeps its 1000).
+# makes one per step: with it, the pair also compares at one replay ratio. The other way to one
+# ratio is ``rainbow-minatar-train-freq-1``: Rainbow making one update per step, as ``minatar``
+# does (4x its updates; the target still synced every 250 updates, as the DQN control keeps 1000).
 CONTROLS = {
     "minatar-train-freq-4": ("minatar", ("--loop.train-freq", "4")),
     "rainbow-minatar-train-freq-1": ("rainbow-minatar", ("--loop.train-freq", "1")),
