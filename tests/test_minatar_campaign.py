@@ -172,3 +172,16 @@ def test_a_control_trains_its_preset_with_its_flags_and_reports_beside_the_cells
     out = capsys.readouterr().out
     assert "| Breakout-v1 | `minatar-train-freq-4` | 4 x 1,000,000 | 6.50 (" in out
     assert "cells done: 0 of 10" in out
+
+
+def test_every_cell_and_control_resolves_and_a_control_differs_from_its_preset_only_by_its_flags(campaign):
+    """A control whose flags ``jaxdqn train`` rejects would fail only once a session starts it;
+    each resolves here, to its preset's settings changed where its flags say."""
+    for game in campaign.GAMES:
+        for name, (preset, _) in campaign.RUNS.items():
+            settings = campaign.current_settings(game, name)
+            assert settings["env_id"] == f"MinAtar/{game}" and settings["total_steps"] == campaign.TOTAL_STEPS
+            changed = campaign.changed_settings(campaign.current_settings(game, preset), settings)
+            assert changed == ([] if name == preset else ["loop.train_freq"]), (game, name, changed)
+    assert campaign.current_settings("Breakout-v1", "rainbow-minatar-train-freq-1")["loop"]["train_freq"] == 1
+    assert campaign.current_settings("Breakout-v1", "minatar-train-freq-4")["loop"]["train_freq"] == 4
