@@ -49,6 +49,13 @@ CONTROLS = {
     "rainbow-minatar-train-freq-1": ("rainbow-minatar", ("--loop.train-freq", "1")),
 }
 RUNS = {preset: (preset, ()) for preset in PRESETS} | CONTROLS  # name -> (preset, flags)
+# The report's counts of games where the second is at or above the first: the presets (the issue's
+# comparison), then the pairs that make one update per step and one per 4 steps.
+COMPARISONS = (
+    ("minatar", "rainbow-minatar"),
+    ("minatar", "rainbow-minatar-train-freq-1"),
+    ("minatar-train-freq-4", "rainbow-minatar"),
+)
 NUM_SEEDS, TOTAL_STEPS, EVAL_EVERY = 4, 1_000_000, 50_000
 NOT_LEARNING = ("out", "checkpoint_every", "checkpoint_keep", "tensorboard")  # TrainConfig fields
 RESULTS = Path(__file__).resolve().parent / "results" / "minatar"
@@ -226,7 +233,7 @@ def report(plots: bool = True) -> None:
         "/ 5M frames | wall (s) | SPS | commit |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    pairs, stale = [], {}
+    stale, current = {}, {}
     for game in GAMES:
         cells = {name: json.loads(cell_file(game, name).read_text()) for name in RUNS if cell_file(game, name).exists()}
         for name, cell in cells.items():
@@ -240,8 +247,7 @@ def report(plots: bool = True) -> None:
                 f"{PAPER_DQN[game][0]:g} / {PAPER_DQN[game][1]:g} | {cell['wall_s']:.0f} | {cell['sps']:,.0f} | "
                 f"`{cell['commit'][:7]}` |"
             )
-        if all(preset in cells and not stale[game, preset] for preset in PRESETS):
-            pairs.append([np.mean(cells[preset]["final_eval_return"]) for preset in PRESETS])
+        current |= {(game, name): cell for name, cell in cells.items() if not stale[game, name]}
         if cells and plots:
             fig = new_figure((6, 4))
             ax = fig.subplots()
@@ -254,9 +260,18 @@ def report(plots: bool = True) -> None:
             ax.legend(loc="lower right")
             name = f"minatar_{game.split('-')[0].lower()}.png"
             print(f"  plot: {save_figure(fig, PLOTS / name, dpi=110)}")
-    dqn, rainbow = PRESETS
-    at_or_above = sum(mean_rainbow >= mean_dqn for mean_dqn, mean_rainbow in pairs)
-    print(f"`{rainbow}` at or above `{dqn}` (final mean): {at_or_above} of {len(pairs)} games with both cells current")
+    for first, second in COMPARISONS:
+        pairs = [
+            (current[game, first], current[game, second])
+            for game in GAMES
+            if {(game, first), (game, second)} <= current.keys()
+        ]
+        final = sum(np.mean(b["final_eval_return"]) >= np.mean(a["final_eval_return"]) for a, b in pairs)
+        late = sum(late_mean(b) >= late_mean(a) for a, b in pairs)
+        print(
+            f"`{second}` at or above `{first}` (final mean): {final} of {len(pairs)} games with both cells current; "
+            f"last 8 evals: {late} of {len(pairs)}"
+        )
     missing = [f"{g} {p}" for g, p in CELLS if not cell_file(g, p).exists()]
     stale_cells = sum(bool(stale.get(cell)) for cell in CELLS)
     print(

@@ -98,6 +98,25 @@ def test_the_report_counts_the_games_where_rainbow_is_at_or_above_dqn(campaign, 
     assert "`rainbow-minatar` at or above `minatar` (final mean): 2 of 3 games" in capsys.readouterr().out
 
 
+def test_the_report_compares_at_one_replay_ratio_too_on_final_and_late_means(campaign, capsys):
+    campaign.RESULTS.mkdir(parents=True)
+    runs = {  # name -> (final, the last 8 evaluations' level)
+        "minatar": (12.0, 9.0),
+        "rainbow-minatar": (7.0, 6.0),
+        "rainbow-minatar-train-freq-1": (11.0, 10.0),
+        "minatar-train-freq-4": (8.0, 5.0),
+    }
+    for name, (final, late) in runs.items():
+        cell = finished_cell(campaign, [final] * 4, curve=[[late] * 7 + [final]] * 4, name=name)
+        campaign.cell_file("Breakout-v1", name).write_text(json.dumps(cell))
+    campaign.report(plots=False)
+    out = capsys.readouterr().out
+    counts = "(final mean): {} of 1 games with both cells current; last 8 evals: {} of 1"
+    assert "`rainbow-minatar` at or above `minatar` " + counts.format(0, 0) in out
+    assert "`rainbow-minatar-train-freq-1` at or above `minatar` " + counts.format(0, 1) in out
+    assert "`rainbow-minatar` at or above `minatar-train-freq-4` " + counts.format(0, 1) in out
+
+
 def test_a_cell_whose_preset_changed_since_is_stale_reported_and_rerun_next(campaign, capsys):
     campaign.RESULTS.mkdir(parents=True)
     for game, preset in campaign.CELLS:
