@@ -204,3 +204,4 @@ def test_every_cell_and_control_resolves_and_a_control_differs_from_its_preset_o
             assert changed == ([] if name == preset else ["loop.train_freq"]), (game, name, changed)
     assert campaign.current_settings("Breakout-v1", "rainbow-minatar-train-freq-1")["loop"]["train_freq"] == 1
     assert campaign.current_settings("Breakout-v1", "minatar-train-freq-4")["loop"]["train_freq"] == 4
+    assert {name for pair in campaign.COMPARISONS for name in pair} <= campaign.RUNS.keys()  # no silent 0 of 0
