@@ -52,7 +52,7 @@ RUNS = {preset: (preset, ()) for preset in PRESETS} | CONTROLS  # name -> (prese
 # The report's counts of games where the second is at or above the first: the presets (the issue's
 # comparison), then the pairs that make one update per step and one per 4 steps.
 COMPARISONS = (
-    ("minatar", "rainbow-minatar"),
+    PRESETS,
     ("minatar", "rainbow-minatar-train-freq-1"),
     ("minatar-train-freq-4", "rainbow-minatar"),
 )
