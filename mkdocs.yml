@@ -87,6 +87,7 @@ nav:
   - Benchmarks:
       - benchmarks/RESULTS.md
       - C51 and Rainbow: benchmarks/rainbow.md
+      - MinAtar, Rainbow against DQN: benchmarks/minatar.md
       - The CartPole study: benchmarks/study_cartpole.md
   - API reference:
       - api/index.md
