@@ -131,6 +131,33 @@ def test_importance_weights_scale_the_loss():
     assert float(m1["loss"]) == pytest.approx(float(jnp.mean(0.5 * td**2)), rel=1e-5)
 
 
+def compiled_flops(fn, *args) -> float:
+    """XLA's count of ``fn(*args)``'s floating-point operations, compiled for this backend."""
+    analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+    return (analysis[0] if isinstance(analysis, list) else analysis)["flops"]
+
+
+@pytest.mark.parametrize("distributional", [False, True], ids=["scalar", "categorical"])
+def test_double_q_learning_costs_one_forward_pass_more_than_q_learning(distributional):
+    """The selector's pass gets no backward pass: Double DQN's gradient costs Q-learning's plus
+    one forward pass of the network, not a forward and backward pass over twice the rows."""
+    network = NetworkConfig(hidden_sizes=(32, 32), distributional=distributional, num_atoms=11, v_min=-5.0, v_max=5.0)
+    batch = random_batch(jax.random.key(1), batch_size=64)
+    flops = {}
+    for double in (False, True):
+        agent = build(AgentConfig(double=double), network)
+        state = agent.init(jax.random.key(0), jnp.zeros(4))
+
+        def loss(params, agent=agent, state=state):
+            per_sample, _, _ = agent.learner.loss(params, state.target_params, batch, None, state.learner_hyper)
+            return per_sample.mean()
+
+        flops[double] = compiled_flops(jax.grad(loss), state.params)
+    forward = compiled_flops(lambda params: agent.q_values(params, batch.obs_t), state.params)
+    assert forward > 0
+    assert flops[True] - flops[False] == pytest.approx(forward, rel=0.1)
+
+
 @pytest.mark.parametrize(
     "agent_cfg, dueling",
     [

@@ -88,6 +88,16 @@ def pass_keys(key, count: int) -> tuple:
     return tuple(jax.random.split(key, count))
 
 
+def selector_q_values(q_values: Callable, params, obs_t, key):
+    """Double Q-learning's selector: the online network's ``q(obs_t) [B, A]``, with no gradient.
+
+    It is a pass of its own over ``stop_gradient(params)``, so the update's backward pass leaves
+    it out. Folded into the online pass over ``obs_tm1`` (one pass over both batches), it would
+    not: the backward would run over its rows too, their zero cotangents an array like any other.
+    """
+    return q_values(jax.lax.stop_gradient(params), obs_t, key)
+
+
 def q_learning_loss(
     params,
     target_params,
@@ -111,20 +121,13 @@ def q_learning_loss(
     """
     online_key, selector_key, target_key = pass_keys(key, 3)
     q_t_value = q_values(target_params, batch.obs_t, target_key)
+    q_tm1 = q_values(params, batch.obs_tm1, online_key)
     if double:
-        if key is None:  # one online pass over both observation batches
-            q_tm1, q_t_selector = jnp.split(q_values(params, jnp.concatenate([batch.obs_tm1, batch.obs_t])), 2)
-        else:
-            q_tm1, q_t_selector = (
-                q_values(params, batch.obs_tm1, online_key),
-                q_values(params, batch.obs_t, selector_key),
-            )
-        # the selector gets no gradient
+        q_t_selector = selector_q_values(q_values, params, batch.obs_t, selector_key)
         td = jax.vmap(targets.double_q_learning)(
-            q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value, jax.lax.stop_gradient(q_t_selector)
+            q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value, q_t_selector
         )
     else:
-        q_tm1 = q_values(params, batch.obs_tm1, online_key)
         td = jax.vmap(targets.q_learning)(q_tm1, batch.a_tm1, batch.r_t, batch.discount_t, q_t_value)
     td_abs = jnp.abs(td)
     metrics = {**value_metrics(q_tm1), "td_abs_mean": jnp.mean(td_abs)}
@@ -154,7 +157,7 @@ def categorical_loss(params, target_params, batch: Batch, key, hyper: Mapping, *
     logits_tm1 = q_values.logits(params, batch.obs_tm1, online_key)
     logits_t = q_values.logits(target_params, batch.obs_t, target_key)
     if double:
-        q_t_selector = jax.lax.stop_gradient(q_values(params, batch.obs_t, selector_key))
+        q_t_selector = selector_q_values(q_values, params, batch.obs_t, selector_key)
         cross_entropy = jax.vmap(targets.categorical_double_q_learning, in_axes=(None, 0, 0, 0, 0, None, 0, 0))(
             atoms, logits_tm1, batch.a_tm1, batch.r_t, batch.discount_t, atoms, logits_t, q_t_selector
         )
