@@ -394,6 +394,10 @@ class TrainConfig:
     """Env steps per seed."""
     seed: int = 1
     """Run seed: seed s of the run uses key fold_in(key(seed), s) and env seeds derived from it."""
+    first_seed: int = 0
+    """Index of the run's first seed: it trains seeds first_seed .. first_seed + num_seeds - 1,
+    each with the key, envs and row labels it has in a run of more seeds. So seeds can be added
+    to a comparison later, or one run's seeds trained as separate runs, and the runs add up."""
     out: str | None = None
     """Output folder for config.json, metrics.jsonl, summary.json and checkpoints/ (None: write
     nothing)."""
@@ -421,6 +425,7 @@ class TrainConfig:
         require_int("num_envs", self.num_envs, 1)
         require_int("total_steps", self.total_steps, 1)
         require_int("seed", self.seed, 0)
+        require_int("first_seed", self.first_seed, 0)
         if self.schedule_steps is not None:
             require_int("schedule_steps", self.schedule_steps, 1)
         require_int("checkpoint_every", self.checkpoint_every, 0)

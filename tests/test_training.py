@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import envs_for_tests
+import jax
 import numpy as np
 import pytest
 from compile_logs import compile_records, logs_compiles_in_every_thread
@@ -169,6 +170,7 @@ def test_cartpole_preset_is_cleanrl():
         (lambda: ExplorationConfig(end_e=1.5), r"end_e=1.5 is invalid"),
         (lambda: LoopConfig(train_freq=0), r"train_freq=0 is invalid"),
         (lambda: small(num_seeds=0), r"num_seeds=0 is invalid"),
+        (lambda: small(first_seed=-1), r"first_seed=-1 is invalid.*>= 0"),
     ],
 )
 def test_bad_input_is_rejected_before_compute(make, match):
@@ -392,3 +394,24 @@ def test_an_unknown_sampler_in_the_config_is_refused_before_training():
         train(small(replay=ReplayConfig(capacity=1000, batch_size=16, mode="newest")), progress=False)
     with pytest.raises(ValueError, match="mode='' is invalid: name a sampler"):
         ReplayConfig(mode="")
+
+
+def test_a_run_of_later_seeds_repeats_those_seeds_of_a_run_of_all_of_them(tmp_path):
+    """``first_seed``: seed 1 trained alone is seed 1 of a 2-seed run, its key, envs, updates
+    and row labels; so one run's seeds may be trained as separate runs."""
+    loop = LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=150, eval_episodes=2)
+    both = train(small(loop=loop, out=str(tmp_path / "both")), progress=False)
+    alone = train(small(loop=loop, num_seeds=1, first_seed=1, out=str(tmp_path / "alone")), progress=False)
+
+    def rows(run, seed):
+        lines = (tmp_path / run / "metrics.jsonl").read_text().splitlines()
+        return [row for row in map(json.loads, lines) if row["seed"] == seed]
+
+    assert rows("alone", 0) == [] and len(rows("alone", 1)) == len(rows("both", 1)) > 0
+    for got, want in zip(rows("alone", 1), rows("both", 1)):
+        assert got.keys() == want.keys()
+        for key in want:
+            np.testing.assert_allclose(got[key], want[key], rtol=1e-5, err_msg=f"{key} at step {want['step']}")
+    np.testing.assert_allclose(alone.summary["final_eval_return"], both.summary["final_eval_return"][1:])
+    for got, want in zip(jax.tree.leaves(alone.state.agent.params), jax.tree.leaves(both.state.agent.params)):
+        np.testing.assert_allclose(np.asarray(got)[0], np.asarray(want)[1], rtol=1e-5, atol=1e-7)

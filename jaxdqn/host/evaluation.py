@@ -106,7 +106,10 @@ def evaluate_run(
     finally:
         checkpoints.close()
     groups = len(settings or [{}])
-    envs = HostEnvs(cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=groups, training=False, env_cfg=cfg.env)
+    envs = HostEnvs(
+        cfg.env_id, cfg.num_seeds, episodes, seed=seed, groups=groups, training=False, first_seed=cfg.first_seed,
+        env_cfg=cfg.env,
+    )  # fmt: skip
     try:
         with make_env(cfg.env_id, training=True, env_cfg=cfg.env) as trained_on:  # what the network was built for
             check_same_observations(cfg.env_id, trained_on.observation_space, envs.observation_space)

@@ -448,7 +448,8 @@ def run(cfg: TrainConfig, *, resuming: bool, progress: bool = True, settings: li
     settings = settings if is_sweep else [{}]
     if not settings:
         raise ValueError("settings=[] is invalid: a sweep needs at least one setting.")
-    first_seed, num_seeds = distributed.seed_block(cfg.num_seeds)
+    block_start, num_seeds = distributed.seed_block(cfg.num_seeds)
+    first_seed = cfg.first_seed + block_start  # this process's first seed, in the run's numbering
     local = dataclasses.replace(cfg, num_seeds=num_seeds)  # this process's seeds
     values = member_values(local, settings)  # validates every setting before any compute
     num_members = len(settings) * num_seeds
