@@ -13,8 +13,14 @@ results. A cell is stale once the settings its preset resolves to differ from th
     pip install -e ".[bench,minatar]"
     python benchmarks/minatar.py --cell Breakout-v1 minatar   # one cell (continues its run folder)
     python benchmarks/minatar.py --cell Breakout-v1 minatar-train-freq-4   # a control (CONTROLS)
+    python benchmarks/minatar.py --cell Freeway-v1 rainbow-minatar-train-freq-1 --seeds 0 1   # a part: seeds 0, 1
     python benchmarks/minatar.py --next                        # the first missing cell, else the first stale one
     python benchmarks/minatar.py                               # the table and one PNG per game, from the JSON files
+
+A cell that does not fit in a session is trained in parts: ``--seeds`` trains those of its 4
+seeds alone (``jaxdqn train --first-seed``: each seed's key and envs are those it has in the whole
+cell), into ``ROOT/NAME/GAME-seeds-A-B``, and writes ``results/minatar/parts/GAME-NAME-seeds-A-B.json``.
+Once the parts hold every seed once, they are merged into the cell's JSON (``merge_parts``).
 
 The cell process runs at low priority (``--nice``, default 19); pause it (SIGSTOP, e.g. with
 ``benchmarks/minatar_speed.py --pause-pid``) while timing anything.
@@ -77,11 +83,21 @@ def cell_file(game: str, name: str) -> Path:
     return RESULTS / f"{game}-{name}.json"
 
 
-def train_flags(game: str, name: str) -> list[str]:
-    """The ``jaxdqn train`` flags of a cell or control ``name`` on ``game``, less ``--out``."""
+def seeds_label(seeds: range) -> str:
+    return f"seeds-{seeds[0]}-{seeds[-1]}"
+
+
+def part_file(game: str, name: str, seeds: range) -> Path:
+    return RESULTS / "parts" / f"{game}-{name}-{seeds_label(seeds)}.json"
+
+
+def train_flags(game: str, name: str, seeds: range = range(NUM_SEEDS)) -> list[str]:
+    """The ``jaxdqn train`` flags of a cell or control ``name`` on ``game``, less ``--out``; of its
+    part of ``seeds`` (consecutive) where they are not all of them."""
     preset, flags = RUNS[name]
+    block = ("--num-seeds", str(len(seeds))) + (("--first-seed", str(seeds[0])) if seeds[0] else ())
     return [
-        *("--preset", preset, "--env-id", f"MinAtar/{game}", "--num-seeds", str(NUM_SEEDS)),
+        *("--preset", preset, "--env-id", f"MinAtar/{game}", *block),
         *("--total-steps", str(TOTAL_STEPS), "--loop.eval-every", str(EVAL_EVERY), *flags),
     ]
 
@@ -92,11 +108,12 @@ def learning_settings(config: dict) -> dict:
     return {key: value for key, value in json.loads(json.dumps(config)).items() if key not in NOT_LEARNING}
 
 
-def current_settings(game: str, name: str) -> dict:
-    """The settings a cell of ``name`` on ``game`` trains with under this tree's code."""
+def current_settings(game: str, name: str, seeds: range = range(NUM_SEEDS)) -> dict:
+    """The settings a cell of ``name`` on ``game`` (its part of ``seeds``) trains with under this
+    tree's code."""
     from jaxdqn.cli import parse_train_config
 
-    return learning_settings(dataclasses.asdict(parse_train_config(train_flags(game, name))))
+    return learning_settings(dataclasses.asdict(parse_train_config(train_flags(game, name, seeds))))
 
 
 def changed_settings(recorded: dict, current: dict, prefix: str = "") -> list[str]:
@@ -122,14 +139,14 @@ def stale_because(game: str, name: str) -> list[str]:
     return changed_settings(cell["settings"], current_settings(game, name))
 
 
-def train_cell(game: str, name: str, out: Path, nice: int) -> None:
-    """Train the cell or control ``name`` into ``out``, continuing a run that was stopped; low
-    priority. A run folder trained with other settings is refused (it would stand for a cell it
-    is not)."""
+def train_cell(game: str, name: str, out: Path, nice: int, seeds: range = range(NUM_SEEDS)) -> None:
+    """Train the cell or control ``name`` (its part of ``seeds``) into ``out``, continuing a run
+    that was stopped; low priority. A run folder trained with other settings is refused (it would
+    stand for a cell it is not)."""
     from jaxdqn.host.runs import read_config
 
     if (out / "config.json").exists():
-        changed = changed_settings(learning_settings(read_config(out)), current_settings(game, name))
+        changed = changed_settings(learning_settings(read_config(out)), current_settings(game, name, seeds))
         if changed:
             raise SystemExit(
                 f"{out}: trained with other settings than {name} on {game} has now ({', '.join(changed)}); "
@@ -138,7 +155,7 @@ def train_cell(game: str, name: str, out: Path, nice: int) -> None:
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not (out / "summary.json").exists():
         command = ["jaxdqn", "train", "--resume", str(out)]
     elif not (out / "summary.json").exists():
-        command = ["jaxdqn", "train", *train_flags(game, name), "--out", str(out)]
+        command = ["jaxdqn", "train", *train_flags(game, name, seeds), "--out", str(out)]
     else:
         return
     print("$", " ".join(command), flush=True)
@@ -205,15 +222,70 @@ def cell_result(game: str, name: str, out: Path, code: dict) -> dict:
     }
 
 
-def run_cell(game: str, name: str, root: Path, nice: int) -> Path:
-    out = root / name / game
+def run_cell(game: str, name: str, root: Path, nice: int, seeds: range = range(NUM_SEEDS)) -> Path:
+    """Train the cell (or its part of ``seeds``) and write its JSON; a part is merged into the
+    cell's JSON once the parts hold every seed."""
+    whole = seeds == range(NUM_SEEDS)
+    out = root / name / (game if whole else f"{game}-{seeds_label(seeds)}")
     code = commit()  # before training: the code this process trains with
-    train_cell(game, name, out, nice)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = cell_file(game, name)
+    train_cell(game, name, out, nice, seeds)
+    path = cell_file(game, name) if whole else part_file(game, name, seeds)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(cell_result(game, name, out, code), indent=1) + "\n")
     print(f"wrote {path}", flush=True)
+    if not whole and (merged := merge_parts(game, name)) is not None:
+        cell_file(game, name).write_text(json.dumps(merged, indent=1) + "\n")
+        print(f"wrote {cell_file(game, name)}, merged from its parts", flush=True)
     return path
+
+
+SEED_BLOCK = ("num_seeds", "first_seed")  # the settings in which a cell's parts differ from it
+
+
+def merge_parts(game: str, name: str) -> dict | None:
+    """The cell ``name`` on ``game`` made of its parts' JSON files, once they hold each of its
+    seeds once (else ``None``): the seeds' results in seed order, the parts' wall time summed,
+    the settings of the whole cell (``SEED_BLOCK`` aside, the parts' must agree) and each part's
+    code and machine under ``parts``."""
+    parts = [json.loads(path.read_text()) for path in sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json"))]
+    parts.sort(key=lambda part: part["settings"].get("first_seed", 0))
+    seeds = [part["settings"].get("first_seed", 0) + i for part in parts for i in range(part["num_seeds"])]
+    if seeds != list(range(NUM_SEEDS)):
+        return None
+    shared = [{k: v for k, v in part["settings"].items() if k not in SEED_BLOCK} for part in parts]
+    if any(changed_settings(shared[0], other) for other in shared[1:]):
+        raise SystemExit(f"the parts of {name} on {game} were trained with different settings; rerun the odd one")
+    first = parts[0]
+
+    def joined(curve: str, key: str) -> dict:
+        steps = sorted(set.intersection(*(set(part[curve]["step"]) for part in parts)))
+        rows = [row for part in parts for row in pick_steps(part[curve], key, steps)]
+        return {"step": steps, key: rows}
+
+    wall = sum(part["wall_s"] for part in parts)
+    return {
+        **{key: first[key] for key in ("game", "preset", "control", "flags", "total_steps") if key in first},
+        "num_seeds": NUM_SEEDS,
+        "final_eval_return": [value for part in parts for value in part["final_eval_return"]],
+        "eval_curve": joined("eval_curve", "eval_return"),
+        "train_curve": joined("train_curve", "episodic_return"),
+        "settings": {**shared[0], "num_seeds": NUM_SEEDS, "first_seed": 0},
+        "wall_s": round(wall, 1),
+        "sps": round(NUM_SEEDS * first["total_steps"] / wall, 1),
+        **{key: first[key] for key in ("commit", "jaxdqn", "minatar", "machine")},
+        "finished": max(part["finished"] for part in parts),
+        "parts": [
+            {"seeds": [part["settings"].get("first_seed", 0), part["num_seeds"]], "wall_s": part["wall_s"]}
+            | {key: part[key] for key in ("sps", "commit", "machine", "finished")}
+            for part in parts
+        ],
+    }
+
+
+def pick_steps(curve: dict, key: str, steps: list[int]) -> list[list[float]]:
+    """A curve's rows (one per seed) at ``steps`` only."""
+    columns = [curve["step"].index(step) for step in steps]
+    return [[row[column] for column in columns] for row in curve[key]]
 
 
 def late_mean(cell: dict, evaluations: int = 8) -> float:
@@ -291,14 +363,25 @@ def main() -> None:
     parser.add_argument(
         "--next", action="store_true", help="run the first cell without a JSON file, else the first stale one"
     )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", metavar="SEED", help="with --cell: train only these consecutive seeds (a part)"
+    )
     parser.add_argument("--root", type=Path, default=Path("runs/minatar"), help="the cells' run folders")
     parser.add_argument("--nice", type=int, default=19, help="the cell process's niceness")
     args = parser.parse_args()
+    if args.seeds and not args.cell:
+        parser.error("--seeds needs --cell GAME NAME: the seeds of which cell")
     if args.cell:
         game, name = args.cell
         if game not in GAMES or name not in RUNS:
             parser.error(f"--cell {game} {name}: not a cell or control; games {GAMES}, names {tuple(RUNS)}")
-        run_cell(game, name, args.root, args.nice)
+        seeds = range(NUM_SEEDS)
+        if args.seeds:
+            seeds = range(args.seeds[0], args.seeds[-1] + 1)
+            if list(seeds) != args.seeds or not set(seeds) <= set(range(NUM_SEEDS)):
+                given = " ".join(map(str, args.seeds))
+                parser.error(f"--seeds {given}: give consecutive seeds of 0 .. {NUM_SEEDS - 1}, e.g. --seeds 0 1")
+        run_cell(game, name, args.root, args.nice, seeds)
     elif args.next:
         todo = [cell for cell in CELLS if not cell_file(*cell).exists()]
         todo = todo or [cell for cell in CELLS if stale_because(*cell)]
