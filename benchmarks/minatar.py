@@ -253,8 +253,12 @@ def merge_parts(game: str, name: str) -> dict | None:
     if seeds != list(range(NUM_SEEDS)):
         return None
     shared = [{k: v for k, v in part["settings"].items() if k not in SEED_BLOCK} for part in parts]
-    if any(changed_settings(shared[0], other) for other in shared[1:]):
-        raise SystemExit(f"the parts of {name} on {game} were trained with different settings; rerun the odd one")
+    changed = sorted({key for other in shared[1:] for key in changed_settings(shared[0], other)})
+    if changed:
+        raise SystemExit(
+            f"the parts of {name} on {game} were trained with different settings ({', '.join(changed)}); "
+            "rerun the odd one"
+        )
     first = parts[0]
 
     def joined(curve: str, key: str) -> dict:

@@ -205,3 +205,66 @@ def test_every_cell_and_control_resolves_and_a_control_differs_from_its_preset_o
     assert campaign.current_settings("Breakout-v1", "rainbow-minatar-train-freq-1")["loop"]["train_freq"] == 1
     assert campaign.current_settings("Breakout-v1", "minatar-train-freq-4")["loop"]["train_freq"] == 4
     assert {name for pair in campaign.COMPARISONS for name in pair} <= campaign.RUNS.keys()  # no silent 0 of 0
+
+
+def finished_part(campaign, seeds: range, final: list[float], game="Freeway-v1", name="rainbow-minatar") -> dict:
+    """The JSON of ``name``'s part of ``seeds`` on ``game`` (``cell_result``'s fields), whose
+    seed ``s`` evaluates ``final[i]`` at 1M steps and ``s`` at 500k."""
+    steps = [500_000, 1_000_000]
+    return {
+        **finished_cell(campaign, final, [[float(s), value] for s, value in zip(seeds, final)], game, name),
+        "settings": campaign.current_settings(game, name, seeds),
+        "num_seeds": len(seeds),
+        "train_curve": {"step": steps, "episodic_return": [[float(s), 2.0 * s] for s in seeds]},
+        "wall_s": 1000.0 * len(seeds),
+        "jaxdqn": "0.3.0",
+        "minatar": "1.0.15",
+        "machine": {"cpu": "x"},
+        "finished": f"2026-12-2{seeds[0]}",
+    }
+
+
+def test_a_part_of_a_cell_trains_its_seeds_alone_with_the_keys_they_have_in_the_cell(campaign):
+    flags = campaign.train_flags("Freeway-v1", "rainbow-minatar-train-freq-1", range(2, 3))
+    assert flags[flags.index("--num-seeds") + 1] == "1" and flags[flags.index("--first-seed") + 1] == "2"
+    assert "--first-seed" not in campaign.train_flags("Freeway-v1", "rainbow-minatar-train-freq-1", range(0, 2))
+    whole = campaign.current_settings("Freeway-v1", "minatar")
+    assert (whole["num_seeds"], whole["first_seed"]) == (4, 0)
+    part = campaign.current_settings("Freeway-v1", "minatar", range(2, 4))
+    assert (part["num_seeds"], part["first_seed"]) == (2, 2)
+    assert campaign.changed_settings(whole, part) == ["first_seed", "num_seeds"]
+
+
+def test_parts_holding_every_seed_once_merge_into_the_cell(campaign, capsys):
+    parts = campaign.RESULTS / "parts"
+    parts.mkdir(parents=True)
+    for seeds, final in ((range(2, 3), [30.0]), (range(0, 2), [10.0, 20.0])):
+        campaign.part_file("Freeway-v1", "rainbow-minatar", seeds).write_text(
+            json.dumps(finished_part(campaign, seeds, final))
+        )
+    assert campaign.merge_parts("Freeway-v1", "rainbow-minatar") is None  # seed 3 is missing
+    last = finished_part(campaign, range(3, 4), [40.0])
+    campaign.part_file("Freeway-v1", "rainbow-minatar", range(3, 4)).write_text(json.dumps(last))
+    cell = campaign.merge_parts("Freeway-v1", "rainbow-minatar")
+    assert cell["final_eval_return"] == [10.0, 20.0, 30.0, 40.0] and cell["num_seeds"] == 4
+    assert cell["eval_curve"] == {"step": [500_000, 1_000_000], "eval_return": [[0, 10], [1, 20], [2, 30], [3, 40]]}
+    assert cell["train_curve"]["episodic_return"] == [[0, 0], [1, 2], [2, 4], [3, 6]]
+    assert cell["wall_s"] == 4000.0 and cell["sps"] == 1000.0
+    assert [part["seeds"] for part in cell["parts"]] == [[0, 2], [2, 1], [3, 1]]
+    assert cell["finished"] == "2026-12-23"
+    campaign.cell_file("Freeway-v1", "rainbow-minatar").write_text(json.dumps(cell))
+    assert campaign.stale_because("Freeway-v1", "rainbow-minatar") == []  # the whole cell's settings
+    campaign.report(plots=False)
+    assert "| Freeway-v1 | `rainbow-minatar` | 4 x 1,000,000 | 25.00 (" in capsys.readouterr().out
+
+
+def test_parts_trained_with_different_settings_are_not_merged(campaign):
+    (campaign.RESULTS / "parts").mkdir(parents=True)
+    for seeds in (range(0, 2), range(2, 4)):
+        part = finished_part(campaign, seeds, [1.0, 2.0])
+        if seeds[0]:
+            part["settings"]["optim"]["learning_rate"] *= 2
+        campaign.part_file("Freeway-v1", "rainbow-minatar", seeds).write_text(json.dumps(part))
+    refused = r"parts of rainbow-minatar on Freeway-v1 were trained with different settings \(optim.learning_rate\)"
+    with pytest.raises(SystemExit, match=refused):
+        campaign.merge_parts("Freeway-v1", "rainbow-minatar")
