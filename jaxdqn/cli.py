@@ -448,7 +448,11 @@ def parse_compare(argv: list[str]) -> argparse.Namespace:
         "share the env and the evaluation steps.",
     )
     parser.add_argument(
-        "run_dirs", nargs="+", metavar="RUN_OR_SWEEP", help="run folders (jaxdqn train --out, jaxdqn sweep --out)"
+        "run_dirs",
+        nargs="+",
+        metavar="RUN_OR_SWEEP",
+        help="run folders (jaxdqn train --out, jaxdqn sweep --out); A+B is one entry of runs A and B, parts of one "
+        "run's seeds (jaxdqn train --first-seed)",
     )
     parser.add_argument(
         "--metric",

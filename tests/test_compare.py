@@ -388,3 +388,24 @@ def test_load_run_reads_a_tabular_run_and_refuses_what_is_not_a_run(tmp_path):
     (tmp_path / "half" / "config.json").write_text("{}")
     with pytest.raises(ValueError, match=r"'.*half' is not a run folder: it has no metrics.jsonl"):
         load_run(tmp_path / "half")
+
+
+def test_runs_of_later_seeds_pool_with_a_run_into_one_entry(runs, capsys):
+    """``A+B``: runs of one config holding distinct seeds (``--first-seed``) are one entry, their
+    seeds in seed order; runs of other configs, or holding a seed twice, are refused by name."""
+    from jaxdqn.host.training import train
+
+    root = runs["root"]
+    late = train(counting_config(num_seeds=2, first_seed=3, loop=LOOP, out=str(root / "late")), progress=False)
+    for pooled in (f"{root / 'a'}+{root / 'late'}", f"{root / 'late'}+{root / 'a'}"):
+        status, out, _ = run_cli(capsys, pooled, "--json")
+        assert status == 0
+        (entry,) = json.loads(out)["entries"]
+        assert entry["num_seeds"] == 5 and entry["label"] in ("a+late", "late+a")
+        want = runs["a"].summary["final_eval_return"] + late.summary["final_eval_return"]
+        np.testing.assert_allclose(entry["scores"], want)
+        assert entry["run_dir"] == f"{root / 'a'}+{root / 'late'}"
+    status, _, err = run_cli(capsys, f"{root / 'a'}+{root / 'b'}")
+    assert status == 2 and "differ in optim.learning_rate: pool only runs of one config" in err
+    status, _, err = run_cli(capsys, f"{root / 'a'}+{root / 'a'}")
+    assert status == 2 and "holds seed 0 again: pool runs of distinct seeds" in err

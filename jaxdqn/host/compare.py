@@ -31,6 +31,11 @@ scipy's and numpy's (``jaxdqn.host.metrics``), tested against rliable's on the s
 
 Entries of different envs or different evaluation steps are refused, naming both, before any
 statistics.
+
+Runs that hold parts of one run's seeds (``jaxdqn train --first-seed``: seeds added later, or one
+run's seeds trained as separate runs) make one entry when given joined by ``+``
+(``runs/dqn-0-3+runs/dqn-4-7``): their seeds together, in seed order. They must share their
+config but for the seeds and where they were written, and hold no seed twice.
 """
 
 from __future__ import annotations
@@ -56,7 +61,7 @@ class Entry:
     """One compared entry: a run, or one setting of a sweep."""
 
     label: str
-    run_dir: Path
+    run_dir: Path  # pooled runs: their folders joined by ``POOL``
     setting: int | None  # the setting's index in a sweep, None for a plain run
     params: dict | None  # the sweep setting's values
     env_id: str
@@ -64,10 +69,69 @@ class Entry:
     returns: np.ndarray  # [S, T] eval return per seed and evaluation step
 
 
+POOL = "+"  # joins the run folders of one entry: ``jaxdqn compare runs/a+runs/b``
+# config fields in which runs pooled into one entry may differ: their seeds, and where and how
+# often they saved
+POOL_FREE = ("num_seeds", "first_seed", "out", "checkpoint_every", "checkpoint_keep", "tensorboard")
+
+
 def read_entries(run_dir: Path, label: str) -> list[Entry]:
     """The entries of one run folder (one per setting of a sweep), with their eval curves; a
     folder that is not a run, has no eval rows or misses a seed's evaluation is refused."""
-    run = load_run(run_dir)
+    return run_entries(load_run(run_dir), label)
+
+
+def read_pooled(run_dirs: Sequence[Path], label: str) -> list[Entry]:
+    """The entries of runs holding parts of one run's seeds (``--first-seed``), each setting's
+    seeds pooled in seed order. Runs whose configs differ beyond ``POOL_FREE``, whose sweep
+    settings differ, or that hold a seed twice are refused, naming the runs and the difference."""
+    runs = sorted((load_run(d) for d in run_dirs), key=lambda run: getattr(run.config, "first_seed", 0))
+    first, held = runs[0], set()
+    for run in runs:
+        differ = config_differences(pooled_config(first), pooled_config(run))
+        if differ or run.settings != first.settings:
+            raise ValueError(
+                f"{first.path} and {run.path} differ in {', '.join(differ) or 'their sweep settings'}: pool only runs "
+                f"of one config, which may differ in {', '.join(POOL_FREE)}"
+            )
+        start = getattr(run.config, "first_seed", 0)
+        seeds = set(range(start, start + run.config.num_seeds))
+        if held & seeds:
+            raise ValueError(f"{run.path} holds seed {min(held & seeds)} again: pool runs of distinct seeds")
+        held |= seeds
+    parts = [run_entries(run, label) for run in runs]
+    for run, entries in zip(runs[1:], parts[1:]):
+        if not np.array_equal(entries[0].steps, parts[0][0].steps):
+            raise ValueError(
+                f"{first.path} evaluates at {describe_steps(parts[0][0].steps)}, {run.path} at "
+                f"{describe_steps(entries[0].steps)}: pool finished runs (is one still being written?)"
+            )
+    run_dir = Path(POOL.join(str(run.path) for run in runs))
+    return [
+        dataclasses.replace(entries[0], run_dir=run_dir, returns=np.concatenate([entry.returns for entry in entries]))
+        for entries in zip(*parts)
+    ]
+
+
+def pooled_config(run) -> dict:
+    """A run's config as a dict, less ``POOL_FREE``."""
+    return {key: value for key, value in dataclasses.asdict(run.config).items() if key not in POOL_FREE}
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the fields in which two config dicts differ."""
+    differ = []
+    for key in sorted(a.keys() | b.keys()):
+        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
+            differ += config_differences(a[key], b[key], f"{prefix}{key}.")
+        elif a.get(key) != b.get(key):
+            differ.append(f"{prefix}{key}")
+    return differ
+
+
+def run_entries(run, label: str) -> list[Entry]:
+    """``read_entries`` of a loaded run (``jaxdqn.host.runs.Run``)."""
+    run_dir = run.path
     entries = []
     for entry_label, setting in entry_labels(label, run.settings):
         steps, returns = run.curves("eval_return", setting=setting)
@@ -134,6 +198,13 @@ def entry_statistics(scores: np.ndarray, first: np.ndarray | None, reps: int, se
     return stats
 
 
+def pool_parts(run_dir: str | Path) -> list[Path]:
+    """The run folders of one entry: ``"runs/a+runs/b"`` (a string, not itself a folder) is two."""
+    if isinstance(run_dir, str) and POOL in run_dir and not Path(run_dir).is_dir():
+        return [Path(part) for part in run_dir.split(POOL)]
+    return [Path(run_dir)]
+
+
 def check_arguments(run_dirs, metric: str, reps: int, seed: int, plot) -> None:
     """Refuse a bad argument of ``compare``, naming it, its value and what is allowed."""
     if isinstance(run_dirs, (str, Path)) or not run_dirs:
@@ -167,8 +238,14 @@ def compare(
     the ``plot`` extra). A ``ValueError`` names a bad argument before reading any run.
     """
     check_arguments(run_dirs, metric, reps, seed, plot)
-    dirs = [Path(d) for d in run_dirs]
-    entries = [entry for d, label in zip(dirs, plots.default_labels(dirs)) for entry in read_entries(d, label)]
+    pools = [pool_parts(d) for d in run_dirs]
+    labels = plots.default_labels([parts[0] for parts in pools])
+    entries = []
+    for parts, label in zip(pools, labels):
+        if len(parts) == 1:
+            entries += read_entries(parts[0], label)
+        else:
+            entries += read_pooled(parts, POOL.join([label, *plots.default_labels(parts)[1:]]))
     check_comparable(entries)
     first = seed_scores(entries[0], metric)
     rows = []
