@@ -248,9 +248,8 @@ def merge_parts(game: str, name: str) -> dict | None:
     the settings of the whole cell (``SEED_BLOCK`` aside, the parts' must agree) and each part's
     code and machine under ``parts``."""
     parts = [json.loads(path.read_text()) for path in sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json"))]
-    parts.sort(key=lambda part: part["settings"].get("first_seed", 0))
-    seeds = [part["settings"].get("first_seed", 0) + i for part in parts for i in range(part["num_seeds"])]
-    if seeds != list(range(NUM_SEEDS)):
+    parts.sort(key=part_seeds)
+    if [seed for part in parts for seed in part_seeds(part)] != list(range(NUM_SEEDS)):
         return None
     shared = [{k: v for k, v in part["settings"].items() if k not in SEED_BLOCK} for part in parts]
     changed = sorted({key for other in shared[1:] for key in changed_settings(shared[0], other)})
@@ -279,11 +278,29 @@ def merge_parts(game: str, name: str) -> dict | None:
         **{key: first[key] for key in ("commit", "jaxdqn", "minatar", "machine")},
         "finished": max(part["finished"] for part in parts),
         "parts": [
-            {"seeds": [part["settings"].get("first_seed", 0), part["num_seeds"]], "wall_s": part["wall_s"]}
+            {"seeds": part_seeds(part), "wall_s": part["wall_s"]}
             | {key: part[key] for key in ("sps", "commit", "machine", "finished")}
             for part in parts
         ],
     }
+
+
+def part_seeds(part: dict) -> list[int]:
+    """The seeds a part's JSON holds."""
+    first = part["settings"].get("first_seed", 0)
+    return list(range(first, first + part["num_seeds"]))
+
+
+def parts_done() -> dict[tuple[str, str], list[int]]:
+    """``(game, name) -> seeds`` of the parts of cells not yet merged."""
+    done: dict[tuple[str, str], list[int]] = {}
+    for game in GAMES:
+        for name in RUNS:
+            if cell_file(game, name).exists():
+                continue
+            for path in sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json")):
+                done.setdefault((game, name), []).extend(part_seeds(json.loads(path.read_text())))
+    return done
 
 
 def pick_steps(curve: dict, key: str, steps: list[int]) -> list[list[float]]:
@@ -354,6 +371,8 @@ def report(plots: bool = True) -> None:
         f"cells done: {len(CELLS) - len(missing)} of {len(CELLS)}, {stale_cells} of them stale; "
         f"missing: {', '.join(missing) or 'none'}"
     )
+    for (game, name), seeds in parts_done().items():
+        print(f"in parts: {game} {name}: seeds {', '.join(map(str, sorted(seeds)))} of 0 .. {NUM_SEEDS - 1} done")
     for (game, name), changed in stale.items():
         if changed:
             print(f"stale (to rerun: its settings changed since): {game} {name}: {', '.join(changed)}")

@@ -243,6 +243,8 @@ def test_parts_holding_every_seed_once_merge_into_the_cell(campaign, capsys):
             json.dumps(finished_part(campaign, seeds, final))
         )
     assert campaign.merge_parts("Freeway-v1", "rainbow-minatar") is None  # seed 3 is missing
+    campaign.report(plots=False)
+    assert "in parts: Freeway-v1 rainbow-minatar: seeds 0, 1, 2 of 0 .. 3 done" in capsys.readouterr().out
     last = finished_part(campaign, range(3, 4), [40.0])
     campaign.part_file("Freeway-v1", "rainbow-minatar", range(3, 4)).write_text(json.dumps(last))
     cell = campaign.merge_parts("Freeway-v1", "rainbow-minatar")
@@ -250,7 +252,7 @@ def test_parts_holding_every_seed_once_merge_into_the_cell(campaign, capsys):
     assert cell["eval_curve"] == {"step": [500_000, 1_000_000], "eval_return": [[0, 10], [1, 20], [2, 30], [3, 40]]}
     assert cell["train_curve"]["episodic_return"] == [[0, 0], [1, 2], [2, 4], [3, 6]]
     assert cell["wall_s"] == 4000.0 and cell["sps"] == 1000.0
-    assert [part["seeds"] for part in cell["parts"]] == [[0, 2], [2, 1], [3, 1]]
+    assert [part["seeds"] for part in cell["parts"]] == [[0, 1], [2], [3]]
     assert cell["finished"] == "2026-12-23"
     campaign.cell_file("Freeway-v1", "rainbow-minatar").write_text(json.dumps(cell))
     assert campaign.stale_because("Freeway-v1", "rainbow-minatar") == []  # the whole cell's settings
