@@ -116,17 +116,13 @@ def current_settings(game: str, name: str, seeds: range = range(NUM_SEEDS)) -> d
     return learning_settings(dataclasses.asdict(parse_train_config(train_flags(game, name, seeds))))
 
 
-def changed_settings(recorded: dict, current: dict, prefix: str = "") -> list[str]:
+def changed_settings(recorded: dict, current: dict) -> list[str]:
     """The dotted names of the settings that differ between two ``learning_settings``, over the
     keys both have: a field added to the config since (with a default that keeps the old
     behaviour) is not a change."""
-    changed = []
-    for key in recorded.keys() & current.keys():
-        if isinstance(recorded[key], dict) and isinstance(current[key], dict):
-            changed += changed_settings(recorded[key], current[key], f"{prefix}{key}.")
-        elif recorded[key] != current[key]:
-            changed.append(f"{prefix}{key}")
-    return sorted(changed)
+    from jaxdqn.config import config_differences
+
+    return config_differences(recorded, current, shared_only=True)
 
 
 def stale_because(game: str, name: str) -> list[str]:

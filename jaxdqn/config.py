@@ -538,6 +538,20 @@ def train_config_from_dict(data: dict) -> TrainConfig:
         raise
 
 
+def config_differences(a: dict, b: dict, *, shared_only: bool = False, prefix: str = "") -> list[str]:
+    """The dotted names (``optim.learning_rate``) of the fields in which two configs, as dicts
+    (``dataclasses.asdict``, a ``config.json``), differ, sorted. ``shared_only``: over the fields
+    both have, so that a field added since (its default keeping the old behaviour) is no difference."""
+    keys = a.keys() & b.keys() if shared_only else a.keys() | b.keys()
+    differ = []
+    for key in sorted(keys):
+        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
+            differ += config_differences(a[key], b[key], shared_only=shared_only, prefix=f"{prefix}{key}.")
+        elif a.get(key) != b.get(key):
+            differ.append(f"{prefix}{key}")
+    return differ
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TabularConfig:
     """A multi-seed tabular run (``jaxdqn tabular``, ``jaxdqn.host.tabular``): a ``[states,

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxdqn.config import config_differences
 from jaxdqn.host import plots
 from jaxdqn.host.metrics import area_under_curve, bootstrap_ci, iqm, probability_of_improvement
 from jaxdqn.host.runs import entry_labels, load_run
@@ -86,7 +87,7 @@ def read_pooled(run_dirs: Sequence[Path], label: str) -> list[Entry]:
     seeds pooled in seed order. Runs whose configs differ beyond ``POOL_FREE``, whose sweep
     settings differ, or that hold a seed twice are refused, naming the runs and the difference."""
     runs = sorted((load_run(d) for d in run_dirs), key=lambda run: getattr(run.config, "first_seed", 0))
-    first, held = runs[0], set()
+    first, held = runs[0], set[int]()
     for run in runs:
         differ = config_differences(pooled_config(first), pooled_config(run))
         if differ or run.settings != first.settings:
@@ -116,17 +117,6 @@ def read_pooled(run_dirs: Sequence[Path], label: str) -> list[Entry]:
 def pooled_config(run) -> dict:
     """A run's config as a dict, less ``POOL_FREE``."""
     return {key: value for key, value in dataclasses.asdict(run.config).items() if key not in POOL_FREE}
-
-
-def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """The dotted names of the fields in which two config dicts differ."""
-    differ = []
-    for key in sorted(a.keys() | b.keys()):
-        if isinstance(a.get(key), dict) and isinstance(b.get(key), dict):
-            differ += config_differences(a[key], b[key], f"{prefix}{key}.")
-        elif a.get(key) != b.get(key):
-            differ.append(f"{prefix}{key}")
-    return differ
 
 
 def run_entries(run, label: str) -> list[Entry]:
