@@ -91,6 +91,11 @@ def part_file(game: str, name: str, seeds: range) -> Path:
     return RESULTS / "parts" / f"{game}-{name}-{seeds_label(seeds)}.json"
 
 
+def part_files(game: str, name: str) -> list[Path]:
+    """The JSON files of the parts of ``name`` on ``game`` written so far."""
+    return sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json"))
+
+
 def train_flags(game: str, name: str, seeds: range = range(NUM_SEEDS)) -> list[str]:
     """The ``jaxdqn train`` flags of a cell or control ``name`` on ``game``, less ``--out``; of its
     part of ``seeds`` (consecutive) where they are not all of them."""
@@ -243,7 +248,7 @@ def merge_parts(game: str, name: str) -> dict | None:
     seeds once (else ``None``): the seeds' results in seed order, the parts' wall time summed,
     the settings of the whole cell (``SEED_BLOCK`` aside, the parts' must agree) and each part's
     code and machine under ``parts``."""
-    parts = [json.loads(path.read_text()) for path in sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json"))]
+    parts = [json.loads(path.read_text()) for path in part_files(game, name)]
     parts.sort(key=part_seeds)
     if [seed for part in parts for seed in part_seeds(part)] != list(range(NUM_SEEDS)):
         return None
@@ -294,7 +299,7 @@ def parts_done() -> dict[tuple[str, str], list[int]]:
         for name in RUNS:
             if cell_file(game, name).exists():
                 continue
-            for path in sorted((RESULTS / "parts").glob(f"{game}-{name}-seeds-*.json")):
+            for path in part_files(game, name):
                 done.setdefault((game, name), []).extend(part_seeds(json.loads(path.read_text())))
     return done
 
