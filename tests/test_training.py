@@ -397,9 +397,12 @@ def test_an_unknown_sampler_in_the_config_is_refused_before_training():
 
 
 def test_a_run_of_later_seeds_repeats_those_seeds_of_a_run_of_all_of_them(tmp_path):
-    """``first_seed``: seed 1 trained alone is seed 1 of a 2-seed run, its key, envs, updates
-    and row labels; so one run's seeds may be trained as separate runs."""
-    loop = LoopConfig(learning_starts=32, train_freq=4, log_every=100, eval_every=150, eval_episodes=2)
+    """``first_seed``: seed 1 trained alone is seed 1 of a 2-seed run, its key, envs, updates,
+    evaluation episodes (their random actions too) and row labels; so one run's seeds may be
+    trained as separate runs."""
+    loop = LoopConfig(
+        learning_starts=32, train_freq=4, log_every=100, eval_every=150, eval_episodes=2, eval_epsilon=0.3
+    )
     both = train(small(loop=loop, out=str(tmp_path / "both")), progress=False)
     alone = train(small(loop=loop, num_seeds=1, first_seed=1, out=str(tmp_path / "alone")), progress=False)
 

@@ -269,10 +269,11 @@ class HostEnvs:
 
     Member ``(group k, seed i)`` (row ``k * num_seeds + i``) sees the env stream of seed ``i``
     of a plain run: its env ``j`` is seeded with ``seed + (first_seed + i) * num_envs + j`` in
-    every group (``env_seeds``). Observations are cast to float32 unless they are uint8 frames
-    or bool grids (``host_obs_dtype``); rewards are float32, flags bool. ``training=False``
-    builds evaluation envs (for Atari: full games, unclipped rewards). ``first_seed``: these are
-    the envs of seeds ``first_seed ..`` of a larger run (one process of a multi-host run).
+    every group (``env_seeds``), and ``row_seeds [M]`` holds its seed ``first_seed + i``.
+    Observations are cast to float32 unless they are uint8 frames or bool grids
+    (``host_obs_dtype``); rewards are float32, flags bool. ``training=False`` builds evaluation
+    envs (for Atari: full games, unclipped rewards). ``first_seed``: these are the envs of seeds
+    ``first_seed ..`` of a larger run (one process of a multi-host run, a run in parts).
     """
 
     def __init__(
@@ -290,6 +291,7 @@ class HostEnvs:
         self.shape = (groups * num_seeds, num_envs)
         self.seed = seed
         self.env_offsets = np.tile(np.arange(first_seed * num_envs, (first_seed + num_seeds) * num_envs), groups)
+        self.row_seeds = np.tile(np.arange(first_seed, first_seed + num_seeds), groups)  # each row's seed
         total = groups * num_seeds * num_envs
         self.vec = make_vector_env(env_id, total, training, env_cfg)
         self.frame_stack = frame_stack_of(env_id)

@@ -40,6 +40,7 @@ from jaxdqn.members import TrainState
 from jaxdqn.replay.ring import pack_info
 from jaxdqn.replay.state import Rows
 
+EVAL_STREAM = 0xE7A1  # mixed into each seed's evaluation generator, apart from its other streams
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
 # LoopState fields that checkpoints of earlier versions lack (the field's default applies)
@@ -287,21 +288,24 @@ def evaluate(
     """One episode in each of the E eval envs of every seed -> returns ``[S, E]``.
 
     Greedy actions come from ``greedy_actions(params [S, ...], obs [S, E, ...]) -> [S, E]``; with
-    ``epsilon > 0`` a numpy generator seeded by ``seed`` replaces each with a uniform action
-    w.p. epsilon. ``max_steps``: episodes still running after that many steps count with the
+    ``epsilon > 0`` each is replaced w.p. epsilon by a uniform action, drawn from one numpy
+    generator per row seeded by ``[seed, its seed, EVAL_STREAM]`` (``HostEnvs.row_seeds``): a
+    seed's episodes are then the same whichever seeds run beside it (a run in parts, a sweep's
+    settings). ``max_steps``: episodes still running after that many steps count with the
     return they have (for envs without a time limit, whose greedy policy may never end one).
     """
-    rng = np.random.default_rng(seed)
+    generators = [np.random.default_rng([seed, int(row_seed), EVAL_STREAM]) for row_seed in envs.row_seeds]
     obs = envs.reset(seed=seed)
     returns = np.zeros(envs.shape)
     finished = np.zeros(envs.shape, bool)
     steps = 0
     while not finished.all() and (max_steps is None or steps < max_steps):
         steps += 1
-        actions = np.asarray(greedy_actions(params, obs))
+        actions = np.array(greedy_actions(params, obs))
         if epsilon > 0:
-            explore = rng.uniform(size=actions.shape) < epsilon
-            actions = np.where(explore, rng.integers(0, envs.num_actions, actions.shape), actions)
+            for row, rng in enumerate(generators):
+                explore = rng.uniform(size=envs.shape[1]) < epsilon
+                actions[row] = np.where(explore, rng.integers(0, envs.num_actions, envs.shape[1]), actions[row])
         obs, reward, terminated, truncated = envs.step(actions)
         returns += np.where(finished, 0.0, reward)
         finished |= terminated | truncated
