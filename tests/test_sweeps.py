@@ -47,7 +47,9 @@ def test_a_sweep_member_equals_the_plain_run_of_its_setting(tmp_path):
         get_preset("cartpole-per"),
         num_seeds=2,
         total_steps=2000,
-        loop=LoopConfig(learning_starts=500, train_freq=4, log_every=500, eval_every=1000, eval_episodes=2),
+        loop=LoopConfig(
+            learning_starts=500, train_freq=4, log_every=500, eval_every=1000, eval_episodes=2, eval_epsilon=0.3
+        ),
     )
     swept = sweep(dataclasses.replace(base, out=str(tmp_path / "sweep")), SETTINGS, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "sweep" / "metrics.jsonl").read_text().splitlines()]
