@@ -201,17 +201,21 @@ def rainbow_agent(hidden=(16,), num_actions=3, obs_dim=4, **network):
 
 def test_the_update_draws_fresh_independent_noise_for_each_pass():
     net, agent = rainbow_agent()
-    seen = []
+    passes, rows = [], []  # each pass's kind and noise (as traced), each pass's noise rows (as run)
+
+    def record(kind, key):
+        passes.append((kind, type(key)))
+        jax.debug.callback(lambda drawn: rows.append(np.asarray(drawn).tobytes()), key.rows)
 
     class Recording:
         support = agent.q_values.support
 
         def __call__(self, params, obs, key=None):
-            seen.append(("q", key))
+            record("q", key)
             return agent.q_values(params, obs, key)
 
         def logits(self, params, obs, key=None):
-            seen.append(("logits", key))
+            record("logits", key)
             return agent.q_values.logits(params, obs, key)
 
         def noise_size(self, obs_shape, dtype):
@@ -229,12 +233,12 @@ def test_the_update_draws_fresh_independent_noise_for_each_pass():
         index=jnp.zeros(8, jnp.int32),
         weight=jnp.ones(8),
     )
-    first, _, _ = recording.update(state, batch, jnp.ones(8))
-    recording.update(first, batch, jnp.ones(8))
-    assert all(isinstance(key, DrawnNoise) for _, key in seen)  # drawn one update ahead
-    rows = [np.asarray(key.rows).tobytes() for _, key in seen]
-    assert [kind for kind, _ in seen] == ["logits", "logits", "q"] * 2  # online, target, selector
-    assert len(set(rows)) == 6  # three independent draws per update, fresh at every update
+    update = jax.jit(recording.update)  # traced once, run twice
+    first, _, _ = update(state, batch, jnp.ones(8))
+    jax.block_until_ready(update(first, batch, jnp.ones(8)))
+    jax.effects_barrier()
+    assert passes == [("logits", DrawnNoise), ("logits", DrawnNoise), ("q", DrawnNoise)]  # online, target, selector
+    assert len(rows) == 6 and len(set(rows)) == 6  # three independent draws per update, fresh at every update
 
 
 def test_noise_drawn_ahead_is_the_noise_the_updates_key_draws():
