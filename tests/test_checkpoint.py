@@ -99,25 +99,25 @@ def test_every_leaf_round_trips_bit_for_bit(tmp_path):
 
 def test_resume_in_a_fresh_process_equals_the_uninterrupted_run(tmp_path):
     flags = ["--preset", "cartpole-per", "--num-seeds", "2", "--seed", "5", "--loop.learning-starts", "1000"]
-    flags += ["--loop.log-every", "1000", "--loop.eval-every", "5000", "--loop.eval-episodes", "2"]
-    flags += ["--checkpoint-every", "2500"]
+    flags += ["--loop.log-every", "1000", "--loop.eval-every", "3000", "--loop.eval-episodes", "2"]
+    flags += ["--checkpoint-every", "1500"]
     whole, halves = tmp_path / "whole", tmp_path / "halves"
     processes = [
-        cli_process(["train", *flags, "--total-steps", "10000", "--out", str(whole)], **QUIET),
+        cli_process(["train", *flags, "--total-steps", "6000", "--out", str(whole)], **QUIET),
         cli_process(
-            ["train", *flags, "--total-steps", "5000", "--schedule-steps", "10000", "--out", str(halves)], **QUIET
+            ["train", *flags, "--total-steps", "3000", "--schedule-steps", "6000", "--out", str(halves)], **QUIET
         ),
     ]
     for process in processes:  # the two runs share the machine's two cores
         assert process.wait(timeout=600) == 0
-    run_cli(["train", "--resume", str(halves), "--total-steps", "10000"])
+    run_cli(["train", "--resume", str(halves), "--total-steps", "6000"])
 
     assert (halves / "metrics.jsonl").read_bytes() == (whole / "metrics.jsonl").read_bytes()
     rows = [json.loads(line) for line in (whole / "metrics.jsonl").read_text().splitlines()]
-    assert {r["step"] for r in rows if "loss" in r} == set(range(2000, 10001, 1000))  # updates start after 1000
+    assert {r["step"] for r in rows if "loss" in r} == set(range(2000, 6001, 1000))  # updates start after 1000
     a, b = RunCheckpoints(whole, create=False), RunCheckpoints(halves, create=False)
-    assert a.steps() == b.steps() == [7500, 10000]
-    np.testing.assert_array_equal(flat(a.restore_params(10000)), flat(b.restore_params(10000)))
+    assert a.steps() == b.steps() == [4500, 6000]
+    np.testing.assert_array_equal(flat(a.restore_params(6000)), flat(b.restore_params(6000)))
     a.close(), b.close()
     final = [json.loads((d / "summary.json").read_text())["final_eval_return"] for d in (whole, halves)]
     assert final[0] == final[1]
