@@ -41,6 +41,7 @@ from jaxdqn.replay.ring import pack_info
 from jaxdqn.replay.state import Rows
 
 EVAL_STREAM = 0xE7A1  # mixed into each seed's evaluation generator, apart from its other streams
+EVAL_BLOCK = 256  # evaluation steps of random draws made at once
 # LoopState fields that checkpoints of earlier versions saved under another name
 RENAMED_FIELDS = {"epsilon": "scheduled"}
 # LoopState fields that checkpoints of earlier versions lack (the field's default applies)
@@ -282,6 +283,18 @@ def check_metrics(metrics: dict[str, np.ndarray], step: int) -> None:
             check_finite(f"training {name}", values, step)
 
 
+def evaluation_noise(envs: HostEnvs, epsilon: float, seed: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Per evaluation step, ``explore [M, E]`` (each True w.p. ``epsilon``) and uniform actions
+    ``[M, E]``: row ``m`` from its own generator ``[seed, row_seeds[m], EVAL_STREAM]``, drawn
+    ``EVAL_BLOCK`` steps at a time, so the Python loop over rows runs once per block."""
+    generators = [np.random.default_rng([seed, int(row_seed), EVAL_STREAM]) for row_seed in envs.row_seeds]
+    block = (EVAL_BLOCK, envs.shape[1])
+    while True:
+        explore = np.stack([rng.uniform(size=block) < epsilon for rng in generators], axis=1)
+        random_actions = np.stack([rng.integers(0, envs.num_actions, block) for rng in generators], axis=1)
+        yield from zip(explore, random_actions)
+
+
 def evaluate(
     greedy_actions: Callable, params, envs: HostEnvs, epsilon: float, seed: int, max_steps: int | None = None
 ) -> np.ndarray:
@@ -289,23 +302,22 @@ def evaluate(
 
     Greedy actions come from ``greedy_actions(params [S, ...], obs [S, E, ...]) -> [S, E]``; with
     ``epsilon > 0`` each is replaced w.p. epsilon by a uniform action, drawn from one numpy
-    generator per row seeded by ``[seed, its seed, EVAL_STREAM]`` (``HostEnvs.row_seeds``): a
+    generator per row seeded by ``[seed, its seed, EVAL_STREAM]`` (``evaluation_noise``): a
     seed's episodes are then the same whichever seeds run beside it (a run in parts, a sweep's
     settings). ``max_steps``: episodes still running after that many steps count with the
     return they have (for envs without a time limit, whose greedy policy may never end one).
     """
-    generators = [np.random.default_rng([seed, int(row_seed), EVAL_STREAM]) for row_seed in envs.row_seeds]
+    noise = evaluation_noise(envs, epsilon, seed) if epsilon > 0 else None
     obs = envs.reset(seed=seed)
     returns = np.zeros(envs.shape)
     finished = np.zeros(envs.shape, bool)
     steps = 0
     while not finished.all() and (max_steps is None or steps < max_steps):
         steps += 1
-        actions = np.array(greedy_actions(params, obs))
-        if epsilon > 0:
-            for row, rng in enumerate(generators):
-                explore = rng.uniform(size=envs.shape[1]) < epsilon
-                actions[row] = np.where(explore, rng.integers(0, envs.num_actions, envs.shape[1]), actions[row])
+        actions = np.asarray(greedy_actions(params, obs))
+        if noise is not None:
+            explore, random_actions = next(noise)
+            actions = np.where(explore, random_actions, actions)
         obs, reward, terminated, truncated = envs.step(actions)
         returns += np.where(finished, 0.0, reward)
         finished |= terminated | truncated
